@@ -1,0 +1,223 @@
+"""The informative graph a robot plans on: lattice nodes in its known free space, with utilities.
+
+Built on the shared lattice builder in ``world.lattice`` (the ground-truth graph uses the same one
+on the true map) and updated incrementally: a belief change inside a box can only alter edges whose
+endpoints lie within one stencil reach of it, and utilities of nodes within the utility radius of
+it, so only those rows are recomputed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from agent.belief import BBox
+from agent.frontier import frontier_mask, update_frontier
+from world.geometry import segment_free
+from world.lattice import N_STENCIL, Lattice, reachable_from, update_edges
+
+POS_SCALE_M = 40.0  # node positions are given relative to the robot, divided by this
+UTILITY_SCALE = 30.0  # the original code divides utilities by 30
+N_FEATURES = 5  # dx, dy, utility, guidepost, occupancy
+
+
+@nb.njit(cache=True, nogil=True)
+def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out):
+    h, w = belief.shape
+    rad = int(radius)
+    r2max = radius * radius
+    for t in range(nodes.shape[0]):
+        i = nodes[t]
+        if not node_free[i]:
+            out[i] = 0
+            continue
+        r0, c0 = node_cells[i, 0], node_cells[i, 1]
+        count = 0
+        for r in range(max(r0 - rad, 0), min(r0 + rad + 1, h)):
+            dr = r - r0
+            for c in range(max(c0 - rad, 0), min(c0 + rad + 1, w)):
+                if frontier[r, c]:
+                    dc = c - c0
+                    if dr * dr + dc * dc <= r2max and segment_free(belief, r0, c0, r, c):
+                        count += 1
+        out[i] = count if count > 1 else 0  # tiny utilities (<= 1) count as 0
+
+
+@dataclass
+class Observation:
+    """Robot i's view of its graph at one step, in compact node indices (0..n-1).
+
+    ``neighbours[j]`` lists node j's graph neighbours (itself first: staying is an action),
+    padded with -1; ``node_ids`` maps compact indices back to lattice node ids (-1 for the
+    temporary nodes inserted for other robots outside the graph).
+    """
+
+    robot: int
+    step: int
+    node_ids: np.ndarray  # (n,) int
+    xy: np.ndarray  # (n, 2) metres
+    features: np.ndarray  # (n, 5) float32
+    neighbours: np.ndarray  # (n, K) int, -1 padded
+    current: int
+    utility: np.ndarray  # (n,) raw counts
+    dist_m: np.ndarray  # (n,) shortest path length from the current node (inf when unreachable)
+    pred: np.ndarray  # (n,) predecessor on that path (-9999 at the source / unreachable)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.node_ids)
+
+    def action_nodes(self) -> np.ndarray:
+        """Compact indices of the nodes the robot may move to this step (current node first)."""
+        row = self.neighbours[self.current]
+        return row[row >= 0]
+
+    def path_to(self, j: int) -> list[int]:
+        """Compact node path current -> j (empty when unreachable)."""
+        if not np.isfinite(self.dist_m[j]):
+            return []
+        path = [int(j)]
+        while path[-1] != self.current:
+            path.append(int(self.pred[path[-1]]))
+        return path[::-1]
+
+    def first_step_towards(self, j: int) -> int:
+        """Lattice node id of the next waypoint towards compact node j: the farthest node of the
+        shortest path that is a direct neighbour (one edge covers up to 2 lattice spacings)."""
+        path = self.path_to(j)
+        if len(path) < 2:
+            return int(self.node_ids[self.current])
+        near = set(self.action_nodes().tolist())
+        nxt = next(p for p in reversed(path) if p in near)
+        return int(self.node_ids[nxt])
+
+
+class InformativeGraph:
+    """Per-robot graph state, kept in lattice index space and compacted on demand."""
+
+    def __init__(self, lattice: Lattice, utility_radius_m: float = 16.0):
+        self.lattice = lattice
+        self.node_cells = lattice.node_cells()
+        self.node_xy = lattice.node_xy()
+        self.neighbours = lattice.neighbour_table()
+        n = lattice.n_nodes
+        self.node_free = np.zeros(n, bool)
+        self.edges = np.zeros((n, N_STENCIL), bool)
+        self.utility = np.zeros(n, np.int64)
+        self.frontier = np.zeros(lattice.shape, bool)
+        self.radius_cells = utility_radius_m / lattice.cell_size
+        self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
+
+    # ---------------------------------------------------------------- updates
+    def _nodes_near(self, bbox: BBox, margin: float) -> np.ndarray:
+        r0, c0, r1, c1 = bbox
+        m = int(np.ceil(margin))
+        cells = self.node_cells
+        sel = (cells[:, 0] >= r0 - m) & (cells[:, 0] < r1 + m) & (cells[:, 1] >= c0 - m) & (cells[:, 1] < c1 + m)
+        return np.flatnonzero(sel)
+
+    def update(self, belief: np.ndarray, bbox: BBox | None, timings: dict | None = None) -> None:
+        """Bring frontiers, nodes, edges and utilities up to date after the belief changed in bbox.
+
+        ``timings``, when given, receives the seconds spent on the frontier and on the rest.
+        """
+        if bbox is None:
+            return
+        t0 = time.perf_counter()
+        update_frontier(self.frontier, belief, bbox)
+        t1 = time.perf_counter()
+        near_edges = self._nodes_near(bbox, self._reach)
+        self.node_free[near_edges] = belief[self.node_cells[near_edges, 0], self.node_cells[near_edges, 1]] == 0
+        update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges, near_edges)
+        near_util = self._nodes_near(bbox, self.radius_cells + 1)
+        _utility_kernel(belief, self.frontier, self.node_cells, self.node_free, near_util, self.radius_cells, self.utility)
+        if timings is not None:
+            timings["frontier"] = t1 - t0
+            timings["graph"] = time.perf_counter() - t1
+
+    def rebuild(self, belief: np.ndarray) -> None:
+        """Full recomputation (reference for the incremental path, and after a map merge)."""
+        self.frontier = frontier_mask(belief)
+        self.node_free = belief[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
+        update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges)
+        _utility_kernel(
+            belief, self.frontier, self.node_cells, self.node_free,
+            np.arange(self.lattice.n_nodes, dtype=np.int64), self.radius_cells, self.utility,
+        )
+
+    # ---------------------------------------------------------------- observation
+    def observe(self, robot: int, step: int, current_node: int, other_nodes: dict[int, int] | None = None,
+                guidepost_targets: int = 2) -> Observation:
+        """Compact observation around ``current_node``; ``other_nodes`` maps robot -> lattice node."""
+        other_nodes = other_nodes or {}
+        comp = reachable_from(current_node, self.edges, self.neighbours)
+        comp[current_node] = True
+        ids = np.flatnonzero(comp)
+        index = np.full(self.lattice.n_nodes, -1, np.int64)
+        index[ids] = np.arange(len(ids))
+        extra = [n for r, n in sorted(other_nodes.items()) if r != robot and index[n] < 0]
+        extra = list(dict.fromkeys(extra))
+        n_real = len(ids)
+        n = n_real + len(extra)
+        # neighbour lists: self first, then graph neighbours (stencil order = nearest first)
+        neigh = np.full((n, N_STENCIL + 1), -1, np.int64)
+        neigh[:, 0] = np.arange(n)
+        e = self.edges[ids]
+        targets = index[np.where(e, self.neighbours[ids], 0)]
+        targets[~e] = -1
+        # stable left-pack of valid entries per row
+        order = np.argsort(targets < 0, axis=1, kind="stable")
+        neigh[:n_real, 1:] = np.take_along_axis(targets, order, 1)
+        all_ids = np.concatenate([ids, np.array(extra, np.int64)]) if extra else ids
+        xy = self.node_xy[all_ids]
+        util = np.concatenate([self.utility[ids], np.zeros(len(extra), np.int64)])
+        cur = int(index[current_node])
+        # shortest paths over the real nodes
+        rows = np.repeat(np.arange(n_real), N_STENCIL + 1)
+        cols = neigh[:n_real].ravel()
+        ok = (cols >= 0) & (cols != rows)
+        w = np.linalg.norm(xy[rows[ok]] - xy[cols[ok]], axis=1)
+        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+        dist, pred = dijkstra(mat, directed=False, indices=cur, return_predecessors=True)
+        dist = np.concatenate([dist, np.full(len(extra), np.inf)])
+        pred = np.concatenate([pred, np.full(len(extra), -9999)])
+        guide = self._guidepost(dist, pred, util, cur, guidepost_targets)
+        occ = np.zeros(n, np.float32)
+        occ[cur] = -1.0
+        for r, node in other_nodes.items():
+            if r != robot and index[node] >= 0:
+                occ[index[node]] = 1.0
+        occ[n_real:] = 1.0
+        rel = (xy - xy[cur]) / POS_SCALE_M
+        feats = np.column_stack([rel, util / UTILITY_SCALE, guide, occ]).astype(np.float32)
+        node_ids = np.concatenate([ids, np.full(len(extra), -1, np.int64)])
+        return Observation(robot, step, node_ids, xy, feats, neigh, cur, util, dist, pred)
+
+    @staticmethod
+    def _guidepost(dist: np.ndarray, pred: np.ndarray, util: np.ndarray, cur: int, k: int) -> np.ndarray:
+        """1 on the nodes of the shortest paths to the key utility nodes: the nearest one, and the
+        best utility-per-metre ones (up to ``k`` targets in all)."""
+        guide = np.zeros(len(util), np.float32)
+        cand = np.flatnonzero((util > 0) & np.isfinite(dist))
+        if len(cand) == 0:
+            return guide
+        nearest = cand[np.argmin(dist[cand])]
+        score = util[cand] / (dist[cand] + 4.0)
+        best = cand[np.argsort(-score, kind="stable")]
+        targets = [int(nearest)] + [int(b) for b in best if b != nearest][: max(0, k - 1)]
+        for t in targets:
+            j = t
+            while j != cur and j >= 0:
+                guide[j] = 1.0
+                j = int(pred[j])
+            guide[cur] = 1.0
+        return guide
+
+    def line_free(self, belief: np.ndarray, a: int, b: int) -> bool:
+        (r0, c0), (r1, c1) = self.node_cells[a], self.node_cells[b]
+        return bool(segment_free(belief, int(r0), int(c0), int(r1), int(c1)))

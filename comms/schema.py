@@ -1,0 +1,123 @@
+"""Wire messages: msgpack with a versioned, fixed schema.
+
+Every byte counted by the channel and the benchmarks is the length of these encodings, so the
+byte numbers in tables are the bytes a real radio would carry. Decoding validates everything and
+raises :class:`MessageError`; callers drop and count, never crash.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+LEARNED_DIM = 64
+LEARNED_BYTES = LEARNED_DIM * 4  # one 1x64 float32 vector
+
+# payload kinds
+KIND_NONE = "none"  # position only
+KIND_LEARNED = "learned"  # 64 float32, little endian
+KIND_GOAL = "goal"  # int32 goal node (frontier baseline)
+KIND_MAP = "map"  # belief, int8 per cell
+KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
+KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z)
+
+
+class MessageError(ValueError):
+    """A message that does not decode or breaks the schema."""
+
+
+@dataclass
+class RobotMessage:
+    """What one robot broadcasts per step: small state plus one payload."""
+
+    sender: int
+    step: int
+    x: float  # metres
+    y: float
+    node: int  # lattice node id the robot stands on
+    kind: str = KIND_NONE
+    payload: bytes = b""
+    shape: tuple[int, int] = field(default=(0, 0))  # map payloads: (H, W)
+
+    def encode(self) -> bytes:
+        if self.kind not in KINDS:
+            raise MessageError(f"unknown payload kind {self.kind!r}")
+        return msgpack.packb(
+            [SCHEMA_VERSION, "m", int(self.sender), int(self.step), float(self.x), float(self.y),
+             int(self.node), self.kind, bytes(self.payload), list(self.shape)],
+            use_bin_type=True,
+        )
+
+    # ---- payload helpers
+    @classmethod
+    def learned(cls, sender: int, step: int, x: float, y: float, node: int, vec: np.ndarray) -> "RobotMessage":
+        v = np.asarray(vec, dtype="<f4").ravel()
+        if v.size != LEARNED_DIM:
+            raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
+        return cls(sender, step, x, y, node, KIND_LEARNED, v.tobytes())
+
+    @classmethod
+    def with_map(cls, sender: int, step: int, x: float, y: float, node: int, belief: np.ndarray,
+                 compress: bool = False) -> "RobotMessage":
+        raw = np.ascontiguousarray(belief, np.int8).tobytes()
+        kind = KIND_MAP_Z if compress else KIND_MAP
+        data = zlib.compress(raw, 6) if compress else raw
+        return cls(sender, step, x, y, node, kind, data, tuple(belief.shape))
+
+    def vector(self) -> np.ndarray:
+        if self.kind != KIND_LEARNED:
+            raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a learned vector")
+        return np.frombuffer(self.payload, dtype="<f4").astype(np.float32)
+
+    def belief(self) -> np.ndarray:
+        if self.kind not in (KIND_MAP, KIND_MAP_Z):
+            raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map")
+        raw = zlib.decompress(self.payload) if self.kind == KIND_MAP_Z else self.payload
+        h, w = self.shape
+        if len(raw) != h * w:
+            raise MessageError(f"map payload of {len(raw)} bytes does not match shape {self.shape}")
+        return np.frombuffer(raw, np.int8).reshape(h, w)
+
+    def goal(self) -> int:
+        if self.kind != KIND_GOAL:
+            raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a goal")
+        return int(np.frombuffer(self.payload, "<i4")[0])
+
+
+def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
+    """Decode and validate; raises MessageError naming what was wrong."""
+    if max_bytes is not None and len(data) > max_bytes:
+        raise MessageError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte cap")
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several exception types on garbage
+        raise MessageError(f"not msgpack: {exc}") from None
+    if not isinstance(obj, list) or len(obj) != 10:
+        raise MessageError("message is not a 10-field array")
+    ver, tag, sender, step, x, y, node, kind, payload, shape = obj
+    if ver != SCHEMA_VERSION:
+        raise MessageError(f"schema version {ver!r}, expected {SCHEMA_VERSION}")
+    if tag != "m":
+        raise MessageError(f"wrong message tag {tag!r}")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (sender, step, node)):
+        raise MessageError("sender, step and node must be integers")
+    if not all(isinstance(v, (int, float)) for v in (x, y)) or not np.isfinite([x, y]).all():
+        raise MessageError("position must be finite numbers")
+    if kind not in KINDS:
+        raise MessageError(f"unknown payload kind {kind!r}")
+    if not isinstance(payload, bytes):
+        raise MessageError("payload must be bytes")
+    if kind == KIND_LEARNED and len(payload) != LEARNED_BYTES:
+        raise MessageError(f"learned payload must be {LEARNED_BYTES} bytes, got {len(payload)}")
+    if kind == KIND_GOAL and len(payload) != 4:
+        raise MessageError(f"goal payload must be 4 bytes, got {len(payload)}")
+    if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(s, int) and s >= 0 for s in shape)):
+        raise MessageError("shape must be two non-negative integers")
+    msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload, (shape[0], shape[1]))
+    if kind == KIND_LEARNED and not np.isfinite(msg.vector()).all():
+        raise MessageError("learned vector holds NaN or infinity")
+    return msg

@@ -1,0 +1,171 @@
+"""The `bwexplore` command line."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from functools import wraps
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from launch import options as O
+from launch.options import USER_ERRORS, UsageError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Distributed multi-robot exploration under tight communication bandwidth.")
+maps_app = typer.Typer(no_args_is_help=True, help="Generate and inspect maps.")
+app.add_typer(maps_app, name="maps")
+console = Console()
+err_console = Console(stderr=True)
+
+
+def user_errors(fn):
+    """Turn user mistakes into one line on stderr and exit code 2, never a traceback."""
+
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except USER_ERRORS as exc:
+            err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def write_summary(summary: dict, path: Optional[Path]) -> None:
+    if path is None:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=2))
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot write summary ({exc.strerror})") from None
+
+
+def print_summary(summary: dict) -> None:
+    t = Table(title=f"{summary['planner']} | {summary['robots']} robots | map {summary['map']} | seed {summary['seed']}")
+    for col in ("robot", "distance (m)", "upload (B)", "download (B)", "dropped (copies)", "plan time (ms/step)"):
+        t.add_column(col, justify="right")
+    drops = summary.get("drops_per_robot") or [None] * summary["robots"]
+    for i in range(summary["robots"]):
+        lost = " (lost)" if i in summary.get("lost_robots", []) else ""
+        t.add_row(f"{i}{lost}", f"{summary['distance_per_robot_m'][i]:.1f}", f"{summary['upload_bytes'][i]:,}",
+                  f"{summary['download_bytes'][i]:,}", "-" if drops[i] is None else str(drops[i]),
+                  f"{summary['planning_time_s_per_robot'][i] * 1e3:.2f}")
+    console.print(t)
+    status = "[green]success[/]" if summary["success"] else "[red]not reached[/]"
+    console.print(
+        f"{status}: explored {summary['explored_rate'] * 100:.1f}% (theta {summary['threshold']}) in "
+        f"{summary['steps']} steps; D = max distance {summary['distance_max_m']:.1f} m; "
+        f"messages sent {summary['messages']['sent']}, delivered {summary['messages']['delivered']}, "
+        f"dropped {sum(summary['messages']['dropped'].values())}"
+    )
+
+
+@app.command()
+@user_errors
+def sim(
+    robots: int = O.RobotsOpt,
+    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy (more with later modules)."),
+    map_file: Optional[Path] = O.MapOpt,
+    generate: Optional[int] = O.GenerateOpt,
+    cell_size: Optional[float] = O.CellSizeOpt,
+    seed: int = O.SeedOpt,
+    threshold: float = O.ThresholdOpt,
+    max_steps: int = O.MaxStepsOpt,
+    bandwidth: Optional[str] = O.BandwidthOpt,
+    burst: int = O.BurstOpt,
+    latency: float = O.LatencyOpt,
+    jitter: float = O.JitterOpt,
+    loss: float = O.LossOpt,
+    gilbert: Optional[str] = O.GilbertOpt,
+    range_m: Optional[float] = O.RangeOpt,
+    max_message_bytes: Optional[int] = O.MaxMsgOpt,
+    queue: Optional[int] = O.QueueOpt,
+    summary_json: Optional[Path] = O.SummaryOpt,
+    image: Optional[Path] = O.ImageOpt,
+) -> None:
+    """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners import make_planner, planner_names
+    from world.world import WorldConfig
+
+    O.check_episode(robots, threshold, max_steps)
+    if planner not in planner_names():
+        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
+    gmap = O.resolve_map(map_file, generate, cell_size)
+    cfg = EpisodeConfig(n_robots=robots, seed=seed, world=WorldConfig(threshold=threshold, max_steps=max_steps), link=link)
+    t0 = time.perf_counter()
+    ep = Episode(gmap, lambda i: make_planner(planner), cfg)
+    summary = ep.run()
+    summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    summary["map"] = str(map_file) if map_file else f"generated:{generate or 0}"
+    summary["drops_per_robot"] = [sum(c.dropped.values()) for c in ep.channel.counters]
+    print_summary(summary)
+    write_summary(summary, summary_json)
+    if image is not None:
+        from tools.images import draw_episode, write_rgb
+
+        xy = [ep.world.node_xy[t] for t in ep.world.trajectories]
+        try:
+            write_rgb(str(image), draw_episode(gmap.occupied, [r.belief.grid for r in ep.robots], xy, gmap.cell_size))
+        except OSError as exc:
+            raise UsageError(str(exc)) from None
+
+
+@maps_app.command("generate")
+@user_errors
+def maps_generate(
+    count: int = typer.Option(10, "--count", help="How many maps to write (>= 1)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the first map; map k uses seed + k."),
+    out: Path = typer.Option(Path("maps"), "--out", help="Folder for the PNG files (created if missing)."),
+) -> None:
+    """Write seeded dungeon maps in the paper's PNG format (500 x 500 px, 127/195/208)."""
+    from world.maps import generate_dungeon
+
+    if count < 1:
+        raise UsageError(f"--count must be >= 1, got {count}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot create folder ({exc.strerror})") from None
+    for k in range(count):
+        m = generate_dungeon(seed + k)
+        m.to_paper_png(out / f"dungeon_{seed + k:05d}.png")
+    console.print(f"wrote {count} maps to {out}/")
+
+
+@maps_app.command("show")
+@user_errors
+def maps_show(
+    file: Path = typer.Argument(..., help="Map file to draw."),
+    out: Path = typer.Option(Path("preview.png"), "--out", help="PNG to write."),
+    cell_size: Optional[float] = O.CellSizeOpt,
+) -> None:
+    """Draw a map (walls, free space, start region) to a PNG and print its statistics."""
+    from tools.images import write_rgb
+    from world.maps import draw_map, load_map
+
+    m = load_map(file, cell_size)
+    try:
+        write_rgb(str(out), draw_map(m))
+    except OSError as exc:
+        raise UsageError(str(exc)) from None
+    w, h = m.size_m
+    console.print(f"{file}: {m.shape[1]}x{m.shape[0]} cells of {m.cell_size} m ({w:.0f} x {h:.0f} m), "
+                  f"free {m.free_count / m.occupied.size * 100:.1f}%, start region {int(m.start_mask.sum())} cells -> {out}")
+
+
+def main() -> None:  # console-script entry point
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agent.episode import Episode, EpisodeConfig
+from agent.planners.greedy import GreedyPlanner
+from world.world import WorldConfig
+
+
+def run(gmap, seed, n=4, steps=128):
+    ep = Episode(gmap, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=steps)))
+    return ep, ep.run()
+
+
+def test_same_seed_same_trajectories(dungeon):
+    _, a = run(dungeon, 3, steps=40)
+    _, b = run(dungeon, 3, steps=40)
+    assert a["trajectories"] == b["trajectories"] and a["upload_bytes"] == b["upload_bytes"]
+
+
+def test_greedy_explores_and_metrics_are_consistent(dungeon):
+    ep, s = run(dungeon, 0)
+    assert s["success"] and s["explored_rate"] >= 0.95
+    assert s["distance_max_m"] == max(s["distance_per_robot_m"])
+    xy = ep.world.node_xy
+    for traj, d in zip(s["trajectories"], s["distance_per_robot_m"]):
+        length = sum(np.linalg.norm(xy[b] - xy[a]) for a, b in zip(traj, traj[1:]))
+        assert length == pytest.approx(d, abs=1e-3)
+
+
+def test_robots_never_share_a_node_and_moves_are_edges(dungeon):
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=6, seed=1))
+    assert len(set(ep.world.nodes)) == 6
+    for _ in range(25):
+        before = list(ep.world.nodes)
+        rec = ep.step()
+        assert len(set(rec.nodes)) == 6, rec.report.reason
+        for a, b in zip(before, rec.nodes):
+            assert ep.world.valid_move(a, b)
+
+
+def test_conflict_later_arrival_takes_nearest_free_neighbour(dungeon):
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=2, seed=0))
+    w = ep.world
+    a = w.nodes[0]
+    rep = w.move([a, a])  # robot 1 asks for robot 0's node; robot 0 stays (arrives first)
+    assert rep.granted[0] == a and rep.granted[1] != a and rep.reason[1] == "conflict"
+    assert rep.step_distance_m[1] > 0  # a free neighbour existed next to the start
+
+
+def test_sim_cli_writes_summary(tmp_path):
+    out = tmp_path / "s.json"
+    img = tmp_path / "e.png"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "2", "--robots", "3", "--seed", "1",
+                        "--max-steps", "30", "--summary-json", str(out), "--image", str(img)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(out.read_text())
+    for k in ("success", "explored_rate", "steps", "distance_max_m", "distance_per_robot_m",
+              "planning_time_s_per_robot", "seed", "map"):
+        assert k in s
+    assert len(s["distance_per_robot_m"]) == 3 and s["steps"] <= 30 and img.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--robots", "0"], "--robots"), (["--threshold", "1.5"], "--threshold"), (["--loss", "-0.1"], "loss"),
+    (["--planner", "nope"], "unknown planner"), (["--map", "/no/such.png"], "not found"),
+    (["--gilbert", "0.1"], "gilbert"),
+])
+def test_sim_cli_bad_values_one_line(args, needle):
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", *args], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_parallel_env_api():
+    pytest.importorskip("pettingzoo")
+    from pettingzoo.test import parallel_api_test
+
+    from agent.env import ExplorationEnv
+
+    env = ExplorationEnv(3, config=EpisodeConfig(world=WorldConfig(max_steps=25)))
+    parallel_api_test(env, num_cycles=50)
+    obs, _ = env.reset(seed=4)
+    o = obs["robot_0"]
+    assert env.observation_space("robot_0").contains(o)
+    obs2, rew, term, trunc, info = env.step({a: 0 for a in env.agents})
+    assert set(rew) == set(env.possible_agents) and all(np.isfinite(list(rew.values())))

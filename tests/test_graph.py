@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+
+from agent.belief import Belief
+from agent.frontier import frontier_mask, update_frontier
+from agent.graph import InformativeGraph
+from world.lattice import Lattice, stencil_offsets
+from world.sensing import RangeSensor
+
+
+def brute_frontier(b):
+    h, w = b.shape
+    out = np.zeros_like(b, bool)
+    for r in range(h):
+        for c in range(w):
+            if b[r, c] != 0:
+                continue
+            nbrs = [b[r + dr, c + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)
+                    if (dr or dc) and 0 <= r + dr < h and 0 <= c + dc < w]
+            unk = sum(v == -1 for v in nbrs)
+            out[r, c] = 0 < unk < 8
+    return out
+
+
+def bresenham_free(grid, r0, c0, r1, c1):
+    cells = []
+    dr, dc = abs(r1 - r0), abs(c1 - c0)
+    sr, sc = (1 if r1 > r0 else -1), (1 if c1 > c0 else -1)
+    err, r, c = dc - dr, r0, c0
+    while True:
+        cells.append((r, c))
+        if (r, c) == (r1, c1):
+            break
+        e2 = 2 * err
+        if e2 > -dr:
+            err -= dr
+            c += sc
+        if e2 < dc:
+            err += dc
+            r += sr
+    return all(grid[p] == 0 for p in cells)
+
+
+def test_frontier_definition_and_incremental_update():
+    rng = np.random.default_rng(0)
+    b = rng.choice(np.array([-1, 0, 1], np.int8), size=(40, 40), p=[0.4, 0.5, 0.1])
+    assert np.array_equal(frontier_mask(b), brute_frontier(b))
+    f = frontier_mask(b)
+    b2 = b.copy()
+    b2[10:15, 20:26] = 0
+    update_frontier(f, b2, (10, 20, 15, 26))
+    assert np.array_equal(f, brute_frontier(b2))
+
+
+@pytest.fixture(scope="module")
+def explored(dungeon):
+    """A belief after a few scans around the start, and its graph."""
+    lat = Lattice(dungeon.shape, dungeon.cell_size)
+    belief = Belief.empty(dungeon.shape)
+    g = InformativeGraph(lat)
+    sensor = RangeSensor()
+    cells = lat.node_cells()
+    start = lat.nearest_node(dungeon.start_center_cell())
+    for _ in range(6):
+        g.update(belief.grid, belief.apply(sensor.scan(dungeon.occupied, tuple(cells[start]))))
+        obs = g.observe(0, 0, start)
+        far = obs.action_nodes()[-1]
+        start = int(obs.node_ids[far])
+    return dungeon, lat, belief, g, start
+
+
+def test_edges_collision_free_and_k_nearest(explored):
+    gmap, lat, belief, g, node = explored
+    cells = lat.node_cells()
+    offs = stencil_offsets()
+    d = np.hypot(offs[:, 0], offs[:, 1]) * lat.spacing_m
+    assert len(offs) == 24 and np.all(np.diff(d) >= 0) and d.max() <= 12.0  # k = 25 with self, within 12 m
+    n_edges = 0
+    for i in np.flatnonzero(g.node_free):
+        for k, j in enumerate(g.neighbours[i]):
+            if j < 0:
+                continue
+            expect = bool(g.node_free[j]) and bresenham_free(belief.grid, *cells[i], *cells[j])
+            assert g.edges[i, k] == expect
+            n_edges += expect
+            if expect:
+                assert not gmap.occupied[tuple(cells[i])] and not gmap.occupied[tuple(cells[j])]
+    assert n_edges > 50
+
+
+def test_utility_counts_visible_frontiers_within_range(explored):
+    _, lat, belief, g, _ = explored
+    cells = lat.node_cells()
+    fr = np.argwhere(g.frontier)
+    R = 16.0 / lat.cell_size
+    checked = 0
+    for i in np.flatnonzero(g.node_free)[:40]:
+        r0, c0 = cells[i]
+        cnt = sum(1 for (r, c) in fr if (r - r0) ** 2 + (c - c0) ** 2 <= R * R and bresenham_free(belief.grid, r0, c0, r, c))
+        assert g.utility[i] == (cnt if cnt > 1 else 0)
+        checked += cnt > 1
+    assert checked > 0
+
+
+def test_incremental_update_equals_rebuild(explored):
+    _, lat, belief, g, _ = explored
+    full = InformativeGraph(lat)
+    full.rebuild(belief.grid)
+    assert np.array_equal(full.frontier, g.frontier)
+    assert np.array_equal(full.node_free, g.node_free)
+    assert np.array_equal(full.edges, g.edges)
+    assert np.array_equal(full.utility, g.utility)
+
+
+def test_observation_structure(explored):
+    _, lat, belief, g, node = explored
+    far_node = lat.n_nodes - 1  # a robot somewhere unexplored becomes a temporary node
+    obs = g.observe(0, 3, node, {1: far_node, 0: node})
+    n = obs.n_nodes
+    assert obs.features.shape == (n, 5) and obs.features.dtype == np.float32
+    assert obs.node_ids[-1] == -1 and obs.features[-1, 4] == 1.0  # temporary node, other robot
+    assert obs.features[obs.current, 4] == -1.0 and np.allclose(obs.features[obs.current, :2], 0)
+    assert (obs.neighbours[:, 0] == np.arange(n)).all()  # staying is always an action
+    real = obs.node_ids >= 0
+    for j in range(n):
+        row = obs.neighbours[j]
+        valid = row[row >= 0]
+        assert len(valid) == len(set(valid.tolist()))
+        assert (row[len(valid):] == -1).all()  # left-packed padding
+        if not real[j]:
+            assert len(valid) == 1  # temporary nodes have no edges
+    assert np.isfinite(obs.dist_m[real]).all()  # every real node is connected to the robot
+    guide = obs.features[:, 3]
+    if (obs.utility > 0).any():
+        assert guide[obs.current] == 1 and guide.sum() >= 2

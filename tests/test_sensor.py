@@ -1,0 +1,88 @@
+"""The compiled ray caster against a slow, obviously correct reference.
+
+Reference: a cell within range is visible when a straight segment from the robot's cell centre to
+a point of the cell, sampled every 0.01 cells, meets no wall before entering the cell (a wall
+cell is then seen as the first wall met). With only the cell's centre as target point this is
+the strict reference; with a 5 x 5 grid of points in the cell it is the generous one. The caster
+(a fan of rays traversing the grid) must see every cell the strict reference sees and no
+cell the generous one does not, allowing 1 % of the cells at grazing corners; on open ground
+it sees every cell of the disk not within one cell of the range circle.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from world.geometry import cast_rays
+
+
+def reference_scan(occ, r, c, R, points=(0.5,)):
+    rad = int(math.floor(R))
+    out = np.full((2 * rad + 1, 2 * rad + 1), -1, np.int8)
+    h, w = occ.shape
+    for dr in range(-rad, rad + 1):
+        for dc in range(-rad, rad + 1):
+            if dr * dr + dc * dc > R * R:
+                continue
+            tr, tc = r + dr, c + dc
+            if not (0 <= tr < h and 0 <= tc < w):
+                continue
+            for py in points:
+                for px in points:
+                    if segment_reaches(occ, r, c, tr, tc, py, px):
+                        out[dr + rad, dc + rad] = 1 if occ[tr, tc] else 0
+    return out
+
+
+def segment_reaches(occ, r, c, tr, tc, py, px):
+    ty, tx = tr + py - (r + 0.5), tc + px - (c + 0.5)
+    n = max(1, int(math.hypot(ty, tx) / 0.01))
+    for k in range(n + 1):
+        cr, cc = int(math.floor(r + 0.5 + ty * k / n)), int(math.floor(c + 0.5 + tx * k / n))
+        if (cr, cc) == (tr, tc):
+            return True
+        if occ[cr, cc]:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_caster_matches_reference_on_random_maps(seed):
+    rng = np.random.default_rng(seed)
+    occ = rng.random((60, 60)) < 0.06
+    r, c = rng.integers(15, 45, 2)
+    occ[r, c] = False
+    R = 12.0
+    fast, origin = cast_rays(occ, (int(r), int(c)), R)
+    strict = reference_scan(occ, int(r), int(c), R) >= 0
+    generous = reference_scan(occ, int(r), int(c), R, points=(0.1, 0.3, 0.5, 0.7, 0.9)) >= 0
+    seen = fast >= 0
+    assert strict.sum() > 100
+    missed = (strict & ~seen).sum()
+    extra = (seen & ~generous).sum()
+    assert missed + extra <= 0.01 * seen.sum(), f"missed {missed}, extra {extra} of {seen.sum()}"
+    # a wall is never reported where the map is free, nor free where it is a wall
+    rr, cc = np.nonzero(fast >= 0)
+    truth = occ[rr + origin[0], cc + origin[1]]
+    assert np.array_equal(fast[rr, cc] == 1, truth)
+
+
+def test_open_ground_sees_full_disk():
+    occ = np.zeros((80, 80), bool)
+    R = 20.0
+    fast, _ = cast_rays(occ, (40, 40), R)
+    rad = int(R)
+    dr, dc = np.mgrid[-rad : rad + 1, -rad : rad + 1]
+    d = np.hypot(dr, dc)
+    assert (fast[d <= R - 1] == 0).all()
+    assert (fast[d > R + 0.01] == -1).all()
+
+
+def test_rays_stop_at_first_wall():
+    occ = np.zeros((50, 50), bool)
+    occ[:, 30] = True  # a wall at column 30; robot at column 20
+    fast, (r0, c0) = cast_rays(occ, (25, 20), 15.0)
+    cols = np.arange(fast.shape[1]) + c0
+    assert (fast[:, cols > 30] == -1).all()
+    assert (fast[15, cols == 30] == 1).all()

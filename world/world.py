@@ -1,0 +1,206 @@
+"""The world: true map, robot poses and motion, sensing, the episode clock, termination, metrics.
+
+It never sees a belief. The team's explored area is tracked from the scans the world itself hands
+out: a robot's belief is exactly the union of its scans, so the union of scans is the union of
+beliefs. Both the in-process episode runner and the distributed world server drive this class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from world.geometry import segment_free
+from world.lattice import Lattice
+from world.maps import GridMap, MapError
+from world.sensing import RangeSensor, Scan
+from world.truth import TruthGraph
+
+
+@dataclass
+class WorldConfig:
+    sensor_range_m: float = 20.0
+    node_spacing_m: float = 4.0
+    utility_radius_m: float = 16.0  # 0.8 x sensor range
+    speed_mps: float = 1.0  # travel speed for the simulated clock
+    threshold: float = 0.95
+    max_steps: int = 128
+
+
+@dataclass
+class MoveReport:
+    """What happened to each robot's requested waypoint in one step."""
+
+    requested: list[int]
+    granted: list[int]
+    reason: list[str]  # "ok", "conflict", "invalid", "hold", "lost"
+    step_distance_m: list[float]
+    step_time_s: float
+
+
+@dataclass
+class World:
+    gmap: GridMap
+    n_robots: int
+    config: WorldConfig = field(default_factory=WorldConfig)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_robots < 1:
+            raise ValueError("need at least one robot")
+        self.lattice = Lattice(self.gmap.shape, self.gmap.cell_size, self.config.node_spacing_m)
+        self.sensor = RangeSensor(self.config.sensor_range_m, self.gmap.cell_size)
+        self.node_cells = self.lattice.node_cells()
+        self.node_xy = self.lattice.node_xy()
+        self._truth: TruthGraph | None = None
+        self.grid = self.gmap.grid
+        self.reset(self.seed)
+
+    # ---------------------------------------------------------------- episode
+    def reset(self, seed: int) -> None:
+        self.seed = seed
+        self.nodes = self.start_nodes(seed)
+        self.distance_m = np.zeros(self.n_robots)
+        self.trajectories: list[list[int]] = [[n] for n in self.nodes]
+        self.alive = np.ones(self.n_robots, bool)
+        self.explored = np.zeros(self.gmap.shape, bool)
+        self.step_count = 0
+        self.clock_s = 0.0
+
+    def start_nodes(self, seed: int) -> list[int]:
+        """Distinct free lattice nodes nearest the start region, connected on the true map.
+
+        A 5 m start region holds only one or two 4 m lattice nodes, so robots take the nodes
+        nearest its centre; the seed picks which of the closest ones each robot gets.
+        """
+        free = self.grid[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
+        centre = np.array(self.gmap.start_center_cell())
+        seed_node = self.lattice.nearest_node(tuple(centre))
+        comp = self.truth.component(seed_node) if free[seed_node] else None
+        d = np.linalg.norm(self.node_cells - centre, axis=1)
+        ok = free if comp is None else free & comp
+        order = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
+        if len(order) < self.n_robots:
+            raise MapError(
+                f"{self.gmap.name}: only {len(order)} free waypoints connected to the start region, "
+                f"cannot place {self.n_robots} robots"
+            )
+        pool = order[: max(self.n_robots, int(np.ceil(1.5 * self.n_robots)))]
+        rng = np.random.default_rng(seed)
+        picked = rng.choice(len(pool), self.n_robots, replace=False)
+        return [pool[i] for i in sorted(picked)]
+
+    @property
+    def truth(self) -> TruthGraph:
+        if self._truth is None:
+            self._truth = TruthGraph(self.gmap, self.lattice, self.config.utility_radius_m)
+        return self._truth
+
+    # ---------------------------------------------------------------- sensing
+    def cell_of(self, i: int) -> tuple[int, int]:
+        r, c = self.node_cells[self.nodes[i]]
+        return int(r), int(c)
+
+    def sense(self, i: int) -> Scan:
+        scan = self.sensor.scan(self.gmap.occupied, self.cell_of(i))
+        sub, sl = scan.clipped(self.gmap.shape)
+        self.explored[sl] |= sub == 0
+        return scan
+
+    @property
+    def explored_rate(self) -> float:
+        return float((self.explored & ~self.gmap.occupied).sum()) / self.gmap.free_count
+
+    @property
+    def success(self) -> bool:
+        return self.explored_rate >= self.config.threshold
+
+    @property
+    def done(self) -> bool:
+        return self.success or self.step_count >= self.config.max_steps or not self.alive.any()
+
+    # ---------------------------------------------------------------- motion
+    def valid_move(self, src: int, dst: int) -> bool:
+        if dst == src:
+            return True
+        if not (0 <= dst < self.lattice.n_nodes):
+            return False
+        (r0, c0), (r1, c1) = self.node_cells[src], self.node_cells[dst]
+        sp = self.lattice.spacing_cells
+        if max(abs(int(r1) - int(r0)), abs(int(c1) - int(c0))) > 2 * sp:
+            return False  # only lattice-stencil neighbours are one step away
+        return bool(segment_free(self.grid, int(r0), int(c0), int(r1), int(c1)))
+
+    def move(self, requested: list[int | None]) -> MoveReport:
+        """Move robots toward requested nodes (None = missed deadline, hold position).
+
+        Two robots may not end on one node: robots are served in order of arrival (shorter travel
+        first; staying robots arrive at once), and a later arrival takes its reachable free
+        neighbour nearest the contested node, as in the paper; with none left, it holds.
+        """
+        n = self.n_robots
+        req = [self.nodes[i] if (r is None or not self.alive[i]) else int(r) for i, r in enumerate(requested)]
+        reason = ["ok"] * n
+        for i, r in enumerate(requested):
+            if not self.alive[i]:
+                reason[i] = "lost"
+            elif r is None:
+                reason[i] = "hold"
+            elif not self.valid_move(self.nodes[i], req[i]):
+                reason[i] = "invalid"
+                req[i] = self.nodes[i]
+        travel = [float(np.linalg.norm(self.node_xy[req[i]] - self.node_xy[self.nodes[i]])) for i in range(n)]
+        order = sorted(range(n), key=lambda i: (travel[i], i))
+        claimed: set[int] = set()
+        granted = list(self.nodes)
+        for i in order:
+            target = req[i]
+            if target in claimed:
+                reason[i] = "conflict" if reason[i] == "ok" else reason[i]
+                src = self.nodes[i]
+                cand = [
+                    j for j in self._stencil_nodes(src) if j not in claimed and self.valid_move(src, j)
+                ]
+                if src not in claimed:
+                    cand.append(src)
+                if not cand:
+                    target = src  # nowhere to go: share the node rather than teleport
+                else:
+                    target = min(cand, key=lambda j: (np.linalg.norm(self.node_xy[j] - self.node_xy[req[i]]), j))
+            claimed.add(target)
+            granted[i] = target
+        dist = [float(np.linalg.norm(self.node_xy[granted[i]] - self.node_xy[self.nodes[i]])) for i in range(n)]
+        for i in range(n):
+            self.distance_m[i] += dist[i]
+            self.nodes[i] = granted[i]
+            self.trajectories[i].append(granted[i])
+        step_time = max(dist) / self.config.speed_mps if dist else 0.0
+        self.clock_s += step_time
+        self.step_count += 1
+        return MoveReport(req, granted, reason, dist, step_time)
+
+    def _stencil_nodes(self, node: int) -> list[int]:
+        table = self._neigh_table()
+        return [int(j) for j in table[node] if j >= 0]
+
+    def _neigh_table(self) -> np.ndarray:
+        if not hasattr(self, "_neigh"):
+            self._neigh = self.lattice.neighbour_table()
+        return self._neigh
+
+    def kill(self, i: int) -> None:
+        self.alive[i] = False
+
+    # ---------------------------------------------------------------- metrics
+    def metrics(self) -> dict:
+        return {
+            "success": bool(self.success),
+            "explored_rate": round(self.explored_rate, 6),
+            "steps": int(self.step_count),
+            "distance_max_m": round(float(self.distance_m.max()), 4),
+            "distance_per_robot_m": [round(float(d), 4) for d in self.distance_m],
+            "sim_time_s": round(self.clock_s, 4),
+            "seed": self.seed,
+            "map": self.gmap.name,
+        }
