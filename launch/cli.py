@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from functools import wraps
@@ -120,6 +121,67 @@ def sim(
             raise UsageError(str(exc)) from None
 
 
+def _int_list(text: str, flag: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise UsageError(f"{flag} takes whole numbers, e.g. {flag} 4 8; got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise UsageError(f"{flag} needs robot counts >= 1, got {text!r}")
+    return vals
+
+
+@app.command()
+@user_errors
+def bench(
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files (the paper's PNG format)."),
+    count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order (1, 2, ..., 10, ...)."),
+    generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
+    seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
+    robots: str = typer.Option("4", "--robots", help="Robot counts, space or comma separated: --robots 4 8."),
+    planners: str = typer.Option("mtsp frontier greedy", "--planners", help="Planners to compare, space or comma separated."),
+    threshold: float = O.ThresholdOpt,
+    max_steps: int = O.MaxStepsOpt,
+    workers: int = typer.Option(max(1, (os.cpu_count() or 1)), "--workers", help="Parallel worker processes."),
+    out: Path = typer.Option(Path("runs/bench"), "--out", help="Output folder (episodes/*.json, episodes.csv, table.md, plots)."),
+    bandwidth: Optional[str] = O.BandwidthOpt,
+    latency: float = O.LatencyOpt,
+    loss: float = O.LossOpt,
+    gilbert: Optional[str] = O.GilbertOpt,
+    range_m: Optional[float] = O.RangeOpt,
+) -> None:
+    """Run every (map, planner, N) episode and write the paper's results table; reruns resume."""
+    from agent.planners import planner_names
+    from tools.bench import BenchError, BenchSpec, list_maps, run_bench
+
+    if (maps is None) == (generate is None):
+        raise UsageError("give exactly one of --maps DIR or --generate K")
+    ns = _int_list(robots, "--robots")
+    ps = planners.replace(",", " ").split()
+    bad = [p for p in ps if p not in planner_names()]
+    if bad or not ps:
+        raise UsageError(f"unknown planner(s) {bad}; choose from: {', '.join(planner_names())}")
+    for n in ns:
+        O.check_episode(n, threshold, max_steps)
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    if count is not None and count < 1:
+        raise UsageError(f"--count must be >= 1, got {count}")
+    link = O.link_config(bandwidth, 0, latency, 0.0, loss, gilbert, range_m, None, None)
+    try:
+        names = list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(max(generate, 0))]
+    except BenchError as exc:
+        raise UsageError(str(exc)) from None
+    if not names:
+        raise UsageError("--generate must be >= 1")
+    spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link.describe() | {"gilbert": link.gilbert},
+                     paper_maps=maps is not None)
+    t0 = time.perf_counter()
+    run_bench(spec, out, workers)
+    print((out / "table.md").read_text())
+    console.print(f"wall time {time.perf_counter() - t0:.1f} s; results in {out}/")
+
+
 @maps_app.command("generate")
 @user_errors
 def maps_generate(
@@ -163,8 +225,29 @@ def maps_show(
                   f"free {m.free_count / m.occupied.size * 100:.1f}%, start region {int(m.start_mask.sum())} cells -> {out}")
 
 
+LIST_FLAGS = {"--robots", "--planners"}
+
+
+def _join_list_flags(argv: list[str]) -> list[str]:
+    """Let `bench --robots 4 8 --planners a b` work: typer options take one value, so the values
+    following a list flag are joined into one comma-separated value."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        out.append(a)
+        i += 1
+        if a in LIST_FLAGS and "bench" in argv:
+            vals = []
+            while i < len(argv) and not argv[i].startswith("-"):
+                vals.append(argv[i])
+                i += 1
+            out.append(",".join(vals))
+    return out
+
+
 def main() -> None:  # console-script entry point
-    app()
+    app(args=_join_list_flags(sys.argv[1:]), prog_name="bwexplore")
 
 
 if __name__ == "__main__":

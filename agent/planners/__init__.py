@@ -13,7 +13,19 @@ def _greedy(**_: object) -> Planner:
     return GreedyPlanner()
 
 
-REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy}
+def _frontier(**kw: object) -> Planner:
+    from agent.planners.frontier import FrontierPlanner
+
+    return FrontierPlanner(**kw)
+
+
+def _mtsp(**kw: object) -> Planner:
+    from agent.planners.mtsp import MTSPPlanner
+
+    return MTSPPlanner(**kw)
+
+
+REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _frontier, "mtsp": _mtsp}
 
 
 def planner_names() -> list[str]:

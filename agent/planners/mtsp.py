@@ -1,0 +1,195 @@
+"""The paper's `mtsp_based` baseline: full map sharing, viewpoints, and a min-max multiple TSP.
+
+Each step every robot broadcasts its whole belief map (through the same codec and channel as any
+message, so its bytes are counted), merges what it receives, and on the union map:
+  1. covers the frontier with viewpoints: candidate graph nodes with utility, chosen greedily
+     (most uncovered frontier cells first) until every frontier cell that some candidate observes
+     is observed by a chosen one;
+  2. solves a multiple TSP with OR-tools routing: open routes starting at each robot's node, costs
+     are graph shortest-path lengths, the objective minimises the longest route (global span cost),
+     as the makespan objective asks;
+  3. heads for the first viewpoint of its own route along the graph.
+The solver runs a deterministic search (first solution + greedy descent, no time-driven
+metaheuristic), so robots holding the same shared data compute the same assignment.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numba as nb
+import numpy as np
+from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from comms.schema import KIND_MAP, KIND_MAP_Z, RobotMessage
+from world.geometry import segment_free
+
+ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
+
+
+@nb.njit(cache=True, nogil=True)
+def _observed_frontiers(belief, frontier_rc, node_cells, nodes, radius, out_node, out_frontier):
+    """Pairs (node, frontier) with the frontier within radius and in line of sight; returns count."""
+    n = 0
+    r2 = radius * radius
+    for t in range(nodes.shape[0]):
+        i = nodes[t]
+        r0, c0 = node_cells[i, 0], node_cells[i, 1]
+        for f in range(frontier_rc.shape[0]):
+            dr = frontier_rc[f, 0] - r0
+            dc = frontier_rc[f, 1] - c0
+            if dr * dr + dc * dc <= r2 and segment_free(belief, r0, c0, frontier_rc[f, 0], frontier_rc[f, 1]):
+                if n < out_node.shape[0]:
+                    out_node[n] = t
+                    out_frontier[n] = f
+                n += 1
+    return n
+
+
+def cover_viewpoints(belief: np.ndarray, frontier: np.ndarray, node_cells: np.ndarray, candidates: np.ndarray,
+                     radius_cells: float, max_viewpoints: int = 40) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """Greedy set cover of frontier cells by candidate nodes.
+
+    Returns (chosen candidate positions, coverage matrix (n_candidates, n_frontier) bool, frontier cells).
+    Every frontier cell observed by some candidate is observed by a chosen one, unless
+    ``max_viewpoints`` stops the cover first.
+    """
+    fr = np.argwhere(frontier).astype(np.int64)
+    cand = np.asarray(candidates, np.int64)
+    if len(fr) == 0 or len(cand) == 0:
+        return [], np.zeros((len(cand), len(fr)), bool), fr
+    cap = len(cand) * len(fr)
+    on = np.empty(min(cap, 4_000_000), np.int64)
+    of = np.empty_like(on)
+    k = _observed_frontiers(belief, fr, node_cells, cand, float(radius_cells), on, of)
+    if k > len(on):  # rare: grow and redo
+        on = np.empty(k, np.int64)
+        of = np.empty_like(on)
+        _observed_frontiers(belief, fr, node_cells, cand, float(radius_cells), on, of)
+    cover = np.zeros((len(cand), len(fr)), bool)
+    cover[on[:k], of[:k]] = True
+    remaining = cover.any(0)
+    chosen: list[int] = []
+    while remaining.any() and len(chosen) < max_viewpoints:
+        gains = (cover & remaining).sum(1)
+        best = int(np.argmax(gains))  # ties: lowest index = lowest node id, deterministic
+        if gains[best] == 0:
+            break
+        chosen.append(best)
+        remaining &= ~cover[best]
+    return chosen, cover, fr
+
+
+def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float = 1.0) -> list[list[int]]:
+    """Open multi-vehicle routes over ``cost`` (metres): nodes 0..V-1 are the vehicles' starts,
+    the rest are places to visit; every place is visited once; the longest route is minimised.
+
+    Returns, per vehicle, the sequence of visited place indices (into ``cost``, excluding starts).
+    """
+    n = cost.shape[0]
+    end = n  # a dummy end node reached for free: open routes
+    big = np.zeros((n + 1, n + 1), np.int64)
+    big[:n, :n] = np.round(np.minimum(cost, 1e6) * ROUTE_SCALE).astype(np.int64)
+    big[:, end] = 0
+    big[end, :] = 0
+    manager = pywrapcp.RoutingIndexManager(n + 1, n_vehicles, list(range(n_vehicles)), [end] * n_vehicles)
+    routing = pywrapcp.RoutingModel(manager)
+    mat = big.tolist()
+
+    def dist_cb(i: int, j: int) -> int:
+        return mat[manager.IndexToNode(i)][manager.IndexToNode(j)]
+
+    cb = routing.RegisterTransitCallback(dist_cb)
+    routing.SetArcCostEvaluatorOfAllVehicles(cb)
+    routing.AddDimension(cb, 0, int(big.max()) * (n + 1) + 1, True, "distance")
+    dim = routing.GetDimensionOrDie("distance")
+    dim.SetGlobalSpanCostCoefficient(100)  # min-max: the longest route dominates the objective
+    params = pywrapcp.DefaultRoutingSearchParameters()
+    params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
+    params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT
+    params.time_limit.FromMilliseconds(int(time_limit_s * 1000))
+    sol = routing.SolveWithParameters(params)
+    routes: list[list[int]] = [[] for _ in range(n_vehicles)]
+    if sol is None:
+        return routes
+    for v in range(n_vehicles):
+        idx = sol.Value(routing.NextVar(routing.Start(v)))
+        while not routing.IsEnd(idx):
+            routes[v].append(manager.IndexToNode(idx))
+            idx = sol.Value(routing.NextVar(idx))
+    return routes
+
+
+class MTSPPlanner:
+    name = "mtsp"
+    shares_map = True
+
+    def __init__(self, compress: bool = False, max_viewpoints: int = 40, time_limit_s: float = 1.0):
+        self.compress = compress
+        self.max_viewpoints = max_viewpoints
+        self.time_limit_s = time_limit_s
+
+    def reset(self, robot: int, n_robots: int, seed: int) -> None:
+        self.robot = robot
+        self.compressed_upload_bytes = 0  # what the same messages would cost zlib-compressed
+        self.last_routes: list[list[int]] = []
+        self.last_viewpoints: list[int] = []
+        self.team_visited: set[int] = set()  # nodes any robot stood on (known from shared positions)
+
+    def compose(self, obs, agent) -> RobotMessage:
+        b = agent.belief.grid
+        base = agent.base_message()
+        msg = RobotMessage.with_map(base.sender, base.step, base.x, base.y, base.node, b, compress=self.compress)
+        if self.compress:
+            self.compressed_upload_bytes += len(msg.encode())
+        else:
+            z = RobotMessage(base.sender, base.step, base.x, base.y, base.node, KIND_MAP_Z,
+                             zlib.compress(b.tobytes(), 6), b.shape)
+            self.compressed_upload_bytes += len(z.encode())
+        return msg
+
+    def decide(self, obs, inbox, agent) -> int:
+        g = agent.graph
+        real = obs.node_ids >= 0
+        self.team_visited.add(int(obs.node_ids[obs.current]))
+        self.team_visited.update(int(n) for n in agent.others.values())
+        # everything observable from a node was sensed when a robot stood there, so utility left on
+        # visited nodes is unclearable (doorway shadow cells): never route to them
+        useful = (obs.utility > 0) & real & np.isfinite(obs.dist_m)
+        fresh = useful & ~np.isin(obs.node_ids, list(self.team_visited))
+        util_nodes = np.flatnonzero(fresh if fresh.any() else useful & (obs.dist_m > 0))
+        if len(util_nodes) == 0:
+            return int(obs.node_ids[obs.current])
+        chosen, _, _ = cover_viewpoints(agent.belief.grid, g.frontier, g.node_cells, obs.node_ids[util_nodes],
+                                        g.radius_cells, self.max_viewpoints)
+        if not chosen:
+            chosen = [int(np.argmax(obs.utility[util_nodes]))]
+        vps = util_nodes[chosen]  # compact indices
+        # the team: this robot plus every other robot whose node is in this robot's graph
+        index = {int(n): j for j, n in enumerate(obs.node_ids) if n >= 0}
+        team = sorted([(self.robot, obs.current)] + [(r, index[n]) for r, n in agent.others.items() if n in index])
+        starts = [j for _, j in team]
+        me = [r for r, _ in team].index(self.robot)
+        places = np.concatenate([np.array(starts, np.int64), vps])
+        dist = self._pairwise(obs, places)
+        routes = solve_min_max_routes(dist, len(team), self.time_limit_s)
+        self.last_routes = [[int(obs.node_ids[places[p]]) for p in r] for r in routes]
+        self.last_viewpoints = [int(obs.node_ids[v]) for v in vps]
+        mine = routes[me]
+        if not mine:
+            return int(obs.node_ids[obs.current])
+        target = int(places[mine[0]])
+        return obs.first_step_towards(target)
+
+    @staticmethod
+    def _pairwise(obs, places: np.ndarray) -> np.ndarray:
+        n_real = int((obs.node_ids >= 0).sum())
+        rows = np.repeat(np.arange(n_real), obs.neighbours.shape[1])
+        cols = obs.neighbours[:n_real].ravel()
+        ok = (cols >= 0) & (cols != rows)
+        w = np.linalg.norm(obs.xy[rows[ok]] - obs.xy[cols[ok]], axis=1)
+        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+        d = dijkstra(mat, directed=False, indices=places)
+        return d[:, places]

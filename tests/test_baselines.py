@@ -1,0 +1,102 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agent.episode import Episode, EpisodeConfig
+from agent.planners import make_planner
+from agent.planners.mtsp import cover_viewpoints, solve_min_max_routes
+from comms.schema import RobotMessage
+from world.world import WorldConfig
+
+
+def test_min_max_routing_small_instance():
+    # two vehicles at 0 and 1 on a line; places at x = -10, -9, 10, 11. Min-max: each takes its side.
+    xs = np.array([0.0, 1.0, -10.0, -9.0, 10.0, 11.0])
+    cost = np.abs(xs[:, None] - xs[None, :])
+    routes = solve_min_max_routes(cost, 2)
+    visited = sorted(p for r in routes for p in r)
+    assert visited == [2, 3, 4, 5]
+    sides = [{np.sign(xs[p]) for p in r} for r in routes]
+    assert all(len(s) == 1 for s in sides) and sides[0] != sides[1]
+    # longest route: vehicle at 1 goes 10, 11 (10 m); vehicle at 0 goes -9, -10 (10 m)
+    lengths = [sum(cost[a, b] for a, b in zip([v] + r, r)) for v, r in enumerate(routes)]
+    assert max(lengths) == pytest.approx(10.0)
+    assert solve_min_max_routes(cost, 2) == routes  # deterministic
+
+
+def test_viewpoint_cover_observes_every_coverable_frontier(dungeon):
+    ep = Episode(dungeon, lambda i: make_planner("greedy"), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=6)))
+    ep.run()
+    r = ep.robots[0]
+    g = r.graph
+    cand = np.flatnonzero(g.utility > 0)
+    chosen, cover, fr = cover_viewpoints(r.belief.grid, g.frontier, g.node_cells, cand, g.radius_cells, 1000)
+    assert len(fr) > 0 and len(chosen) > 0
+    coverable = cover.any(0)
+    assert coverable.sum() > 0
+    assert (cover[chosen].any(0) == coverable).all()
+    assert len(chosen) < len(cand)  # a cover, not every candidate
+
+
+def test_mtsp_deterministic_and_map_bytes_are_encoded_sizes(dungeon):
+    cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=8))
+    a = Episode(dungeon, lambda i: make_planner("mtsp"), cfg)
+    sa = a.run()
+    b = Episode(dungeon, lambda i: make_planner("mtsp"), EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=8)))
+    sb = b.run()
+    assert sa["trajectories"] == sb["trajectories"]
+    # the robots solved the same shared problem: identical routes
+    assert a.robots[0].planner.last_routes == a.robots[1].planner.last_routes
+    h, w = dungeon.shape
+    one = len(RobotMessage.with_map(0, 1, 1.0, 2.0, 3, np.zeros((h, w), np.int8)).encode())
+    assert sa["upload_bytes"][0] >= sa["steps"] * h * w
+    steps = sa["steps"]
+    assert abs(sa["upload_bytes"][0] - steps * one) <= steps * 8  # only small header ints differ
+    assert sa["download_bytes"][0] == sa["upload_bytes"][1] + sa["upload_bytes"][2]  # ideal channel
+    assert a.robots[0].planner.compressed_upload_bytes < sa["upload_bytes"][0] / 5
+
+
+def test_frontier_message_fits_learned_budget(dungeon):
+    ep = Episode(dungeon, lambda i: make_planner("frontier"), EpisodeConfig(n_robots=4, seed=0))
+    s = ep.run()
+    assert s["success"]
+    per_msg = s["upload_bytes"][0] / s["steps"]
+    assert per_msg <= 256
+
+
+def test_bench_cli_resumes_and_is_reproducible(tmp_path):
+    out = tmp_path / "b"
+    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", "2", "--robots", "2", "3", "--planners",
+           "frontier", "greedy", "--max-steps", "20", "--workers", "2", "--out", str(out)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    csv1 = (out / "episodes.csv").read_text()
+    assert len(csv1.strip().splitlines()) == 1 + 2 * 2 * 2
+    assert "| frontier | 2 |" in (out / "table.md").read_text()
+    assert (out / "distance.png").stat().st_size > 1000 and (out / "bytes.png").stat().st_size > 1000
+    files = sorted((out / "episodes").glob("*.json"))
+    stamp = {f: f.stat().st_mtime_ns for f in files}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0
+    assert all(f.stat().st_mtime_ns == stamp[f] for f in files)  # nothing re-run
+    # reproducible: a fresh folder gives the same CSV except wall-clock columns
+    out2 = tmp_path / "c"
+    subprocess.run(cmd[:-1] + [str(out2)], capture_output=True, text=True, timeout=300, check=True)
+    strip = lambda t: [",".join(l.split(",")[:-3]) for l in t.splitlines()]  # drop T_ms, sim_time, wall_s
+    assert strip((out2 / "episodes.csv").read_text()) == strip(csv1)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--generate", "1", "--planners", "nope"], "unknown planner"),
+    (["--maps", "EMPTY"], "no .png"),
+    (["--generate", "1", "--threshold", "1.2"], "--threshold"),
+    (["--generate", "1", "--threshold", "0"], "--threshold"),
+])
+def test_bench_bad_arguments(tmp_path, args, needle):
+    args = [str(tmp_path) if a == "EMPTY" else a for a in args]
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", *args, "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr

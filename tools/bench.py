@@ -1,0 +1,218 @@
+"""The paper-table benchmark: every (map, planner, N) episode, in parallel, resumable.
+
+Each finished episode is one JSON file under ``OUT/episodes/``; a rerun skips those that exist,
+so an interrupted benchmark continues where it stopped. Aggregates: ``episodes.csv``,
+``table.md`` (the paper's layout, its numbers beside ours), ``distance.png``, ``bytes.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+# DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
+PAPER = {
+    ("mtsp", 4): {"D": (200.8, 44.0), "UV": 656.2, "DV": 1791.1},
+    ("mtsp", 8): {"D": (182.2, 41.7), "UV": 554.7, "DV": 3303.1},
+    ("learned-global", 4): {"D": (182.2, 35.6), "UV": 679.2, "DV": 2037.7},
+    ("learned-global", 8): {"D": (150.1, 47.5), "UV": 516.6, "DV": 3616.4},
+    ("learned", 4): {"D": (205.7, 64.6), "UV": 5.7, "DV": 17.2},
+    ("learned", 8): {"D": (168.9, 84.5), "UV": 4.5, "DV": 32.0},
+}
+PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
+CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
+              "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s"]
+
+
+class BenchError(ValueError):
+    """A benchmark argument that cannot be used."""
+
+
+@dataclass
+class BenchSpec:
+    maps: list[str]  # file paths, or "generated:SEED"
+    planners: list[str]
+    robots: list[int]
+    threshold: float = 0.95
+    max_steps: int = 128
+    seed: int = 0
+    link: dict = field(default_factory=dict)  # LinkConfig fields
+    paper_maps: bool = False
+
+    def tasks(self) -> list[tuple[int, str, str, int]]:
+        return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
+
+
+def episode_key(map_name: str, planner: str, n: int) -> str:
+    stem = map_name.replace("generated:", "gen") if map_name.startswith("generated:") else Path(map_name).stem
+    return f"{stem}__{planner}__N{n}"
+
+
+def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dict:
+    """One episode; the record holds the worst robot's numbers (the paper's convention)."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners import make_planner
+    from comms.link import LinkConfig
+    from world.maps import generate_dungeon, load_map
+    from world.world import WorldConfig
+
+    gmap = generate_dungeon(int(map_name.split(":")[1])) if map_name.startswith("generated:") else load_map(map_name)
+    seed = spec.seed + k
+    cfg = EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps),
+                        link=LinkConfig(**spec.link))
+    t0 = time.perf_counter()
+    ep = Episode(gmap, lambda i: make_planner(planner), cfg)
+    s = ep.run()
+    wall = time.perf_counter() - t0
+    worst = int(np.argmax(s["distance_per_robot_m"]))
+    uv, dv = s["upload_bytes"], s["download_bytes"]
+    # compressed-map equivalents: the planner counts its zlib size; a receiver downloads the others'
+    zup = [getattr(r.planner, "compressed_upload_bytes", None) for r in ep.robots]
+    if all(z is not None for z in zup):
+        ratio = [zup[i] / uv[i] if uv[i] else 0.0 for i in range(n)]
+        zdown = [int(round(dv[i] * np.mean([ratio[j] for j in range(n) if j != i] or [1.0]))) for i in range(n)]
+    else:
+        zup, zdown = uv, dv
+    return {
+        "map": Path(map_name).stem if not map_name.startswith("generated:") else map_name,
+        "planner": planner, "robots": n, "seed": seed, "success": s["success"],
+        "explored_rate": s["explored_rate"], "steps": s["steps"], "D_m": s["distance_max_m"], "worst_robot": worst,
+        "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
+        "T_ms": round(float(np.mean(s["planning_time_s_per_robot"])) * 1e3, 4),
+        "sim_time_s": s["sim_time_s"], "wall_s": round(wall, 3),
+    }
+
+
+def _worker(args: tuple) -> tuple[str, dict]:
+    spec, k, m, p, n, path = args
+    rec = run_one(spec, k, m, p, n)
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(rec))
+    os.replace(tmp, path)  # atomic: a killed run never leaves a half-written record
+    return str(path), rec
+
+
+def run_bench(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = True) -> list[dict]:
+    ep_dir = out / "episodes"
+    ep_dir.mkdir(parents=True, exist_ok=True)
+    todo, records = [], []
+    for k, m, p, n in spec.tasks():
+        path = ep_dir / f"{episode_key(m, p, n)}.json"
+        if path.exists():
+            try:
+                records.append(json.loads(path.read_text()))
+                continue
+            except json.JSONDecodeError:
+                pass  # damaged record: run it again
+        todo.append((spec, k, m, p, n, path))
+    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo)
+    if workers <= 1:
+        for t in todo:
+            records.append(_worker(t)[1])
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futs = [pool.submit(_worker, t) for t in todo]
+            for f in as_completed(futs):
+                records.append(f.result()[1])
+                bar.update()
+    bar.close()
+    order = {(m if m.startswith("generated:") else Path(m).stem, p, n): i for i, (_, m, p, n) in enumerate(spec.tasks())}
+    records.sort(key=lambda r: order.get((r["map"], r["planner"], r["robots"]), 1 << 30))
+    write_outputs(records, spec, out)
+    return records
+
+
+def write_outputs(records: list[dict], spec: BenchSpec, out: Path) -> None:
+    with open(out / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, CSV_FIELDS)
+        w.writeheader()
+        for r in records:
+            w.writerow({k: r[k] for k in CSV_FIELDS})
+    (out / "table.md").write_text(table_markdown(records, spec))
+    plot(records, spec, out)
+
+
+def _groups(records: list[dict], spec: BenchSpec):
+    for n in spec.robots:
+        for p in spec.planners:
+            rs = [r for r in records if r["planner"] == p and r["robots"] == n]
+            if rs:
+                yield p, n, rs
+
+
+def table_markdown(records: list[dict], spec: BenchSpec) -> str:
+    mb = 1e6
+    lines = [
+        f"theta = {spec.threshold}, max {spec.max_steps} steps, {len(spec.maps)} maps; D = worst robot's travel "
+        "distance; UV/DV = that robot's upload/download in MB (raw msgpack bytes; z = map payloads zlib-compressed); "
+        "T = planning time per robot per step.",
+        "",
+        "| planner | N | success | D (m) | UV (MB) | DV (MB) | UV z (MB) | DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for p, n, rs in _groups(records, spec):
+        D = np.array([r["D_m"] for r in rs])
+        def m(key: str) -> str:
+            v = np.array([r[key] for r in rs]) / mb
+            return f"{v.mean():.4g}"
+        paper = PAPER.get((p, n))
+        pd = f"{paper['D'][0]} +- {paper['D'][1]} ({PAPER_NAMES[p]})" if paper else "-"
+        pb = f"{paper['UV']} / {paper['DV']}" if paper else "-"
+        T = np.mean([r["T_ms"] for r in rs])
+        succ = np.mean([r["success"] for r in rs]) * 100
+        lines.append(f"| {p} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
+                     f"{m('UV_z_bytes')} | {m('DV_z_bytes')} | {T:.2f} | {pd} | {pb} |")
+    if not spec.paper_maps:
+        lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]
+    else:
+        lines += ["", "Paper numbers are from its 100 test maps; these are maps of its data set (training split)."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(records: list[dict], spec: BenchSpec, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = list(_groups(records, spec))
+    labels = [f"{p}\nN={n}" for p, n, _ in groups]
+    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(groups)), 4))
+    ax.boxplot([[r["D_m"] for r in rs] for _, _, rs in groups])
+    ax.set_xticks(range(1, len(labels) + 1), labels)
+    ax.set_ylabel("D: worst robot's distance (m)")
+    ax.set_title(f"travel distance to theta = {spec.threshold}")
+    fig.tight_layout()
+    fig.savefig(out / "distance.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(groups)), 4))
+    x = np.arange(len(groups))
+    for off, key, name in ((-0.3, "UV_bytes", "upload"), (-0.1, "DV_bytes", "download"),
+                           (0.1, "UV_z_bytes", "upload (zlib)"), (0.3, "DV_z_bytes", "download (zlib)")):
+        ax.bar(x + off, [max(np.mean([r[key] for r in rs]), 1) for _, _, rs in groups], 0.2, label=name)
+    ax.set_yscale("log")
+    ax.set_xticks(x, labels)
+    ax.set_ylabel("bytes per episode (worst robot)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "bytes.png", dpi=110)
+    plt.close(fig)
+
+
+def list_maps(folder: Path, count: int | None) -> list[str]:
+    if not folder.is_dir():
+        raise BenchError(f"{folder}: not a folder of maps")
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in (".png", ".npy")),
+                   key=lambda p: (len(p.stem), p.stem) if p.stem.isdigit() else (1 << 30, p.stem))
+    if not files:
+        raise BenchError(f"{folder}: no .png or .npy maps in it")
+    return [str(p) for p in (files[:count] if count else files)]
