@@ -121,3 +121,71 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     if kind == KIND_LEARNED and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
     return msg
+
+
+# ----------------------------------------------------------------------------- world <-> robot
+def encode_scan(robot: int, step: int, node: int, origin: tuple[int, int], cell: tuple[int, int],
+                window: np.ndarray, map_shape: tuple[int, int], cell_size: float, done: bool = False) -> bytes:
+    """World -> robot: the robot's pose (lattice node) and its scan window (int8, 1 byte a cell)."""
+    w = np.ascontiguousarray(window, np.int8)
+    return msgpack.packb([SCHEMA_VERSION, "s", int(robot), int(step), int(node), list(map(int, origin)),
+                          list(map(int, cell)), list(w.shape), w.tobytes(), list(map(int, map_shape)),
+                          float(cell_size), bool(done)], use_bin_type=True)
+
+
+@dataclass
+class ScanMessage:
+    robot: int
+    step: int
+    node: int
+    origin: tuple[int, int]
+    cell: tuple[int, int]
+    window: np.ndarray
+    map_shape: tuple[int, int]
+    cell_size: float
+    done: bool
+
+
+def decode_scan(data: bytes) -> ScanMessage:
+    try:
+        v = msgpack.unpackb(data, raw=False)
+        ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done = v
+        if ver != SCHEMA_VERSION or tag != "s":
+            raise MessageError("not a scan message of this schema version")
+        window = np.frombuffer(raw, np.int8).reshape(shape)
+        return ScanMessage(robot, step, node, tuple(origin), tuple(cell), window, tuple(map_shape), cs, done)
+    except MessageError:
+        raise
+    except Exception as exc:
+        raise MessageError(f"malformed scan message: {exc}") from None
+
+
+def encode_action(robot: int, step: int, node: int, planning_time_s: float = 0.0) -> bytes:
+    """Robot -> world: the chosen waypoint, and the robot's mean planning time so far (for metrics)."""
+    return msgpack.packb([SCHEMA_VERSION, "a", int(robot), int(step), int(node), float(planning_time_s)],
+                         use_bin_type=True)
+
+
+def decode_action(data: bytes) -> tuple[int, int, int, float]:
+    try:
+        ver, tag, robot, step, node, plan = msgpack.unpackb(data, raw=False)
+    except Exception as exc:
+        raise MessageError(f"malformed action: {exc}") from None
+    if ver != SCHEMA_VERSION or tag != "a" or not all(isinstance(x, int) for x in (robot, step, node)):
+        raise MessageError("malformed action")
+    return robot, step, node, float(plan)
+
+
+def encode_inbox(step: int, messages: list[bytes]) -> bytes:
+    """Channel -> robot: everything delivered for this step's decision (possibly nothing)."""
+    return msgpack.packb([SCHEMA_VERSION, "i", int(step), list(messages)], use_bin_type=True)
+
+
+def decode_inbox(data: bytes) -> tuple[int, list[bytes]]:
+    try:
+        ver, tag, step, msgs = msgpack.unpackb(data, raw=False)
+    except Exception as exc:
+        raise MessageError(f"malformed inbox: {exc}") from None
+    if ver != SCHEMA_VERSION or tag != "i":
+        raise MessageError("malformed inbox")
+    return step, msgs

@@ -182,6 +182,147 @@ def bench(
     console.print(f"wall time {time.perf_counter() - t0:.1f} s; results in {out}/")
 
 
+def _faults(kill: list[str], stall: list[str], n: int):
+    from launch.run import Faults
+
+    f = Faults()
+    try:
+        for k in kill:
+            i, at = k.split("@")
+            f.kill[int(i)] = int(at)
+        for k in stall:
+            i, rest = k.split("@")
+            at, secs = rest.split(":")
+            f.stall[int(i)] = (int(at), float(secs))
+    except ValueError:
+        raise UsageError("faults are --kill I@STEP and --stall I@STEP:SECONDS, e.g. --kill 2@10 --stall 1@5:3") from None
+    bad = [i for i in list(f.kill) + list(f.stall) if not 0 <= i < n]
+    if bad:
+        raise UsageError(f"fault names robot(s) {bad}, but robots are 0..{n - 1}")
+    return f
+
+
+@app.command()
+@user_errors
+def world(
+    listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="Zenoh endpoint the world's router listens on."),
+    connect: Optional[str] = typer.Option(None, "--connect", help="Zenoh endpoint(s) of another router (e.g. a zenohd), comma separated."),
+    robots: int = O.RobotsOpt,
+    map_file: Optional[Path] = O.MapOpt,
+    generate: Optional[int] = O.GenerateOpt,
+    cell_size: Optional[float] = O.CellSizeOpt,
+    seed: int = O.SeedOpt,
+    threshold: float = O.ThresholdOpt,
+    max_steps: int = O.MaxStepsOpt,
+    deadline: float = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds."),
+    bandwidth: Optional[str] = O.BandwidthOpt,
+    burst: int = O.BurstOpt,
+    latency: float = O.LatencyOpt,
+    jitter: float = O.JitterOpt,
+    loss: float = O.LossOpt,
+    gilbert: Optional[str] = O.GilbertOpt,
+    range_m: Optional[float] = O.RangeOpt,
+    max_message_bytes: Optional[int] = O.MaxMsgOpt,
+    queue: Optional[int] = O.QueueOpt,
+    summary_json: Optional[Path] = O.SummaryOpt,
+) -> None:
+    """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
+    from world.server import ServerConfig, serve
+    from world.world import WorldConfig
+
+    O.check_episode(robots, threshold, max_steps)
+    link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
+    gmap = O.resolve_map(map_file, generate, cell_size)
+    scfg = ServerConfig(listen=[listen], connect=connect.split(",") if connect else None, deadline_s=deadline)
+    serve(gmap, robots, WorldConfig(threshold=threshold, max_steps=max_steps), link, seed, scfg, summary_json)
+
+
+@app.command()
+@user_errors
+def robot(
+    id: int = typer.Option(..., "--id", help="This robot's index, 0..N-1."),
+    robots: int = O.RobotsOpt,
+    planner: str = typer.Option("greedy", "--planner", help="Planner name."),
+    seed: int = O.SeedOpt,
+    connect: str = typer.Option("tcp/127.0.0.1:7447", "--connect", help="Zenoh endpoint of the world's router (or a zenohd)."),
+) -> None:
+    """One robot process: belief, graph, planner; talks only through its own Zenoh keys."""
+    from agent.node import run_robot
+    from agent.planners import planner_names
+
+    if planner not in planner_names():
+        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    if not 0 <= id < robots:
+        raise UsageError(f"--id must be in 0..{robots - 1}, got {id}")
+    run_robot(id, robots, planner, seed, connect.split(","))
+
+
+@app.command()
+@user_errors
+def run(
+    robots: int = O.RobotsOpt,
+    planner: str = typer.Option("greedy", "--planner", help="Planner for every robot: greedy, frontier, mtsp."),
+    map_file: Optional[Path] = O.MapOpt,
+    generate: Optional[int] = O.GenerateOpt,
+    cell_size: Optional[float] = O.CellSizeOpt,
+    seed: int = O.SeedOpt,
+    threshold: float = O.ThresholdOpt,
+    max_steps: int = O.MaxStepsOpt,
+    port: Optional[int] = typer.Option(None, "--port", help="Loopback TCP port of the world's Zenoh router (default: a free one)."),
+    deadline: float = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds."),
+    bandwidth: Optional[str] = O.BandwidthOpt,
+    burst: int = O.BurstOpt,
+    latency: float = O.LatencyOpt,
+    jitter: float = O.JitterOpt,
+    loss: float = O.LossOpt,
+    gilbert: Optional[str] = O.GilbertOpt,
+    range_m: Optional[float] = O.RangeOpt,
+    max_message_bytes: Optional[int] = O.MaxMsgOpt,
+    queue: Optional[int] = O.QueueOpt,
+    kill: list[str] = typer.Option([], "--kill", help="Fault: SIGKILL robot I when step STEP starts, as I@STEP (repeatable)."),
+    stall: list[str] = typer.Option([], "--stall", help="Fault: freeze robot I for SECONDS from step STEP, as I@STEP:SECONDS (repeatable)."),
+    timeout: float = typer.Option(1800.0, "--timeout", help="Give up after this many wall-clock seconds."),
+    summary_json: Optional[Path] = O.SummaryOpt,
+) -> None:
+    """Launch the world server and N robot processes over Zenoh on this machine; print the summary."""
+    from agent.planners import planner_names
+    from comms.zenoh_io import free_port, port_in_use
+    from launch.run import launch
+
+    O.check_episode(robots, threshold, max_steps)
+    if planner not in planner_names():
+        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
+    O.resolve_map(map_file, generate, cell_size)  # fail here, with a clear error, not inside a child
+    faults = _faults(kill, stall, robots)
+    if port is None:
+        port = free_port()
+    elif not 1 <= port <= 65535:
+        raise UsageError(f"--port must be in 1..65535, got {port}")
+    elif port_in_use(port):
+        raise UsageError(f"port {port} is in use on 127.0.0.1; pick another --port or leave it out")
+    wargs = ["--seed", str(seed), "--threshold", str(threshold), "--max-steps", str(max_steps), "--deadline", str(deadline),
+             "--burst", str(burst), "--latency", str(latency), "--jitter", str(jitter), "--loss", str(loss)]
+    for flag, val in (("--map", map_file), ("--generate", generate), ("--cell-size", cell_size), ("--bandwidth", bandwidth),
+                      ("--gilbert", gilbert), ("--range", range_m), ("--max-message-bytes", max_message_bytes), ("--queue", queue)):
+        if val is not None:
+            wargs += [flag, str(val)]
+    rargs = ["--planner", planner, "--seed", str(seed)]
+    t0 = time.perf_counter()
+    try:
+        summary = launch(wargs, robots, rargs, port, faults, timeout)
+    except KeyboardInterrupt:
+        err_console.print("interrupted: all processes stopped")
+        raise typer.Exit(130) from None
+    except (TimeoutError, RuntimeError) as exc:
+        raise UsageError(str(exc)) from None
+    summary["planner"] = planner
+    summary["map"] = str(map_file) if map_file else f"generated:{generate or 0}"
+    summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    print_summary(summary)
+    write_summary(summary, summary_json)
+
+
 @maps_app.command("generate")
 @user_errors
 def maps_generate(

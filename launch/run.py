@@ -1,0 +1,135 @@
+"""`bwexplore run`: the world server and N robot processes on this machine, cleaned up always.
+
+Every child is started in its own process group and registered before anything else can fail;
+on normal exit, error, Ctrl-C or SIGTERM all of them are terminated, then killed if they linger,
+so no run leaves orphan processes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+
+from comms import zenoh_io as Z
+
+
+@dataclass
+class Faults:
+    kill: dict[int, int] = field(default_factory=dict)  # robot -> step
+    stall: dict[int, tuple[int, float]] = field(default_factory=dict)  # robot -> (step, seconds)
+
+
+class ProcessGroup:
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, args: list[str], log_path: Path) -> subprocess.Popen:
+        f = open(log_path, "wb")
+        p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             start_new_session=True, env=os.environ | {"CI": os.environ.get("CI", "1")})
+        self.procs.append(p)
+        return p
+
+    def stop(self, grace_s: float = 3.0) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGCONT)
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        t_end = time.monotonic() + grace_s
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.05, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+
+
+def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faults: Faults,
+           timeout_s: float, workdir: Path | None = None, log=print) -> dict:
+    """Run world + robots; returns the world's summary dict."""
+    tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    summary_path = tmp / "summary.json"
+    endpoint = f"tcp/127.0.0.1:{port}"
+    py = [sys.executable, "-m", "launch.cli"]
+    group = ProcessGroup()
+    old_term = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        world = group.start(py + ["world", "--listen", endpoint, "--robots", str(n), "--summary-json", str(summary_path)]
+                            + world_args, tmp / "world.log")
+        time.sleep(0.3)  # let the router bind before clients connect (they also retry)
+        robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args,
+                              tmp / f"robot{i}.log") for i in range(n)]
+        watcher = _FaultWatcher(endpoint, robots, faults, log) if (faults.kill or faults.stall) else None
+        t_end = time.monotonic() + timeout_s
+        while world.poll() is None:
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"run did not finish within {timeout_s} s (logs in {tmp})")
+            time.sleep(0.05)
+        if watcher:
+            watcher.close()
+        if world.returncode != 0 or not summary_path.exists():
+            tail = (tmp / "world.log").read_text(errors="replace").strip().splitlines()[-3:]
+            raise RuntimeError(f"world server failed (exit {world.returncode}): {' | '.join(tail)} (logs in {tmp})")
+        for p in robots:  # robots leave on the world's 'done'; give them a moment
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+        summary = json.loads(summary_path.read_text())
+        summary["logs"] = str(tmp)
+        return summary
+    finally:
+        group.stop()
+        signal.signal(signal.SIGTERM, old_term)
+
+
+class _FaultWatcher:
+    """Follows the world's step announcements and injects kill / stall faults into robot processes."""
+
+    def __init__(self, endpoint: str, robots: list[subprocess.Popen], faults: Faults, log) -> None:
+        self.robots, self.faults, self.log = robots, faults, log
+        self._ctx = Z.open_session(Z.make_config("client", connect=[endpoint]))
+        self.session = self._ctx.__enter__()
+        self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)
+        self.done: set[tuple[str, int]] = set()
+
+    def _on_control(self, sample) -> None:
+        kind, step = msgpack.unpackb(sample.payload.to_bytes())
+        for i, at in self.faults.kill.items():
+            if step >= at and ("kill", i) not in self.done:
+                self.done.add(("kill", i))
+                os.killpg(self.robots[i].pid, signal.SIGKILL)
+        for i, (at, secs) in self.faults.stall.items():
+            if step >= at and ("stall", i) not in self.done:
+                self.done.add(("stall", i))
+                os.killpg(self.robots[i].pid, signal.SIGSTOP)
+                threading.Timer(secs, lambda pid=self.robots[i].pid: _cont(pid)).start()
+
+    def close(self) -> None:
+        self.sub.undeclare()
+        self._ctx.__exit__(None, None, None)
+
+
+def _cont(pid: int) -> None:
+    try:
+        os.killpg(pid, signal.SIGCONT)
+    except ProcessLookupError:
+        pass
