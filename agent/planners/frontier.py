@@ -40,6 +40,8 @@ class FrontierPlanner:
         here = int(obs.node_ids[obs.current])
         self.visited.add(here)
         reachable = (obs.utility > 0) & np.isfinite(obs.dist_m) & (obs.dist_m > 0) & (obs.node_ids >= 0)
+        # never target a node another robot stands on (it may be a dead robot that never leaves)
+        reachable &= ~np.isin(obs.node_ids, [n for r, n in agent.others.items() if r != self.robot])
         fresh = reachable & ~np.isin(obs.node_ids, list(self.visited))
         cand = np.flatnonzero(fresh if fresh.any() else reachable)
         if len(cand) == 0:

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from comms.link import Channel, ChannelConfigError, LinkConfig, parse_rate
+from comms.schema import MessageError, RobotMessage, decode_message
+
+
+def learned(sender, step=0):
+    return RobotMessage.learned(sender, step, 1.0, 2.0, 3, np.arange(64, dtype=np.float32)).encode()
+
+
+def invariant(ch):
+    for i, c in enumerate(ch.counters):
+        assert c.sent == c.delivered + sum(c.dropped.values()) + ch.in_flight(i)
+
+
+def test_rates_parse():
+    assert parse_rate("9.6kbps") == 9600 and parse_rate("2Mbps") == 2e6 and parse_rate("1kBps") == 8000
+    assert parse_rate("none") is None
+    with pytest.raises(ChannelConfigError):
+        parse_rate("fast")
+    with pytest.raises(ChannelConfigError):
+        LinkConfig(loss=1.5).validate()
+
+
+def test_learned_message_is_256_byte_payload_and_roundtrips():
+    data = learned(2)
+    m = decode_message(data)
+    assert len(m.payload) == 256 and m.sender == 2 and np.allclose(m.vector(), np.arange(64))
+    for bad in (b"\x00garbage", data[:-3], b""):
+        with pytest.raises(MessageError):
+            decode_message(bad)
+
+
+def test_bandwidth_serialises_maps_while_small_messages_pass():
+    ch = Channel(2, LinkConfig(bandwidth_bps=9600))
+    big = RobotMessage.with_map(0, 0, 0.0, 0.0, 0, np.zeros((250, 250), np.int8)).encode()
+    ch.send(0, big, 0.0)
+    assert not ch.advance(51.0).get(1)  # 62.5 kB at 9.6 kbps holds the link for ~52 s
+    assert ch.advance(53.0)[1] == [big]
+    ch.send(1, learned(1), 0.0)
+    assert ch.advance(0.3)[0]  # 270 bytes: 0.22 s
+    invariant(ch)
+
+
+def test_loss_and_bursts_are_counted_and_seeded():
+    def run(seed):
+        ch = Channel(4, LinkConfig(loss=0.3, gilbert=(0.1, 0.3)), seed=seed)
+        for t in range(200):
+            for i in range(4):
+                ch.send(i, learned(i, t), float(t))
+            ch.advance(t + 0.5)
+        invariant(ch)
+        return ch.summary()
+    a, b = run(1), run(1)
+    assert a == b
+    assert 0.3 < (a["dropped"]["loss"] + a["dropped"]["burst"]) / a["sent"] < 0.7
+    assert a["dropped"]["burst"] > 0 and a["dropped"]["loss"] > 0
+
+
+def test_size_range_queue_malformed_and_spoofing():
+    ch = Channel(3, LinkConfig(max_message_bytes=300, range_m=10.0, queue=1, latency_s=5.0))
+    ch.set_positions({0: (0.0, 0.0), 1: (5.0, 0.0), 2: (50.0, 0.0)})
+    big = RobotMessage.with_map(0, 0, 0.0, 0.0, 0, np.zeros((30, 30), np.int8)).encode()
+    ch.send(0, big, 0.0)
+    assert ch.counters[0].dropped["size"] == 2
+    ch.send(0, learned(0), 0.0)
+    assert ch.counters[0].dropped["range"] == 1  # robot 2 is 50 m away
+    ch.send(0, learned(0), 0.1)
+    assert ch.counters[0].dropped["queue"] == 1  # one already in flight to robot 1
+    ch.send(1, learned(0), 0.0)  # robot 1 claims to be robot 0
+    ch.send(1, b"\x93garbage", 0.0)
+    assert ch.counters[1].dropped["malformed"] == 4
+    invariant(ch)
+    assert ch.advance(10.0)[1] == [learned(0)]
+    invariant(ch)
