@@ -23,6 +23,8 @@ def brute_frontier(b):
 
 
 def bresenham_free(grid, r0, c0, r1, c1):
+    if (r0, c0) > (r1, c1):
+        r0, c0, r1, c1 = r1, c1, r0, c0
     cells = []
     dr, dc = abs(r1 - r0), abs(c1 - c0)
     sr, sc = (1 if r1 > r0 else -1), (1 if c1 > c0 else -1)
@@ -86,6 +88,10 @@ def test_edges_collision_free_and_k_nearest(explored):
             if expect:
                 assert not gmap.occupied[tuple(cells[i])] and not gmap.occupied[tuple(cells[j])]
     assert n_edges > 50
+    for i in range(lat.n_nodes):  # undirected: every edge is listed from both ends
+        for k, j in enumerate(g.neighbours[i]):
+            if j >= 0 and g.edges[i, k]:
+                assert g.edges[j][list(g.neighbours[j]).index(i)]
 
 
 def test_utility_counts_visible_frontiers_within_range(explored):

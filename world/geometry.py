@@ -19,7 +19,13 @@ FREE, OCCUPIED, UNKNOWN = 0, 1, -1
 
 @nb.njit(cache=True, nogil=True)
 def segment_free(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
-    """True when every cell on the Bresenham line r0,c0 -> r1,c1 (both ends included) is free."""
+    """True when every cell on the Bresenham line r0,c0 -> r1,c1 (both ends included) is free.
+
+    Traced from the lexicographically smaller end, so the answer is symmetric: Bresenham's cells
+    depend on the direction, and an asymmetric test would give one-way graph edges.
+    """
+    if r0 > r1 or (r0 == r1 and c0 > c1):
+        r0, c0, r1, c1 = r1, c1, r0, c0
     dr = abs(r1 - r0)
     dc = abs(c1 - c0)
     sr = 1 if r1 > r0 else -1
