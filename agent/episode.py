@@ -13,12 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
 
 from agent.planners.base import Planner
 from agent.robot import RobotAgent
 from comms.link import Channel, LinkConfig
-from comms.schema import MessageError, decode_message
+from comms.schema import decode_message
 from world.maps import GridMap
 from world.world import MoveReport, World, WorldConfig
 
@@ -76,12 +75,8 @@ class Episode:
         delivered = ch.advance(t + self.config.decision_window_s)
         inboxes: dict[int, list] = {}
         for i in alive:
-            inboxes[i] = []
-            for data in delivered.get(i, []):
-                try:
-                    inboxes[i].append(decode_message(data))
-                except MessageError:
-                    pass  # the channel validated it already; a failure here would be a bug upstream
+            # the channel delivers only messages it decoded and validated
+            inboxes[i] = [decode_message(data) for data in delivered.get(i, [])]
         return inboxes
 
     def advance(self, targets: list[int | None]) -> StepRecord:

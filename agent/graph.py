@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from agent.belief import BBox
 from agent.frontier import frontier_mask, update_frontier
-from world.geometry import segment_free
+from world.geometry import segment_free  # used inside the compiled utility kernel
 from world.lattice import N_STENCIL, Lattice, reachable_from, update_edges
 
 POS_SCALE_M = 40.0  # node positions are given relative to the robot, divided by this
@@ -217,7 +217,3 @@ class InformativeGraph:
                 j = int(pred[j])
             guide[cur] = 1.0
         return guide
-
-    def line_free(self, belief: np.ndarray, a: int, b: int) -> bool:
-        (r0, c0), (r1, c1) = self.node_cells[a], self.node_cells[b]
-        return bool(segment_free(belief, int(r0), int(c0), int(r1), int(c1)))

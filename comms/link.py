@@ -25,7 +25,7 @@ import numpy as np
 
 from comms.schema import MessageError, decode_message
 
-DROP_CAUSES = ("size", "malformed", "range", "burst", "loss", "queue")
+DROP_CAUSES = ("size", "malformed", "range", "burst", "loss", "queue", "receiver_lost")
 
 
 class ChannelConfigError(ValueError):
@@ -239,7 +239,7 @@ class Channel:
             m = heapq.heappop(self._flight)
             self._in_flight[m.sender, m.receiver] -= 1
             if not self.alive[m.receiver]:
-                self._drop_in_flight(m, "range")
+                self._drop_in_flight(m, "receiver_lost")
                 continue
             size = len(m.data)
             cs, cr = self.counters[m.sender], self.counters[m.receiver]

@@ -7,6 +7,7 @@ so no run leaves orphan processes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -43,20 +44,14 @@ class ProcessGroup:
     def stop(self, grace_s: float = 3.0) -> None:
         for p in self.procs:
             if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGCONT)
-                    os.killpg(p.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
+                _signal_group(p.pid, signal.SIGCONT)
+                _signal_group(p.pid, signal.SIGTERM)
         t_end = time.monotonic() + grace_s
         for p in self.procs:
             try:
                 p.wait(timeout=max(0.05, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
+                _signal_group(p.pid, signal.SIGKILL)
                 p.wait()
 
 
@@ -70,7 +65,7 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     py = [sys.executable, "-m", "launch.cli"]
     group = ProcessGroup()
     old_term = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         world = group.start(py + ["world", "--listen", endpoint, "--robots", str(n), "--summary-json", str(summary_path)]
                             + world_args, tmp / "world.log")
@@ -89,10 +84,8 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
             tail = (tmp / "world.log").read_text(errors="replace").strip().splitlines()[-3:]
             raise RuntimeError(f"world server failed (exit {world.returncode}): {' | '.join(tail)} (logs in {tmp})")
         for p in robots:  # robots leave on the world's 'done'; give them a moment
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                pass
         summary = json.loads(summary_path.read_text())
         summary["logs"] = str(tmp)
         return summary
@@ -101,13 +94,23 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
         signal.signal(signal.SIGTERM, old_term)
 
 
+def _interrupt(signum, frame) -> None:
+    """SIGTERM takes the same cleanup path as Ctrl-C."""
+    raise KeyboardInterrupt
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(pid, sig)
+
+
 class _FaultWatcher:
     """Follows the world's step announcements and injects kill / stall faults into robot processes."""
 
     def __init__(self, endpoint: str, robots: list[subprocess.Popen], faults: Faults, log) -> None:
         self.robots, self.faults, self.log = robots, faults, log
-        self._ctx = Z.open_session(Z.make_config("client", connect=[endpoint]))
-        self.session = self._ctx.__enter__()
+        self._stack = contextlib.ExitStack()
+        self.session = self._stack.enter_context(Z.open_session(Z.make_config("client", connect=[endpoint])))
         self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)
         self.done: set[tuple[str, int]] = set()
 
@@ -116,20 +119,14 @@ class _FaultWatcher:
         for i, at in self.faults.kill.items():
             if step >= at and ("kill", i) not in self.done:
                 self.done.add(("kill", i))
-                os.killpg(self.robots[i].pid, signal.SIGKILL)
+                _signal_group(self.robots[i].pid, signal.SIGKILL)
         for i, (at, secs) in self.faults.stall.items():
             if step >= at and ("stall", i) not in self.done:
                 self.done.add(("stall", i))
-                os.killpg(self.robots[i].pid, signal.SIGSTOP)
-                threading.Timer(secs, lambda pid=self.robots[i].pid: _cont(pid)).start()
+                _signal_group(self.robots[i].pid, signal.SIGSTOP)
+                threading.Timer(secs, _signal_group, (self.robots[i].pid, signal.SIGCONT)).start()
 
     def close(self) -> None:
         self.sub.undeclare()
-        self._ctx.__exit__(None, None, None)
+        self._stack.close()
 
-
-def _cont(pid: int) -> None:
-    try:
-        os.killpg(pid, signal.SIGCONT)
-    except ProcessLookupError:
-        pass

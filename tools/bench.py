@@ -161,9 +161,8 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
     ]
     for p, n, rs in _groups(records, spec):
         D = np.array([r["D_m"] for r in rs])
-        def m(key: str) -> str:
-            v = np.array([r[key] for r in rs]) / mb
-            return f"{v.mean():.4g}"
+        def m(key: str, rs: list[dict] = rs) -> str:
+            return f"{np.mean([r[key] for r in rs]) / mb:.4g}"
         paper = PAPER.get((p, n))
         pd = f"{paper['D'][0]} +- {paper['D'][1]} ({PAPER_NAMES[p]})" if paper else "-"
         pb = f"{paper['UV']} / {paper['DV']}" if paper else "-"

@@ -45,21 +45,18 @@ class RangeSensor:
 
     def scan(self, occupied: np.ndarray, cell: tuple[int, int]) -> Scan:
         window, origin = cast_rays(occupied, cell, self.range_cells)
-        complete_wall_surface(window, origin, occupied)
-        return Scan(window, origin, (int(cell[0]), int(cell[1])))
+        scan = Scan(window, origin, (int(cell[0]), int(cell[1])))
+        complete_wall_surface(scan, occupied)
+        return scan
 
 
-def complete_wall_surface(window: np.ndarray, origin: tuple[int, int], occupied: np.ndarray) -> None:
+def complete_wall_surface(scan: Scan, occupied: np.ndarray) -> None:
     """Mark walls 8-adjacent to seen free cells as seen (in place).
 
     Rays sampled on a grid can slip diagonally past a wall corner, leaving a wall cell next to
     seen free space unknown; such a free cell would then stay a frontier forever and trap any
     frontier-driven planner. A real range sensor sees the wall surface bounding what it sees.
     """
-    h, w = occupied.shape
-    r0, c0 = origin
-    wh, ww = window.shape
-    rr0, cc0, rr1, cc1 = max(r0, 0), max(c0, 0), min(r0 + wh, h), min(c0 + ww, w)
-    sub = window[rr0 - r0 : rr1 - r0, cc0 - c0 : cc1 - c0]
+    sub, sl = scan.clipped(occupied.shape)  # a view: writing it writes the scan's window
     near_free = cv2.dilate((sub == 0).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    sub[near_free & (sub == -1) & occupied[rr0:rr1, cc0:cc1]] = 1
+    sub[near_free & (sub == -1) & occupied[sl]] = 1

@@ -30,7 +30,7 @@ import zenoh
 
 from comms import zenoh_io as Z
 from comms.link import Channel, LinkConfig
-from comms.schema import MessageError, decode_action, encode_inbox, encode_scan
+from comms.schema import MessageError, decode_action, decode_message, encode_inbox, encode_scan
 from world.maps import GridMap
 from world.world import World, WorldConfig
 
@@ -124,7 +124,18 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
                     if val is not None:
                         got[i] = val
 
-        step_msg = lambda i, data: data  # the channel validates content; lateness is checked below
+        def parse_outbox(i: int, data: bytes):
+            """The first valid message of this step from robot i's outbox. Garbage or forgeries
+            go to the channel at once, which drops and counts them as malformed; a message of an
+            earlier step (a stalled robot catching up) is stale and ignored."""
+            try:
+                msg = decode_message(data)
+            except MessageError:
+                msg = None
+            if msg is None or msg.sender != i:
+                channel.send(i, data, world.clock_s)
+                return None
+            return data if msg.step == world.step_count else None
 
         def parse_action(i: int, data: bytes):
             try:
@@ -141,7 +152,7 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
         wall0 = time.perf_counter()
         while not world.done:
             step = world.step_count
-            msgs = collect(outbox, step_msg)
+            msgs = collect(outbox, parse_outbox)
             t = world.clock_s
             channel.set_positions({i: tuple(world.node_xy[world.nodes[i]]) for i in range(n) if world.alive[i]})
             for i in sorted(msgs):

@@ -53,6 +53,7 @@ class World:
         self.sensor = RangeSensor(self.config.sensor_range_m, self.gmap.cell_size)
         self.node_cells = self.lattice.node_cells()
         self.node_xy = self.lattice.node_xy()
+        self.neighbours = self.lattice.neighbour_table()
         self._truth: TruthGraph | None = None
         self.grid = self.gmap.grid
         self.reset(self.seed)
@@ -181,13 +182,7 @@ class World:
         return MoveReport(req, granted, reason, dist, step_time)
 
     def _stencil_nodes(self, node: int) -> list[int]:
-        table = self._neigh_table()
-        return [int(j) for j in table[node] if j >= 0]
-
-    def _neigh_table(self) -> np.ndarray:
-        if not hasattr(self, "_neigh"):
-            self._neigh = self.lattice.neighbour_table()
-        return self._neigh
+        return [int(j) for j in self.neighbours[node] if j >= 0]
 
     def kill(self, i: int) -> None:
         self.alive[i] = False

@@ -33,7 +33,7 @@ def planner_names() -> list[str]:
 
 
 class UnknownPlannerError(ValueError):
-    pass
+    """A planner name that is not registered."""
 
 
 def make_planner(name: str, **options: object) -> Planner:

@@ -23,7 +23,7 @@ from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from comms.schema import KIND_MAP, KIND_MAP_Z, RobotMessage
+from comms.schema import KIND_MAP_Z, RobotMessage
 from world.geometry import segment_free
 
 ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
