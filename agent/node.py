@@ -8,6 +8,7 @@ import time
 from agent.planners import make_planner
 from agent.robot import RobotAgent
 from comms import zenoh_io as Z
+from comms.security import client_auth
 from comms.schema import MessageError, decode_inbox, decode_message, decode_scan, encode_action
 from world.lattice import Lattice
 from world.sensing import Scan
@@ -17,7 +18,7 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
               utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print) -> int:
     """Serve robot ``robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
-    conf = Z.make_config("client", connect=connect)
+    conf = client_auth(Z.make_config("client", connect=connect))  # credentials from the environment
     agent: RobotAgent | None = None
     malformed = 0
     with Z.open_session(conf) as s:

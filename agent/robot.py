@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
 from agent.planners.base import Planner
-from comms.schema import KIND_MAP, KIND_MAP_Z, RobotMessage
+from comms.schema import MAP_KINDS, RobotMessage
 from world.lattice import Lattice
 from world.sensing import Scan
 
@@ -79,7 +79,7 @@ class RobotAgent:
             if 0 <= m.node < self.lattice.n_nodes and self.others.get(s) != m.node:
                 self.others[s] = m.node
                 self._obs = None
-            if m.kind in (KIND_MAP, KIND_MAP_Z):
+            if m.kind in MAP_KINDS:
                 bbox = self.belief.merge(m.belief())
                 if bbox is not None:
                     self.graph.update(self.belief.grid, bbox)

@@ -23,7 +23,10 @@ KIND_LEARNED = "learned"  # 64 float32, little endian
 KIND_GOAL = "goal"  # int32 goal node (frontier baseline)
 KIND_MAP = "map"  # belief, int8 per cell
 KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
-KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z)
+KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
+KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED)
+MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED)
+VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED)
 
 
 class MessageError(ValueError):
@@ -68,15 +71,29 @@ class RobotMessage:
         data = zlib.compress(raw, 6) if compress else raw
         return cls(sender, step, x, y, node, kind, data, tuple(belief.shape))
 
+    @classmethod
+    def with_map_and_vector(cls, sender: int, step: int, x: float, y: float, node: int, belief: np.ndarray,
+                            vec: np.ndarray) -> "RobotMessage":
+        v = np.asarray(vec, dtype="<f4").ravel()
+        if v.size != LEARNED_DIM:
+            raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
+        raw = np.ascontiguousarray(belief, np.int8).tobytes()
+        return cls(sender, step, x, y, node, KIND_MAP_LEARNED, v.tobytes() + raw, tuple(belief.shape))
+
     def vector(self) -> np.ndarray:
-        if self.kind != KIND_LEARNED:
+        if self.kind not in VECTOR_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a learned vector")
-        return np.frombuffer(self.payload, dtype="<f4").astype(np.float32)
+        return np.frombuffer(self.payload[:LEARNED_BYTES], dtype="<f4").astype(np.float32)
 
     def belief(self) -> np.ndarray:
-        if self.kind not in (KIND_MAP, KIND_MAP_Z):
+        if self.kind not in MAP_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map")
-        raw = zlib.decompress(self.payload) if self.kind == KIND_MAP_Z else self.payload
+        if self.kind == KIND_MAP_Z:
+            raw = zlib.decompress(self.payload)
+        elif self.kind == KIND_MAP_LEARNED:
+            raw = self.payload[LEARNED_BYTES:]
+        else:
+            raw = self.payload
         h, w = self.shape
         if len(raw) != h * w:
             raise MessageError(f"map payload of {len(raw)} bytes does not match shape {self.shape}")
@@ -118,7 +135,9 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(s, int) and s >= 0 for s in shape)):
         raise MessageError("shape must be two non-negative integers")
     msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload, (shape[0], shape[1]))
-    if kind == KIND_LEARNED and not np.isfinite(msg.vector()).all():
+    if kind == KIND_MAP_LEARNED and len(payload) < LEARNED_BYTES:
+        raise MessageError(f"map_learned payload must start with {LEARNED_BYTES} vector bytes")
+    if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
     return msg
 

@@ -73,7 +73,7 @@ def print_summary(summary: dict) -> None:
 @user_errors
 def sim(
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy (more with later modules)."),
+    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, learned, learned-global."),
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
@@ -225,6 +225,7 @@ def world(
     max_message_bytes: Optional[int] = O.MaxMsgOpt,
     queue: Optional[int] = O.QueueOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
+    users: Optional[Path] = typer.Option(None, "--users", help="user:password file: require authentication and enforce per-robot access control."),
 ) -> None:
     """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
     from world.server import ServerConfig, serve
@@ -233,7 +234,10 @@ def world(
     O.check_episode(robots, threshold, max_steps)
     link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
     gmap = O.resolve_map(map_file, generate, cell_size)
-    scfg = ServerConfig(listen=[listen], connect=connect.split(",") if connect else None, deadline_s=deadline)
+    if users is not None and not users.exists():
+        raise UsageError(f"{users}: users file not found")
+    scfg = ServerConfig(listen=[listen], connect=connect.split(",") if connect else None, deadline_s=deadline,
+                        users_file=users)
     serve(gmap, robots, WorldConfig(threshold=threshold, max_steps=max_steps), link, seed, scfg, summary_json)
 
 
@@ -282,9 +286,13 @@ def run(
     kill: list[str] = typer.Option([], "--kill", help="Fault: SIGKILL robot I when step STEP starts, as I@STEP (repeatable)."),
     stall: list[str] = typer.Option([], "--stall", help="Fault: freeze robot I for SECONDS from step STEP, as I@STEP:SECONDS (repeatable)."),
     timeout: float = typer.Option(1800.0, "--timeout", help="Give up after this many wall-clock seconds."),
+    insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
-    """Launch the world server and N robot processes over Zenoh on this machine; print the summary."""
+    """Launch the world server and N robot processes over Zenoh on this machine; print the summary.
+
+    By default every process gets its own credentials and the world's router lets robot i publish
+    only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
     from agent.planners import planner_names
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
@@ -310,7 +318,7 @@ def run(
     rargs = ["--planner", planner, "--seed", str(seed)]
     t0 = time.perf_counter()
     try:
-        summary = launch(wargs, robots, rargs, port, faults, timeout)
+        summary = launch(wargs, robots, rargs, port, faults, timeout, secure=not insecure)
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")
         raise typer.Exit(130) from None
@@ -321,6 +329,50 @@ def run(
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     print_summary(summary)
     write_summary(summary, summary_json)
+
+
+@app.command()
+@user_errors
+def train(
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of paper-format training maps (default: generated dungeons)."),
+    out: Path = typer.Option(Path("runs/train"), "--out", help="Run folder: ckpt.pt (resume), best.pt, data/, metrics.csv, curve.png."),
+    robots: int = typer.Option(4, "--robots", help="Robots per training episode."),
+    iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
+    episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
+    betas: str = typer.Option("1,0.5,0.3,0.2,0.1,0", "--betas", help="Probability the expert drives, per iteration (the last repeats)."),
+    epochs: int = typer.Option(3, "--epochs", help="Passes over the aggregated data after each collection."),
+    batch_teams: int = typer.Option(16, "--batch-teams", help="Team steps per batch (x robots graphs)."),
+    lr: float = typer.Option(3e-4, "--lr", help="Adam learning rate."),
+    detach_messages: bool = typer.Option(False, "--detach-messages", help="Stop gradients at the messages (the original code's choice)."),
+    link_drop: float = typer.Option(0.2, "--link-drop", help="Training-time probability of dropping a team mate's message, in [0, 1)."),
+    workers: int = typer.Option(2, "--workers", help="Ray rollout actors (0 = rollouts in this process, no Ray)."),
+    address: Optional[str] = typer.Option(None, "--address", help="Join an existing Ray cluster at this address instead of starting one."),
+    seed: int = O.SeedOpt,
+    ship: Optional[Path] = typer.Option(None, "--ship", help="Copy the best policy to this file (e.g. agent/checkpoints/learned.pt)."),
+    layers: int = typer.Option(6, "--layers", help="Encoder layers (paper: 6)."),
+) -> None:
+    """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger); resumable."""
+    from agent.networks import NetConfig
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+
+    try:
+        eps = tuple(int(v) for v in episodes.split(","))
+        bs = tuple(float(v) for v in betas.split(","))
+    except ValueError:
+        raise UsageError("--episodes takes whole numbers and --betas probabilities, comma separated") from None
+    if not all(0 <= b <= 1 for b in bs) or min(eps) < 1:
+        raise UsageError("--betas must lie in [0, 1] and --episodes be >= 1")
+    if not 0 <= link_drop < 1:
+        raise UsageError(f"--link-drop must be in [0, 1), got {link_drop}")
+    if robots < 1 or iterations < 1 or epochs < 1 or batch_teams < 1:
+        raise UsageError("--robots, --iterations, --epochs and --batch-teams must be >= 1")
+    if maps is not None and not any(maps.glob("*.png")):
+        raise UsageError(f"{maps}: no .png maps in it")
+    cfg = ImitationConfig(out=str(out), maps=str(maps) if maps else None, robots=robots, seed=seed, iterations=iterations,
+                          episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
+                          detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
+                          ship_to=str(ship) if ship else None, net=NetConfig(layers=layers).to_dict())
+    ImitationTrainer(cfg).run()
 
 
 @maps_app.command("generate")

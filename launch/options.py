@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from agent.planners import UnknownPlannerError
+from agent.planners import CheckpointError, UnknownPlannerError
 from comms.link import ChannelConfigError, LinkConfig, parse_rate
 from world.maps import GridMap, MapError, generate_dungeon, load_map
 
@@ -82,4 +82,4 @@ def link_config(bandwidth: Optional[str], burst: int, latency_ms: float, jitter_
         raise UsageError(str(exc)) from None
 
 
-USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError)
+USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)

@@ -22,6 +22,7 @@ from pathlib import Path
 import msgpack
 
 from comms import zenoh_io as Z
+from comms.security import ENV_PASSWORD, ENV_USER, OPERATOR, client_auth, make_credentials, robot_user
 
 
 @dataclass
@@ -34,10 +35,10 @@ class ProcessGroup:
     def __init__(self) -> None:
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, args: list[str], log_path: Path) -> subprocess.Popen:
+    def start(self, args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
         f = open(log_path, "wb")
         p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env=os.environ | {"CI": os.environ.get("CI", "1")})
+                             start_new_session=True, env=os.environ | (env or {}))
         self.procs.append(p)
         return p
 
@@ -56,7 +57,7 @@ class ProcessGroup:
 
 
 def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faults: Faults,
-           timeout_s: float, workdir: Path | None = None, log=print) -> dict:
+           timeout_s: float, workdir: Path | None = None, log=print, secure: bool = True) -> dict:
     """Run world + robots; returns the world's summary dict."""
     tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -64,6 +65,14 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     endpoint = f"tcp/127.0.0.1:{port}"
     py = [sys.executable, "-m", "launch.cli"]
     group = ProcessGroup()
+    creds: dict[str, str] = {}
+    if secure:
+        users_file, creds = make_credentials(n, tmp)
+        world_args = world_args + ["--users", str(users_file)]
+
+    def env_for(user: str) -> dict[str, str]:
+        return {ENV_USER: user, ENV_PASSWORD: creds[user]} if secure else {}
+
     old_term = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
@@ -71,8 +80,9 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
                             + world_args, tmp / "world.log")
         time.sleep(0.3)  # let the router bind before clients connect (they also retry)
         robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args,
-                              tmp / f"robot{i}.log") for i in range(n)]
-        watcher = _FaultWatcher(endpoint, robots, faults, log) if (faults.kill or faults.stall) else None
+                              tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
+        watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR))
+                   if (faults.kill or faults.stall) else None)
         t_end = time.monotonic() + timeout_s
         while world.poll() is None:
             if time.monotonic() > t_end:
@@ -107,10 +117,12 @@ def _signal_group(pid: int, sig: int) -> None:
 class _FaultWatcher:
     """Follows the world's step announcements and injects kill / stall faults into robot processes."""
 
-    def __init__(self, endpoint: str, robots: list[subprocess.Popen], faults: Faults, log) -> None:
+    def __init__(self, endpoint: str, robots: list[subprocess.Popen], faults: Faults, log,
+                 password: str | None) -> None:
         self.robots, self.faults, self.log = robots, faults, log
         self._stack = contextlib.ExitStack()
-        self.session = self._stack.enter_context(Z.open_session(Z.make_config("client", connect=[endpoint])))
+        conf = client_auth(Z.make_config("client", connect=[endpoint]), OPERATOR if password else None, password)
+        self.session = self._stack.enter_context(Z.open_session(conf))
         self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)
         self.done: set[tuple[str, int]] = set()
 

@@ -99,13 +99,34 @@ def test_bad_run_values_are_one_line_errors():
     busy.close()
 
 
-def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
-    """A rogue session on the world's router floods a robot's outbox key with garbage and
-    forged messages; the channel drops and counts them and the run completes."""
+def rogue_run(tmp_path, secure: bool):
     port = Z.free_port()
     out = tmp_path / "m.json"
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "2", "--generate", "5", "--max-steps", "15",
-                          "--port", str(port), "--summary-json", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    args = ["--robots", "2", "--generate", "5", "--max-steps", "15", "--port", str(port), "--summary-json", str(out)]
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", *args] + ([] if secure else ["--insecure"]),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return p, port, out
+
+
+def test_rogue_session_is_refused_by_a_secure_run(tmp_path):
+    p, port, out = rogue_run(tmp_path, secure=True)
+    try:
+        time.sleep(1.5)
+        with pytest.raises(zenoh.ZError):
+            with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"]), retry_s=3):
+                pass
+        _, err = p.communicate(timeout=240)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert json.loads(out.read_text())["messages"]["dropped"]["malformed"] == 0
+
+
+def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
+    """Without access control (--insecure), a rogue session floods a robot's outbox key with
+    garbage and forged messages; the channel drops and counts them and the run completes."""
+    p, port, out = rogue_run(tmp_path, secure=False)
     try:
         with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as rogue:
             forged = RobotMessage.learned(1, 0, 0.0, 0.0, 0, np.zeros(64, np.float32)).encode()
@@ -120,6 +141,7 @@ def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
     assert p.returncode == 0, err
     s = json.loads(out.read_text())
     assert s["steps"] == 15 or s["success"]
+    assert s["messages"]["dropped"]["malformed"] > 0
 
 
 def test_ctrl_c_leaves_no_orphans():

@@ -30,6 +30,7 @@ import zenoh
 
 from comms import zenoh_io as Z
 from comms.link import Channel, LinkConfig
+from comms.security import secure_router
 from comms.schema import MessageError, decode_action, decode_message, encode_inbox, encode_scan
 from world.maps import GridMap
 from world.world import World, WorldConfig
@@ -45,6 +46,7 @@ class ServerConfig:
     startup_timeout_s: float = 60.0
     decision_window_s: float = 1.0  # simulated seconds between publishing and deciding
     lease_ms: int | None = None
+    users_file: Path | None = None  # user:password dictionary: enables authentication + access control
 
 
 def _robot_of(key: str) -> int:
@@ -59,6 +61,8 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
     planning = [0.0] * n
     events: queue.Queue = queue.Queue()
     conf = Z.make_config("router", listen=scfg.listen, connect=scfg.connect, lease_ms=scfg.lease_ms)
+    if scfg.users_file is not None:
+        secure_router(conf, n, scfg.users_file)
     with Z.open_session(conf) as s:
         outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox")
         actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action")

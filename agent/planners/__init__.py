@@ -25,7 +25,20 @@ def _mtsp(**kw: object) -> Planner:
     return MTSPPlanner(**kw)
 
 
-REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _frontier, "mtsp": _mtsp}
+def _learned(**kw: object) -> Planner:
+    from agent.planners.learned import LearnedPlanner
+
+    return LearnedPlanner(**kw)
+
+
+def _learned_global(**kw: object) -> Planner:
+    from agent.planners.learned import LearnedPlanner
+
+    return LearnedPlanner(share_map=True, **kw)
+
+
+REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _frontier, "mtsp": _mtsp,
+                                               "learned": _learned, "learned-global": _learned_global}
 
 
 def planner_names() -> list[str]:
@@ -34,6 +47,10 @@ def planner_names() -> list[str]:
 
 class UnknownPlannerError(ValueError):
     """A planner name that is not registered."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing or not a policy checkpoint."""
 
 
 def make_planner(name: str, **options: object) -> Planner:

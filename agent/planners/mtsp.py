@@ -16,6 +16,7 @@ metaheuristic), so robots holding the same shared data compute the same assignme
 from __future__ import annotations
 
 import zlib
+from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
@@ -122,6 +123,39 @@ def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float 
     return routes
 
 
+@dataclass
+class TeamPlan:
+    routes: list[list[int]]  # per team member (sorted by robot id): lattice ids of its viewpoints
+    viewpoints: list[int]  # lattice ids of the chosen viewpoints
+    first: dict[int, int]  # robot -> lattice id of the first viewpoint of its route
+
+
+def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], visited: set[int], max_viewpoints: int = 40,
+              time_limit_s: float = 1.0) -> TeamPlan:
+    """Viewpoint cover + min-max mTSP on one graph, for every robot of ``team`` (robot -> lattice
+    node) standing in it. Used by each mTSP robot on its shared map, and by the imitation expert."""
+    real = obs.node_ids >= 0
+    # everything observable from a node was sensed when a robot stood there, so utility left on
+    # visited nodes is unclearable (doorway shadow cells): never route to them
+    useful = (obs.utility > 0) & real & np.isfinite(obs.dist_m)
+    fresh = useful & ~np.isin(obs.node_ids, list(visited))
+    util_nodes = np.flatnonzero(fresh if fresh.any() else useful & (obs.dist_m > 0))
+    if len(util_nodes) == 0:
+        return TeamPlan([], [], {})
+    chosen, _, _ = cover_viewpoints(belief, graph.frontier, graph.node_cells, obs.node_ids[util_nodes],
+                                    graph.radius_cells, max_viewpoints)
+    if not chosen:
+        chosen = [int(np.argmax(obs.utility[util_nodes]))]
+    vps = util_nodes[chosen]  # compact indices
+    index = {int(n): j for j, n in enumerate(obs.node_ids) if n >= 0}
+    members = sorted((r, index[n]) for r, n in team.items() if n in index)
+    places = np.concatenate([np.array([j for _, j in members], np.int64), vps])
+    routes = solve_min_max_routes(MTSPPlanner._pairwise(obs, places), len(members), time_limit_s)
+    lat_routes = [[int(obs.node_ids[places[p]]) for p in r] for r in routes]
+    first = {r: route[0] for (r, _), route in zip(members, lat_routes) if route}
+    return TeamPlan(lat_routes, [int(obs.node_ids[v]) for v in vps], first)
+
+
 class MTSPPlanner:
     name = "mtsp"
     shares_map = True
@@ -151,37 +185,16 @@ class MTSPPlanner:
         return msg
 
     def decide(self, obs, inbox, agent) -> int:
-        g = agent.graph
-        real = obs.node_ids >= 0
         self.team_visited.add(int(obs.node_ids[obs.current]))
         self.team_visited.update(int(n) for n in agent.others.values())
-        # everything observable from a node was sensed when a robot stood there, so utility left on
-        # visited nodes is unclearable (doorway shadow cells): never route to them
-        useful = (obs.utility > 0) & real & np.isfinite(obs.dist_m)
-        fresh = useful & ~np.isin(obs.node_ids, list(self.team_visited))
-        util_nodes = np.flatnonzero(fresh if fresh.any() else useful & (obs.dist_m > 0))
-        if len(util_nodes) == 0:
+        team = {self.robot: int(obs.node_ids[obs.current])} | {r: n for r, n in agent.others.items() if r != self.robot}
+        plan = plan_team(obs, agent.belief.grid, agent.graph, team, self.team_visited, self.max_viewpoints,
+                         self.time_limit_s)
+        self.last_routes, self.last_viewpoints = plan.routes, plan.viewpoints
+        target = plan.first.get(self.robot)
+        if target is None:
             return int(obs.node_ids[obs.current])
-        chosen, _, _ = cover_viewpoints(agent.belief.grid, g.frontier, g.node_cells, obs.node_ids[util_nodes],
-                                        g.radius_cells, self.max_viewpoints)
-        if not chosen:
-            chosen = [int(np.argmax(obs.utility[util_nodes]))]
-        vps = util_nodes[chosen]  # compact indices
-        # the team: this robot plus every other robot whose node is in this robot's graph
-        index = {int(n): j for j, n in enumerate(obs.node_ids) if n >= 0}
-        team = sorted([(self.robot, obs.current)] + [(r, index[n]) for r, n in agent.others.items() if n in index])
-        starts = [j for _, j in team]
-        me = [r for r, _ in team].index(self.robot)
-        places = np.concatenate([np.array(starts, np.int64), vps])
-        dist = self._pairwise(obs, places)
-        routes = solve_min_max_routes(dist, len(team), self.time_limit_s)
-        self.last_routes = [[int(obs.node_ids[places[p]]) for p in r] for r in routes]
-        self.last_viewpoints = [int(obs.node_ids[v]) for v in vps]
-        mine = routes[me]
-        if not mine:
-            return int(obs.node_ids[obs.current])
-        target = int(places[mine[0]])
-        return obs.first_step_towards(target)
+        return obs.first_step_towards(int(np.flatnonzero(obs.node_ids == target)[0]))
 
     @staticmethod
     def _pairwise(obs, places: np.ndarray) -> np.ndarray:

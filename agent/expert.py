@@ -1,0 +1,69 @@
+"""The imitation expert: the map-sharing mTSP planner, run on the team's union belief.
+
+It sees what full map sharing would give (the union of every robot's belief) and labels, for each
+robot, the action slot of that robot's *own* graph that best follows the expert's route: the slot
+minimising (edge length + union-graph distance to the robot's first mTSP viewpoint), ties broken
+towards more progress. The student, which sees only its own belief and messages, learns that.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from agent.belief import Belief
+from agent.graph import InformativeGraph, Observation
+from agent.planners.mtsp import plan_team
+from world.lattice import Lattice
+
+
+class TeamExpert:
+    def __init__(self, lattice: Lattice, utility_radius_m: float = 16.0, max_viewpoints: int = 40):
+        self.lattice = lattice
+        self.union = Belief.empty(lattice.shape)
+        self.graph = InformativeGraph(lattice, utility_radius_m)
+        self.visited: set[int] = set()
+        self.max_viewpoints = max_viewpoints
+
+    def absorb(self, beliefs: list[np.ndarray]) -> None:
+        new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
+        self.graph.update(new, self.union.merge(new))
+
+    def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
+        """robot -> label slot (index into the robot's own action list)."""
+        self.visited.update(robot_nodes.values())
+        anchor = min(robot_nodes)
+        obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes)
+        plan = plan_team(obs_u, self.union.grid, self.graph, robot_nodes, self.visited, self.max_viewpoints)
+        index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
+        out: dict[int, int] = {}
+        targets = {r: index[t] for r, t in plan.first.items() if t in index}
+        if targets:
+            n_real = len(index)
+            rows = np.repeat(np.arange(n_real), obs_u.neighbours.shape[1])
+            cols = obs_u.neighbours[:n_real].ravel()
+            ok = (cols >= 0) & (cols != rows)
+            w = np.linalg.norm(obs_u.xy[rows[ok]] - obs_u.xy[cols[ok]], axis=1)
+            mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+            robots = sorted(targets)
+            dist = dijkstra(mat, directed=False, indices=[targets[r] for r in robots])
+            dist_to = {r: dist[k] for k, r in enumerate(robots)}
+        xy = self.lattice.node_xy()
+        for r, obs in student_obs.items():
+            acts = obs.action_nodes()
+            if r not in targets:
+                out[r] = 0  # nothing left to explore for it: stay
+                continue
+            here = xy[robot_nodes[r]]
+            best, key = 0, None
+            for slot, j in enumerate(acts):
+                node = int(obs.node_ids[j])
+                if node < 0 or node not in index:
+                    continue
+                d = dist_to[r][index[node]]
+                k = (round(float(np.linalg.norm(xy[node] - here) + d), 6), float(d))
+                if key is None or k < key:
+                    best, key = slot, k
+            out[r] = best
+        return out

@@ -1,0 +1,215 @@
+"""The attention policy with learned 256-byte messages, and the privileged Q-network (DESIGN.md s.3).
+
+Policy, per robot graph (nodes padded to the batch's largest graph, never to a fixed 360):
+  embed 5 -> d; encoder: L masked self-attention layers (pre-LN, residual, FF), a node attends only
+  to its graph neighbours; current-state decoder: cross-attention from the current node to all
+  nodes, concatenated with the current node's feature and projected to d: this vector mu IS the
+  message; cooperation decoder: cross-attention from mu to the received messages (any number,
+  plus a learned "null" key so zero messages is well defined: F_co is then a function of mu alone);
+  pointer: single-head attention of F_co over the current node's neighbour slots, tanh-clipped at
+  10, padded / non-neighbour slots masked to -inf.
+Q-network: the same encoder over the ground-truth graph, no communication; Q per neighbour slot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agent.graph import N_FEATURES, Observation
+from world.lattice import N_STENCIL
+
+K_ACTIONS = N_STENCIL + 1  # stay + 24 stencil neighbours
+MESSAGE_DIM = 64
+
+
+@dataclass
+class NetConfig:
+    d: int = 64
+    heads: int = 8
+    layers: int = 6
+    ff: int = 512
+    clip: float = 10.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Attention(nn.Module):
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.h = heads
+        self.q = nn.Linear(d, d)
+        self.kv = nn.Linear(d, 2 * d)
+        self.o = nn.Linear(d, d)
+
+    def forward(self, x: torch.Tensor, mem: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """x (B, Nq, d) attends to mem (B, Nk, d); mask (B, Nq, Nk) bool, True = allowed."""
+        b, nq, d = x.shape
+        nk = mem.shape[1]
+        q = self.q(x).view(b, nq, self.h, d // self.h).transpose(1, 2)
+        k, v = self.kv(mem).view(b, nk, 2, self.h, d // self.h).permute(2, 0, 3, 1, 4)
+        m = None if mask is None else mask[:, None]
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=m)
+        return self.o(out.transpose(1, 2).reshape(b, nq, d))
+
+
+class Block(nn.Module):
+    """Pre-LayerNorm attention + feed-forward block with residuals."""
+
+    def __init__(self, c: NetConfig):
+        super().__init__()
+        self.ln_q = nn.LayerNorm(c.d)
+        self.ln_kv = nn.LayerNorm(c.d)
+        self.att = Attention(c.d, c.heads)
+        self.ln_ff = nn.LayerNorm(c.d)
+        self.ff = nn.Sequential(nn.Linear(c.d, c.ff), nn.ReLU(), nn.Linear(c.ff, c.d))
+
+    def forward(self, x: torch.Tensor, mem: torch.Tensor | None = None, mask: torch.Tensor | None = None) -> torch.Tensor:
+        kv = self.ln_kv(x if mem is None else mem)
+        x = x + self.att(self.ln_q(x), kv, mask)
+        return x + self.ff(self.ln_ff(x))
+
+
+class GraphEncoder(nn.Module):
+    def __init__(self, c: NetConfig, n_features: int = N_FEATURES):
+        super().__init__()
+        self.embed = nn.Linear(n_features, c.d)
+        self.blocks = nn.ModuleList(Block(c) for _ in range(c.layers))
+        self.ln = nn.LayerNorm(c.d)
+
+    def forward(self, feats: torch.Tensor, adj: torch.Tensor) -> torch.Tensor:
+        x = self.embed(feats)
+        for blk in self.blocks:
+            x = blk(x, mask=adj)
+        return self.ln(x)
+
+
+@dataclass
+class GraphBatch:
+    """Padded tensors of a list of observations."""
+
+    feats: torch.Tensor  # (B, N, 5)
+    node_mask: torch.Tensor  # (B, N) bool
+    adj: torch.Tensor  # (B, N, N) bool: j in neighbours(i), self included; padding attends to itself
+    current: torch.Tensor  # (B,) long
+    slots: torch.Tensor  # (B, K) long: node index of each action slot (0 where invalid)
+    slot_mask: torch.Tensor  # (B, K) bool
+
+    def to(self, device: torch.device | str) -> "GraphBatch":
+        return GraphBatch(*(getattr(self, f).to(device) for f in ("feats", "node_mask", "adj", "current", "slots", "slot_mask")))
+
+
+def collate(items: list[tuple[np.ndarray, np.ndarray, int]]) -> GraphBatch:
+    """items: (features (n, 5), neighbours (n, K) with -1 padding, current index)."""
+    b = len(items)
+    n = max(len(f) for f, _, _ in items)
+    feats = np.zeros((b, n, N_FEATURES), np.float32)
+    node_mask = np.zeros((b, n), bool)
+    adj = np.zeros((b, n, n), bool)
+    cur = np.zeros(b, np.int64)
+    slots = np.zeros((b, K_ACTIONS), np.int64)
+    smask = np.zeros((b, K_ACTIONS), bool)
+    idx = np.arange(n)
+    for g, (f, nb, c) in enumerate(items):
+        m = len(f)
+        feats[g, :m] = f
+        node_mask[g, :m] = True
+        rows, cols = np.nonzero(nb >= 0)
+        adj[g, rows, nb[rows, cols]] = True
+        adj[g, idx, idx] = True
+        cur[g] = c
+        row = nb[c]
+        ok = row >= 0
+        smask[g, : ok.sum()] = True
+        slots[g, : ok.sum()] = row[ok]
+    return GraphBatch(torch.from_numpy(feats), torch.from_numpy(node_mask), torch.from_numpy(adj),
+                      torch.from_numpy(cur), torch.from_numpy(slots), torch.from_numpy(smask))
+
+
+def obs_item(obs: Observation) -> tuple[np.ndarray, np.ndarray, int]:
+    return obs.features, obs.neighbours, obs.current
+
+
+def _gather_nodes(h: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """h (B, N, d), idx (B, K) -> (B, K, d)."""
+    return torch.gather(h, 1, idx[..., None].expand(-1, -1, h.shape[-1]))
+
+
+class PolicyNet(nn.Module):
+    def __init__(self, c: NetConfig | None = None):
+        super().__init__()
+        c = c or NetConfig()
+        self.config = c
+        self.encoder = GraphEncoder(c)
+        self.state_dec = Block(c)
+        self.msg_proj = nn.Linear(2 * c.d, MESSAGE_DIM)
+        self.coop_in = nn.Linear(MESSAGE_DIM, c.d)
+        self.coop_dec = Block(c)
+        self.null_msg = nn.Parameter(torch.zeros(1, 1, c.d))
+        self.ptr_q = nn.Linear(c.d, c.d)
+        self.ptr_k = nn.Linear(c.d, c.d)
+
+    def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns (node features (B, N, d), message mu (B, 64))."""
+        h = self.encoder(g.feats, g.adj)
+        cur = _gather_nodes(h, g.current[:, None])  # (B, 1, d)
+        dec = self.state_dec(cur, h, g.node_mask[:, None, :])
+        mu = self.msg_proj(torch.cat([dec, cur], -1)).squeeze(1)
+        return h, mu
+
+    def decide(self, g: GraphBatch, h: torch.Tensor, mu: torch.Tensor, received: torch.Tensor,
+               received_mask: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities over the K action slots.
+
+        received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0).
+        """
+        b = mu.shape[0]
+        q = self.coop_in(mu)[:, None]
+        keys = torch.cat([self.null_msg.expand(b, -1, -1), self.coop_in(received)], 1)
+        mask = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=mu.device), received_mask], 1)[:, None, :]
+        f_co = self.coop_dec(q, keys, mask)  # (B, 1, d)
+        k = self.ptr_k(_gather_nodes(h, g.slots))  # (B, K, d)
+        logits = (self.ptr_q(f_co) * k).sum(-1) / math.sqrt(k.shape[-1])
+        logits = self.config.clip * torch.tanh(logits)
+        logits = logits.masked_fill(~g.slot_mask, float("-inf"))
+        return F.log_softmax(logits, -1)
+
+
+class QNet(nn.Module):
+    """Privileged critic: Q(s, slot) from the ground-truth graph; no communication layer."""
+
+    def __init__(self, c: NetConfig | None = None):
+        super().__init__()
+        c = c or NetConfig()
+        self.config = c
+        self.encoder = GraphEncoder(c)
+        self.state_dec = Block(c)
+        self.head = nn.Sequential(nn.Linear(2 * c.d, c.d), nn.ReLU(), nn.Linear(c.d, 1))
+
+    def forward(self, g: GraphBatch) -> torch.Tensor:
+        h = self.encoder(g.feats, g.adj)
+        cur = _gather_nodes(h, g.current[:, None])
+        state = self.state_dec(cur, h, g.node_mask[:, None, :])  # (B, 1, d)
+        k = _gather_nodes(h, g.slots)
+        q = self.head(torch.cat([state.expand(-1, k.shape[1], -1), k], -1)).squeeze(-1)
+        return q.masked_fill(~g.slot_mask, 0.0)
+
+
+def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """For a batch of robots grouped into teams (``team`` (B,) long, equal id = same team step),
+    the messages each robot receives from its team mates: (B, M, 64) and mask (B, M), M = max team
+    size - 1. ``keep`` (B, B) bool optionally drops links (simulated loss during training)."""
+    b = mu.shape[0]
+    same = (team[:, None] == team[None, :]) & ~torch.eye(b, dtype=torch.bool, device=mu.device)
+    if keep is not None:
+        same &= keep
+    m = int(same.sum(1).max().item()) if b else 0
+    order = torch.argsort((~same).to(torch.int8), dim=1, stable=True)[:, :m]  # senders first
+    mask = torch.gather(same, 1, order)
+    return mu[order], mask

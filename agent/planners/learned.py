@@ -1,0 +1,96 @@
+"""The learned planner: the attention policy; its message is the 64-float current-state vector.
+
+`learned` shares only that message (256 bytes); `learned-global` also shares the belief map (the
+paper's global_map variant: the observation is built on the union of shared maps). Deployment is
+greedy (argmax); training samples.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent.planners import CheckpointError
+from agent.networks import MESSAGE_DIM, PolicyNet, collate, obs_item
+from comms.schema import VECTOR_KINDS, RobotMessage
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"
+
+
+def load_policy(path: str | Path | None = None) -> PolicyNet:
+    from agent.networks import NetConfig
+
+    path = Path(path or DEFAULT_CHECKPOINT)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no policy checkpoint (train one with `bwexplore train` or pass --checkpoint)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+        net = PolicyNet(NetConfig(**blob["net_config"]))
+        net.load_state_dict(blob["policy"])
+    except Exception as exc:  # torch raises many types for foreign files
+        raise CheckpointError(f"{path}: not a bwexplore policy checkpoint ({exc})") from None
+    net.eval()
+    return net
+
+
+_CACHE: dict[str, PolicyNet] = {}
+
+
+def shared_policy(path: str | Path | None = None) -> PolicyNet:
+    """One loaded network per process, shared by every robot planner in it (weights are read-only)."""
+    key = str(path or DEFAULT_CHECKPOINT)
+    if key not in _CACHE:
+        _CACHE[key] = load_policy(path)
+    return _CACHE[key]
+
+
+class LearnedPlanner:
+    name = "learned"
+    shares_map = False
+
+    def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
+                 share_map: bool = False):
+        self.net = net if net is not None else shared_policy(checkpoint)
+        self.sample = sample
+        self.shares_map = share_map
+        if share_map:
+            self.name = "learned-global"
+
+    def reset(self, robot: int, n_robots: int, seed: int) -> None:
+        self.robot = robot
+        self.rng = np.random.default_rng(seed)
+        self._cache = None
+
+    @torch.no_grad()
+    def _encode(self, obs):
+        g = collate([obs_item(obs)])
+        h, mu = self.net.encode(g)
+        self._cache = (obs, g, h, mu)
+        return mu
+
+    def compose(self, obs, agent) -> RobotMessage:
+        mu = self._encode(obs)[0].numpy()
+        base = agent.base_message()
+        if self.shares_map:
+            return RobotMessage.with_map_and_vector(base.sender, base.step, base.x, base.y, base.node,
+                                                    agent.belief.grid, mu)
+        return RobotMessage.learned(base.sender, base.step, base.x, base.y, base.node, mu)
+
+    @torch.no_grad()
+    def decide(self, obs, inbox, agent) -> int:
+        if self._cache is None or self._cache[0] is not obs:
+            self._encode(obs)  # the observation changed after compose (a merged map)
+        _, g, h, mu = self._cache
+        vecs = [m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot]
+        rec = torch.from_numpy(np.array(vecs, np.float32).reshape(1, len(vecs), MESSAGE_DIM))
+        logp = self.net.decide(g, h, mu, rec, torch.ones(1, len(vecs), dtype=torch.bool))[0].numpy()
+        if self.sample:
+            p = np.exp(logp - logp.max())
+            p /= p.sum()
+            slot = int(self.rng.choice(len(p), p=p))
+        else:
+            slot = int(np.argmax(logp))
+        row = obs.neighbours[obs.current]
+        return int(obs.node_ids[row[slot]])

@@ -1,0 +1,314 @@
+"""Imitation warm start: behaviour cloning of the map-sharing mTSP expert, then DAgger.
+
+Read top to bottom: (1) rollouts on Ray actors produce team-step samples (every robot's own-belief
+observation and the expert's label); iteration 0 is driven by the expert (pure BC data), later
+iterations by the student with probability 1 - beta (DAgger), always labelled by the expert;
+(2) the learner trains on the aggregate with cross-entropy; messages are recomputed from the team
+mates' observations in the same team step, so gradients flow through them into the senders
+(``detach_messages`` cuts that, as the original code did); random link drops during training
+teach the receiver to cope with loss; (3) each iteration is evaluated greedily on fixed maps and
+the best policy is saved. Everything is checkpointed and resumes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from agent.networks import NetConfig, PolicyNet, collate, team_messages
+
+
+@dataclass
+class ImitationConfig:
+    out: str = "runs/train"
+    maps: str | None = None  # folder of paper-format maps; None = generated dungeons
+    robots: int = 4
+    seed: int = 0
+    iterations: int = 4
+    episodes_per_iter: tuple[int, ...] = (120, 60, 60, 60)
+    betas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # probability the expert drives, per iteration
+    epochs_per_iter: int = 3
+    batch_teams: int = 16  # team steps per batch (x robots graphs)
+    lr: float = 3e-4
+    detach_messages: bool = False
+    link_drop: float = 0.2  # training-time message loss
+    eval_maps: int = 6
+    max_steps: int = 128
+    workers: int = 2
+    ray_address: str | None = None
+    ship_to: str | None = None  # copy the best policy here (e.g. agent/checkpoints/learned.pt)
+    net: dict = field(default_factory=lambda: NetConfig().to_dict())
+
+
+# ------------------------------------------------------------------------------ rollouts
+def _map_for(cfg: ImitationConfig, k: int):
+    from world.maps import generate_dungeon, load_paper_png
+
+    if cfg.maps:
+        files = sorted(Path(cfg.maps).glob("*.png"))
+        return load_paper_png(files[k % len(files)])
+    return generate_dungeon(k)
+
+
+def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: int, beta: float,
+            label: bool = True) -> tuple[list[dict], dict]:
+    """One episode. With probability beta per step the expert's action is executed, else the
+    student's (a sampled action). Returns (team-step samples, episode summary)."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.expert import TeamExpert
+    from agent.planners.greedy import GreedyPlanner
+    from agent.planners.learned import LearnedPlanner
+    from world.world import WorldConfig
+
+    gmap = _map_for(cfg, map_index)
+    rng = np.random.default_rng(seed)
+    # without a student the robots' planners only compose position messages; the expert drives
+    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: GreedyPlanner())
+    ep = Episode(gmap, factory, EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
+    expert = TeamExpert(ep.world.lattice) if label else None
+    samples: list[dict] = []
+    while not ep.done:
+        inboxes = ep.exchange()
+        w = ep.world
+        alive = sorted(inboxes)
+        obs, latest = {}, {}
+        for i in alive:
+            latest[i] = ep.robots[i].receive(inboxes[i])
+            obs[i] = ep.robots[i].observe()
+        targets: list[int | None] = [None] * cfg.robots
+        if expert is not None:
+            expert.absorb([ep.robots[i].belief.grid for i in alive])
+            labels = expert.labels({i: w.nodes[i] for i in alive}, obs)
+            samples.append({"feats": [obs[i].features for i in alive],
+                            "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
+                            "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive]})
+            drive_expert = net is None or rng.random() < beta
+        else:
+            drive_expert = False
+        for i in alive:
+            r = ep.robots[i]
+            if drive_expert:
+                targets[i] = int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]])
+            else:  # the student; its compose (the message) already ran in exchange()
+                targets[i] = int(r.planner.decide(obs[i], latest[i], r))
+        ep.advance(targets)
+    s = ep.summary()
+    return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index}
+
+
+class RolloutWorker:
+    """A Ray actor (or a local object) holding its own copy of the policy."""
+
+    def __init__(self, cfg_dict: dict):
+        torch.set_num_threads(1)
+        self.cfg = ImitationConfig(**cfg_dict)
+        self.net = PolicyNet(NetConfig(**self.cfg.net))
+        self.net.eval()
+
+    def set_weights(self, state: dict) -> None:
+        self.net.load_state_dict(state)
+
+    def collect(self, jobs: list[tuple[int, int, float, bool]], use_student: bool) -> list[tuple[list[dict], dict]]:
+        net = self.net if use_student else None
+        return [rollout(net, self.cfg, m, s, b, label) for m, s, b, label in jobs]
+
+
+# ------------------------------------------------------------------------------ learner
+def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator
+               ) -> tuple[torch.Tensor, float]:
+    items, team_ids, labels = [], [], []
+    for t, s in enumerate(teams):
+        for f, nb, c, y in zip(s["feats"], s["neigh"], s["current"], s["label"]):
+            items.append((f, nb.astype(np.int64), c))
+            team_ids.append(t)
+            labels.append(y)
+    g = collate(items)
+    h, mu = net.encode(g)
+    b = len(items)
+    keep = torch.from_numpy(rng.random((b, b)) >= link_drop) if link_drop > 0 else None
+    rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids), keep)
+    logp = net.decide(g, h, mu, rec, mask)
+    y = torch.tensor(labels)
+    loss = F.nll_loss(logp, y)
+    acc = float((logp.argmax(-1) == y).float().mean())
+    return loss, acc
+
+
+class ImitationTrainer:
+    def __init__(self, cfg: ImitationConfig):
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        (self.out / "data").mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.net = PolicyNet(NetConfig(**cfg.net))
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.iteration = 0
+        self.best = None  # (success rate, -D)
+        self.data: list[dict] = []
+        self.t_start = time.time()
+        self.wall_before = 0.0
+        self._resume()
+        self.workers = self._start_workers()
+
+    # ---------------------------------------------------------------- state
+    def _resume(self) -> None:
+        ck = self.out / "ckpt.pt"
+        if ck.exists():
+            blob = torch.load(ck, map_location="cpu", weights_only=False)
+            self.net.load_state_dict(blob["policy"])
+            self.opt.load_state_dict(blob["optimizer"])
+            self.iteration = blob["iteration"]
+            self.best = tuple(blob["best"]) if blob["best"] else None
+            self.wall_before = blob.get("wall_s", 0.0)
+            self.rng = np.random.default_rng(self.cfg.seed + 1000 * self.iteration)
+            print(f"resumed at iteration {self.iteration}")
+        for f in sorted((self.out / "data").glob("iter_*.pt")):
+            self.data += torch.load(f, weights_only=False)
+
+    def _save(self) -> None:
+        tmp = self.out / "ckpt.pt.tmp"
+        torch.save({"policy": self.net.state_dict(), "optimizer": self.opt.state_dict(), "iteration": self.iteration,
+                    "best": self.best, "config": asdict(self.cfg), "net_config": self.cfg.net,
+                    "wall_s": self.wall_before + time.time() - self.t_start}, tmp)
+        tmp.replace(self.out / "ckpt.pt")
+
+    def _start_workers(self):
+        if self.cfg.workers <= 0:
+            return [RolloutWorker(asdict(self.cfg))]
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=self.cfg.ray_address, num_cpus=None if self.cfg.ray_address else self.cfg.workers,
+                     include_dashboard=False, log_to_driver=False, configure_logging=False)
+        Actor = ray.remote(num_cpus=1)(RolloutWorker)
+        return [Actor.remote(asdict(self.cfg)) for _ in range(self.cfg.workers)]
+
+    def _map(self, jobs: list, use_student: bool) -> list:
+        state = {k: v.clone() for k, v in self.net.state_dict().items()}
+        if self.cfg.workers <= 0:
+            w = self.workers[0]
+            w.set_weights(state)
+            out = []
+            for j in tqdm(jobs, desc="rollouts", unit="ep", leave=False):
+                out += w.collect([j], use_student)
+            return out
+        import ray
+
+        ref = ray.put(state)
+        ray.get([w.set_weights.remote(ref) for w in self.workers])
+        chunks = [jobs[k::len(self.workers)] for k in range(len(self.workers))]
+        futs = [w.collect.remote(c, use_student) for w, c in zip(self.workers, chunks) if c]
+        out = []
+        for f in tqdm(futs, desc="rollouts", unit="worker", leave=False):
+            out += ray.get(f)
+        return out
+
+    # ---------------------------------------------------------------- loop
+    def collect(self, it: int) -> dict:
+        n = self.cfg.episodes_per_iter[min(it, len(self.cfg.episodes_per_iter) - 1)]
+        beta = self.cfg.betas[min(it, len(self.cfg.betas) - 1)]
+        base = 100_000 * (it + 1) + self.cfg.seed
+        jobs = [(int(self.rng.integers(0, 1 << 30)), base + k, beta, True) for k in range(n)]
+        t0 = time.time()
+        results = self._map(jobs, use_student=it > 0)
+        new = [s for samples, _ in results for s in samples]
+        torch.save(new, self.out / "data" / f"iter_{it:03d}.pt")
+        self.data += new
+        eps = [r for _, r in results]
+        return {"collect_s": time.time() - t0, "new_team_steps": len(new), "beta": beta,
+                "rollout_success": float(np.mean([e["success"] for e in eps])),
+                "env_steps_per_s": sum(e["steps"] for e in eps) * self.cfg.robots / max(time.time() - t0, 1e-9)}
+
+    def train_epochs(self) -> dict:
+        self.net.train()
+        losses, accs, t0, n = [], [], time.time(), 0
+        for _ in range(self.cfg.epochs_per_iter):
+            order = self.rng.permutation(len(self.data))
+            bt = self.cfg.batch_teams
+            for k in tqdm(range(0, len(order) - bt + 1, bt), desc="train", unit="batch", leave=False):
+                loss, acc = batch_loss(self.net, [self.data[j] for j in order[k:k + bt]], self.cfg.detach_messages,
+                                       self.cfg.link_drop, self.rng)
+                self.opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+                self.opt.step()
+                losses.append(loss.item())
+                accs.append(acc)
+                n += bt * self.cfg.robots
+        self.net.eval()
+        dt = time.time() - t0
+        return {"loss": float(np.mean(losses[-200:])) if losses else float("nan"),
+                "accuracy": float(np.mean(accs[-200:])) if accs else float("nan"),
+                "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
+
+    def evaluate(self) -> dict:
+        jobs = [(10_000 + k, 7 + k, 0.0, False) for k in range(self.cfg.eval_maps)]
+        res = [r for _, r in self._map(jobs, use_student=True)]
+        return {"eval_success": float(np.mean([r["success"] for r in res])),
+                "eval_D": float(np.mean([r["D"] for r in res]))}
+
+    def run(self) -> None:
+        metrics_path = self.out / "metrics.csv"
+        while self.iteration < self.cfg.iterations:
+            it = self.iteration
+            row = {"iteration": it}
+            row |= self.collect(it)
+            row |= self.train_epochs()
+            row |= self.evaluate()
+            row["team_steps_total"] = len(self.data)
+            row["wall_s"] = round(self.wall_before + time.time() - self.t_start, 1)
+            score = (row["eval_success"], -row["eval_D"])
+            improved = self.best is None or score > self.best
+            if improved:
+                self.best = score
+                torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,
+                            "trained": {"method": "BC+DAgger from the mTSP expert", "iteration": it,
+                                        "team_steps": len(self.data), "wall_s": row["wall_s"],
+                                        "eval": {k: row[k] for k in ("eval_success", "eval_D")}}},
+                           self.out / "best.pt")
+                if self.cfg.ship_to:
+                    shutil.copy(self.out / "best.pt", self.cfg.ship_to)
+            self.iteration += 1
+            self._save()
+            new = not metrics_path.exists()
+            with open(metrics_path, "a", newline="") as f:
+                w = csv.DictWriter(f, list(row))
+                if new:
+                    w.writeheader()
+                w.writerow(row)
+            print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+            plot_curve(metrics_path, self.out / "curve.png")
+
+
+def plot_curve(metrics_csv: Path, out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(metrics_csv)))
+    it = [int(r["iteration"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.5))
+    ax[0].plot(it, [float(r["loss"]) for r in rows], "o-", label="loss")
+    ax[0].plot(it, [float(r["accuracy"]) for r in rows], "s-", label="expert agreement")
+    ax[0].set_xlabel("DAgger iteration")
+    ax[0].legend()
+    ax[1].plot(it, [float(r["eval_D"]) for r in rows], "o-", label="eval D (m)")
+    ax2 = ax[1].twinx()
+    ax2.plot(it, [float(r["eval_success"]) for r in rows], "s--", color="tab:green", label="eval success")
+    ax[1].set_xlabel("DAgger iteration")
+    ax[1].set_ylabel("D (m)")
+    ax2.set_ylabel("success rate")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
