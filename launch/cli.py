@@ -39,6 +39,26 @@ def user_errors(fn):
     return wrapper
 
 
+def _flag_given(flag: str) -> bool:
+    return any(a == flag or a.startswith(flag + "=") for a in sys.argv[1:])
+
+
+def with_scenario(fn):
+    """Fill settings from the --scenario file unless the flag is on the command line (flags win)."""
+
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        name = kwargs.get("scenario")
+        if name:
+            keys = {param: key for key, param in O.SCENARIO_KEYS.items()}
+            for param, value in O.load_scenario(name).items():
+                if param in kwargs and not _flag_given("--" + keys[param]):
+                    kwargs[param] = value
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
 def write_summary(summary: dict, path: Optional[Path]) -> None:
     if path is None:
         return
@@ -71,6 +91,7 @@ def print_summary(summary: dict) -> None:
 
 @app.command()
 @user_errors
+@with_scenario
 def sim(
     robots: int = O.RobotsOpt,
     planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, learned, learned-global."),
@@ -90,6 +111,7 @@ def sim(
     max_message_bytes: Optional[int] = O.MaxMsgOpt,
     queue: Optional[int] = O.QueueOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
+    scenario: Optional[str] = O.ScenarioOpt,
     image: Optional[Path] = O.ImageOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
@@ -204,6 +226,7 @@ def _faults(kill: list[str], stall: list[str], n: int):
 
 @app.command()
 @user_errors
+@with_scenario
 def world(
     listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="Zenoh endpoint the world's router listens on."),
     connect: Optional[str] = typer.Option(None, "--connect", help="Zenoh endpoint(s) of another router (e.g. a zenohd), comma separated."),
@@ -225,6 +248,7 @@ def world(
     max_message_bytes: Optional[int] = O.MaxMsgOpt,
     queue: Optional[int] = O.QueueOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
+    scenario: Optional[str] = O.ScenarioOpt,
     users: Optional[Path] = typer.Option(None, "--users", help="user:password file: require authentication and enforce per-robot access control."),
 ) -> None:
     """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
@@ -263,6 +287,7 @@ def robot(
 
 @app.command()
 @user_errors
+@with_scenario
 def run(
     robots: int = O.RobotsOpt,
     planner: str = typer.Option("greedy", "--planner", help="Planner for every robot: greedy, frontier, mtsp."),
@@ -286,6 +311,7 @@ def run(
     kill: list[str] = typer.Option([], "--kill", help="Fault: SIGKILL robot I when step STEP starts, as I@STEP (repeatable)."),
     stall: list[str] = typer.Option([], "--stall", help="Fault: freeze robot I for SECONDS from step STEP, as I@STEP:SECONDS (repeatable)."),
     timeout: float = typer.Option(1800.0, "--timeout", help="Give up after this many wall-clock seconds."),
+    scenario: Optional[str] = O.ScenarioOpt,
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
@@ -373,6 +399,19 @@ def train(
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, net=NetConfig(layers=layers).to_dict())
     ImitationTrainer(cfg).run()
+
+
+@app.command()
+def scenarios() -> None:
+    """List the shipped link presets (use with --scenario NAME on sim, run, world)."""
+    from launch.options import list_scenarios
+
+    t = Table(title="link scenarios")
+    for col in ("name", "settings", "source"):
+        t.add_column(col)
+    for name, note, settings in list_scenarios():
+        t.add_row(name, ", ".join(f"{k}={v}" for k, v in settings.items()), note)
+    console.print(t)
 
 
 @maps_app.command("generate")

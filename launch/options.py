@@ -82,4 +82,51 @@ def link_config(bandwidth: Optional[str], burst: int, latency_ms: float, jitter_
         raise UsageError(str(exc)) from None
 
 
+ScenarioOpt = typer.Option(None, "--scenario", help="A TOML file of run settings, or a preset name (see `bwexplore scenarios`); flags given on the command line override it.")
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+# TOML keys (the flags' names without dashes) -> command parameter names
+SCENARIO_KEYS = {"bandwidth": "bandwidth", "burst": "burst", "latency": "latency", "jitter": "jitter", "loss": "loss",
+                 "gilbert": "gilbert", "range": "range_m", "max-message-bytes": "max_message_bytes", "queue": "queue",
+                 "robots": "robots", "planner": "planner", "threshold": "threshold", "max-steps": "max_steps",
+                 "seed": "seed", "generate": "generate", "map": "map_file", "deadline": "deadline"}
+
+
+def scenario_path(name: str) -> Path:
+    p = Path(name)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return SCENARIO_DIR / f"{name}.toml"
+
+
+def list_scenarios() -> list[tuple[str, str, dict]]:
+    """(name, source note, settings) of the shipped presets."""
+    out = []
+    for f in sorted(SCENARIO_DIR.glob("*.toml")):
+        notes = [ln.lstrip("# ").rstrip() for ln in f.read_text().splitlines() if ln.startswith("#")]
+        out.append((f.stem, " ".join(notes), load_scenario(str(f))))
+    return out
+
+
+def load_scenario(name: str) -> dict:
+    """Settings of a scenario file, keyed by command parameter name; errors name file and key."""
+    import tomllib
+
+    path = scenario_path(name)
+    if not path.exists():
+        presets = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
+        raise UsageError(f"{name}: no such scenario file or preset (presets: {presets})")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise UsageError(f"{path}: not valid TOML ({exc})") from None
+    unknown = sorted(set(data) - set(SCENARIO_KEYS))
+    if unknown:
+        raise UsageError(f"{path}: unknown setting(s) {unknown}; allowed: {', '.join(sorted(SCENARIO_KEYS))}")
+    out = {SCENARIO_KEYS[k]: v for k, v in data.items()}
+    if "map_file" in out:
+        out["map_file"] = Path(out["map_file"])
+    return out
+
+
 USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)

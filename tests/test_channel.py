@@ -74,3 +74,27 @@ def test_size_range_queue_malformed_and_spoofing():
     invariant(ch)
     assert ch.advance(10.0)[1] == [learned(0)]
     invariant(ch)
+
+
+def test_scenarios_load_and_flags_override(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from launch.options import list_scenarios, load_scenario
+
+    names = [n for n, _, _ in list_scenarios()]
+    assert {"acoustic-modem", "subt-radio", "wifi"} <= set(names)
+    for n, note, settings in list_scenarios():
+        assert "Source" in note and settings
+    assert load_scenario("subt-radio")["range_m"] == 40.0
+    out = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--max-steps", "5", "--scenario",
+                        "subt-radio", "--loss", "0.5", "--summary-json", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    ch = json.loads(out.read_text())["channel"]
+    assert ch["range_m"] == 40.0 and ch["loss"] == 0.5  # file value, and the flag winning over it
+    bad = tmp_path / "bad.toml"
+    bad.write_text("lossy = 3\n")
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--scenario", str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "lossy" in r.stderr
