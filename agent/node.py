@@ -15,12 +15,18 @@ from world.sensing import Scan
 
 
 def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], spacing_m: float = 4.0,
-              utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print) -> int:
+              utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print, recorder=None) -> int:
     """Serve robot ``robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
     conf = client_auth(Z.make_config("client", connect=connect))  # credentials from the environment
     agent: RobotAgent | None = None
     malformed = 0
+    rec = None
+    if recorder is not None:
+        from world.viz import Recorder
+
+        rec = Recorder(recorder, n, send_blueprint=False)
+        rec.close_on_signals()
     with Z.open_session(conf) as s:
         subs = [s.declare_subscriber(k, lambda smp, tag=tag: q.put((tag, smp.payload.to_bytes())))
                 for tag, k in (("scan", Z.key_scan(robot)), ("inbox", Z.key_inbox(robot)))]
@@ -45,6 +51,11 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
                         agent = RobotAgent(robot, n, lat, make_planner(planner), utility_radius_m,
                                            seed=seed * 1000 + robot)
                     agent.sense(Scan(m.window, m.origin, m.cell), m.node, m.step)
+                    if rec is not None:
+                        from agent.viz import log_robot
+
+                        log_robot(rec, agent, m.step)
+                        rec.flush()  # a robot may be SIGKILLed at any step: keep what it logged
                     s.put(Z.key_outbox(robot), agent.compose().encode())
                 elif tag == "inbox" and agent is not None:
                     step, raw = decode_inbox(data)
@@ -63,4 +74,6 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
         token.undeclare()
         for sub in subs:
             sub.undeclare()
+    if rec is not None:
+        rec.close()
     return agent.decisions if agent else 0

@@ -37,6 +37,7 @@ class RobotAgent:
         self.node_xy = self.lattice.node_xy()
         self.planner.reset(self.robot, self.n_robots, self.seed)
         self._obs: Observation | None = None
+        self.last_obs: Observation | None = None  # the graph the last decision was taken on
 
     # ------------------------------------------------------------ world -> robot
     def sense(self, scan: Scan, node: int, step: int) -> None:
@@ -89,7 +90,8 @@ class RobotAgent:
     def decide(self, inbox: list[RobotMessage]) -> int:
         t0 = time.perf_counter()
         latest = self.receive(inbox)
-        target = int(self.planner.decide(self.observe(), latest, self))
+        self.last_obs = self.observe()
+        target = int(self.planner.decide(self.last_obs, latest, self))
         self.planning_time_s += time.perf_counter() - t0
         self.decisions += 1
         return target

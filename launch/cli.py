@@ -113,6 +113,8 @@ def sim(
     summary_json: Optional[Path] = O.SummaryOpt,
     scenario: Optional[str] = O.ScenarioOpt,
     image: Optional[Path] = O.ImageOpt,
+    record: Optional[Path] = O.RecordOpt,
+    viewer: Optional[str] = O.ViewerOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     from agent.episode import Episode, EpisodeConfig
@@ -125,9 +127,20 @@ def sim(
     link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
     gmap = O.resolve_map(map_file, generate, cell_size)
     cfg = EpisodeConfig(n_robots=robots, seed=seed, world=WorldConfig(threshold=threshold, max_steps=max_steps), link=link)
+    rcfg = O.recorder_config(record, viewer)
     t0 = time.perf_counter()
     ep = Episode(gmap, lambda i: make_planner(planner), cfg)
-    summary = ep.run()
+    recorder = None
+    if rcfg is not None:
+        from tools.recording import EpisodeRecorder
+
+        recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", "planner": planner, "robots": robots, "seed": seed,
+                                               "map": str(map_file or f"generated:{generate or 0}"), **link.describe()})
+    try:
+        summary = ep.run()
+    finally:
+        if recorder is not None:
+            recorder.close()
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     summary["map"] = str(map_file) if map_file else f"generated:{generate or 0}"
     summary["drops_per_robot"] = [sum(c.dropped.values()) for c in ep.channel.counters]
@@ -250,6 +263,9 @@ def world(
     summary_json: Optional[Path] = O.SummaryOpt,
     scenario: Optional[str] = O.ScenarioOpt,
     users: Optional[Path] = typer.Option(None, "--users", help="user:password file: require authentication and enforce per-robot access control."),
+    record: Optional[Path] = O.RecordOpt,
+    viewer: Optional[str] = O.ViewerOpt,
+    recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
 ) -> None:
     """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
     from world.server import ServerConfig, serve
@@ -260,8 +276,10 @@ def world(
     gmap = O.resolve_map(map_file, generate, cell_size)
     if users is not None and not users.exists():
         raise UsageError(f"{users}: users file not found")
+    settings = {"command": "run", "robots": robots, "seed": seed, "map": str(map_file or f"generated:{generate or 0}"),
+                "threshold": threshold, "max_steps": max_steps, **link.describe()}
     scfg = ServerConfig(listen=[listen], connect=connect.split(",") if connect else None, deadline_s=deadline,
-                        users_file=users)
+                        users_file=users, recorder=O.recorder_config(record, viewer, recording_id), settings=settings)
     serve(gmap, robots, WorldConfig(threshold=threshold, max_steps=max_steps), link, seed, scfg, summary_json)
 
 
@@ -273,6 +291,9 @@ def robot(
     planner: str = typer.Option("greedy", "--planner", help="Planner name."),
     seed: int = O.SeedOpt,
     connect: str = typer.Option("tcp/127.0.0.1:7447", "--connect", help="Zenoh endpoint of the world's router (or a zenohd)."),
+    record: Optional[Path] = O.RecordOpt,
+    viewer: Optional[str] = O.ViewerOpt,
+    recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys."""
     from agent.node import run_robot
@@ -282,7 +303,7 @@ def robot(
         raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
     if not 0 <= id < robots:
         raise UsageError(f"--id must be in 0..{robots - 1}, got {id}")
-    run_robot(id, robots, planner, seed, connect.split(","))
+    run_robot(id, robots, planner, seed, connect.split(","), recorder=O.recorder_config(record, viewer, recording_id))
 
 
 @app.command()
@@ -313,6 +334,8 @@ def run(
     timeout: float = typer.Option(1800.0, "--timeout", help="Give up after this many wall-clock seconds."),
     scenario: Optional[str] = O.ScenarioOpt,
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
+    record: Optional[Path] = O.RecordOpt,
+    viewer: Optional[str] = O.ViewerOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """Launch the world server and N robot processes over Zenoh on this machine; print the summary.
@@ -344,7 +367,8 @@ def run(
     rargs = ["--planner", planner, "--seed", str(seed)]
     t0 = time.perf_counter()
     try:
-        summary = launch(wargs, robots, rargs, port, faults, timeout, secure=not insecure)
+        O.recorder_config(record, viewer)  # validate before anything starts
+        summary = launch(wargs, robots, rargs, port, faults, timeout, secure=not insecure, record=record, viewer=viewer)
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")
         raise typer.Exit(130) from None
@@ -412,6 +436,29 @@ def scenarios() -> None:
     for name, note, settings in list_scenarios():
         t.add_row(name, ", ".join(f"{k}={v}" for k, v in settings.items()), note)
     console.print(t)
+
+
+@app.command()
+@user_errors
+def render(
+    file: Path = typer.Argument(..., help="A recording written with --record."),
+    out: Path = typer.Option(Path("run.mp4"), "--out", help="Video to write: .mp4 or .gif."),
+    fps: int = typer.Option(8, "--fps", help="Frames (steps) per second."),
+) -> None:
+    """Render a recording's world view (map, explored area, trajectories) to a video, one frame per step."""
+    from tools.recording import render as render_video
+
+    if not file.exists():
+        raise UsageError(f"{file}: recording not found")
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise UsageError(f"--out {out}: use a .mp4 or .gif file name")
+    if fps < 1:
+        raise UsageError(f"--fps must be >= 1, got {fps}")
+    try:
+        n = render_video(file, out, fps)
+    except (StopIteration, KeyError, ValueError) as exc:
+        raise UsageError(f"{file}: not a bwexplore recording with a world view ({exc})") from None
+    console.print(f"wrote {n} frames to {out}")
 
 
 @maps_app.command("generate")

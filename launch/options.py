@@ -82,6 +82,23 @@ def link_config(bandwidth: Optional[str], burst: int, latency_ms: float, jitter_
         raise UsageError(str(exc)) from None
 
 
+RecordOpt = typer.Option(None, "--record", help="Write a Rerun recording (.rrd) of the run here.")
+ViewerOpt = typer.Option(None, "--viewer", help="Stream to a Rerun viewer: 'spawn' starts one locally, or give its gRPC url "
+                         "(e.g. rerun+http://HOST:9876/proxy).")
+
+
+def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id: str = "bwexplore"):
+    from world.viz import RecorderConfig
+
+    if record is None and viewer is None:
+        return None
+    if record is not None and record.suffix != ".rrd":
+        raise UsageError(f"--record {record}: the file must end in .rrd")
+    spawn = viewer == "spawn"
+    return RecorderConfig(path=str(record) if record else None, viewer_url=None if spawn else viewer, spawn=spawn,
+                          recording_id=recording_id)
+
+
 ScenarioOpt = typer.Option(None, "--scenario", help="A TOML file of run settings, or a preset name (see `bwexplore scenarios`); flags given on the command line override it.")
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"

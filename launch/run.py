@@ -57,7 +57,8 @@ class ProcessGroup:
 
 
 def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faults: Faults,
-           timeout_s: float, workdir: Path | None = None, log=print, secure: bool = True) -> dict:
+           timeout_s: float, workdir: Path | None = None, log=print, secure: bool = True,
+           record: Path | None = None, viewer: str | None = None) -> dict:
     """Run world + robots; returns the world's summary dict."""
     tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
@@ -70,6 +71,20 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
         users_file, creds = make_credentials(n, tmp)
         world_args = world_args + ["--users", str(users_file)]
 
+    # One recording per run: every process logs its own part under one shared recording id (to a
+    # viewer directly, and/or to a part file); the parts are merged into ``record`` at the end.
+    rec_id = f"bwexplore-{os.getpid()}-{int(time.time())}"
+    parts = [tmp / "world.rrd"] + [tmp / f"robot{i}.rrd" for i in range(n)]
+
+    def rec_args(k: int) -> list[str]:
+        a = ["--recording-id", rec_id] if (record or viewer) else []
+        if record:
+            a += ["--record", str(parts[k])]
+        if viewer:
+            a += ["--viewer", "spawn" if viewer == "spawn" and k == 0 else
+                  ("rerun+http://127.0.0.1:9876/proxy" if viewer == "spawn" else viewer)]
+        return a
+
     def env_for(user: str) -> dict[str, str]:
         return {ENV_USER: user, ENV_PASSWORD: creds[user]} if secure else {}
 
@@ -77,9 +92,10 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         world = group.start(py + ["world", "--listen", endpoint, "--robots", str(n), "--summary-json", str(summary_path)]
-                            + world_args, tmp / "world.log")
+                            + world_args + rec_args(0), tmp / "world.log")
         time.sleep(0.3)  # let the router bind before clients connect (they also retry)
-        robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args,
+        robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args
+                              + rec_args(i + 1),
                               tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
         watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR))
                    if (faults.kill or faults.stall) else None)
@@ -98,10 +114,18 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
                 p.wait(timeout=5)
         summary = json.loads(summary_path.read_text())
         summary["logs"] = str(tmp)
-        return summary
     finally:
-        group.stop()
+        group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
         signal.signal(signal.SIGTERM, old_term)
+    if record:
+        from tools.recording import merge, verify
+
+        merge([p for p in parts if p.exists()], record)
+        ok, msg = verify(record)
+        if not ok:
+            raise RuntimeError(f"{record}: merged recording does not verify: {msg[-300:]}")
+        summary["recording"] = str(record)
+    return summary
 
 
 def _interrupt(signum, frame) -> None:

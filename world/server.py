@@ -47,6 +47,8 @@ class ServerConfig:
     decision_window_s: float = 1.0  # simulated seconds between publishing and deciding
     lease_ms: int | None = None
     users_file: Path | None = None  # user:password dictionary: enables authentication + access control
+    recorder: object | None = None  # world.viz.RecorderConfig: log the world side to Rerun
+    settings: dict | None = None  # the run's settings, for the recording's text document
 
 
 def _robot_of(key: str) -> int:
@@ -59,6 +61,14 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
     world = World(gmap, n, wcfg, seed)
     channel = Channel(n, link, seed=seed + 7919)
     planning = [0.0] * n
+    viz = None
+    if scfg.recorder is not None:
+        from world.viz import Recorder, WorldViz
+
+        rec = Recorder(scfg.recorder, n)
+        rec.close_on_signals()
+        viz = WorldViz(rec, gmap.cell_size, n)
+        viz.static(gmap.occupied, scfg.settings or {})
     events: queue.Queue = queue.Queue()
     conf = Z.make_config("router", listen=scfg.listen, connect=scfg.connect, lease_ms=scfg.lease_ms)
     if scfg.users_file is not None:
@@ -153,6 +163,14 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
 
         s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
         send_scans()
+        link_events: list[dict] = []
+
+        def log_step() -> None:
+            if viz is not None:
+                viz.step(world.step_count, world.clock_s, world.node_xy[world.nodes], world.alive, world.explored,
+                         world.explored_rate, link_events, channel.counters)
+
+        log_step()
         wall0 = time.perf_counter()
         while not world.done:
             step = world.step_count
@@ -168,14 +186,17 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
             acts = collect(actions, parse_action)
             targets = [acts.get(i) for i in range(n)]
             world.move(targets)
-            channel.drain_events()
+            link_events = channel.drain_events()
             s.put(Z.KEY_CONTROL, msgpack.packb(["step", world.step_count]))
             if not world.done:
                 send_scans()
+            log_step()
         send_scans(done=True)
         s.put(Z.KEY_CONTROL, msgpack.packb(["done", world.step_count]))
         wall = time.perf_counter() - wall0
         live_sub.undeclare()
+    if viz is not None:
+        viz.rec.close()
     summary = world.metrics()
     c = channel.counters
     summary.update(

@@ -1,0 +1,81 @@
+"""Real Rerun recordings, checked with Rerun's own tools and read back through the SDK."""
+
+import subprocess
+import sys
+
+import cv2
+import pytest
+
+from tools.recording import read_columns, verify
+
+WORLD = ["/world/map", "/world/robots", "/world/trajectories", "/world/explored", "/world/explored_rate"]
+
+
+def bw(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def entities(table):
+    return {c.split(":")[0] for c in table.column_names if c.startswith("/")}
+
+
+@pytest.fixture(scope="module")
+def sim_recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    path, out = d / "sim.rrd", d / "s.json"
+    r = bw("sim", "--generate", "2", "--robots", "2", "--max-steps", "12", "--loss", "0.3", "--record", str(path),
+           "--summary-json", str(out))
+    assert r.returncode == 0, r.stderr
+    import json
+
+    return path, json.loads(out.read_text())
+
+
+def test_sim_recording_verifies_and_has_one_row_per_step(sim_recording):
+    path, summary = sim_recording
+    ok, msg = verify(path)
+    assert ok, msg
+    t = read_columns(path, ["/**"])
+    assert t.column("step").to_pylist() == list(range(summary["steps"] + 1))
+    found = entities(t)
+    for e in WORLD + ["/channel/links", "/channel/bytes/0", "/channel/drops", "/settings",
+                      "/robots/0/belief", "/robots/1/graph/nodes", "/robots/1/graph/edges", "/robots/0/frontiers"]:
+        assert e in found, e
+    beliefs = t.column("/robots/0/belief:Image:buffer").to_pylist()
+    assert all(b is not None for b in beliefs)  # one belief per step
+    labels = [l for row in t.column("/channel/links:LineStrips2D:labels").to_pylist() if row for l in row]
+    assert any("delivered" in l for l in labels) and any("loss" in l for l in labels)
+
+
+def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
+    path, summary = sim_recording
+    out = tmp_path / "run.mp4"
+    r = bw("render", str(path), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == summary["steps"] + 1
+    gif = tmp_path / "run.gif"
+    assert bw("render", str(path), "--out", str(gif)).returncode == 0 and gif.stat().st_size > 1000
+    bad = bw("render", str(tmp_path / "none.rrd"))
+    assert bad.returncode == 2 and "not found" in bad.stderr
+
+
+def test_distributed_recording_merges_all_processes_and_survives_a_kill(tmp_path):
+    path = tmp_path / "run.rrd"
+    r = bw("run", "--robots", "3", "--generate", "3", "--max-steps", "15", "--kill", "2@6", "--record", str(path))
+    assert r.returncode == 0, r.stderr
+    ok, msg = verify(path)
+    assert ok, msg
+    t = read_columns(path, ["/**"])
+    found = entities(t)
+    for e in WORLD + ["/robots/0/belief", "/robots/1/belief", "/robots/2/belief", "/channel/links"]:
+        assert e in found, e
+    steps = t.column("step").to_pylist()
+    assert steps[0] == 0 and steps == sorted(set(steps))
+    killed = [b is not None for b in t.column("/robots/2/belief:Image:buffer").to_pylist()]
+    assert 3 <= sum(killed) <= 8  # its rows up to the kill survived
+
+
+def test_bad_record_path_is_a_clear_error():
+    r = bw("sim", "--record", "out.txt", timeout=60)
+    assert r.returncode == 2 and ".rrd" in r.stderr

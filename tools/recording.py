@@ -1,0 +1,112 @@
+"""Recording an in-process episode to Rerun, reading recordings back, and rendering videos."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from agent.viz import log_robot
+from world.viz import Recorder, RecorderConfig, WorldViz, robot_colour
+
+
+class EpisodeRecorder:
+    """Hooks an Episode: logs step 0 now and every step after (world, channel, every robot)."""
+
+    def __init__(self, cfg: RecorderConfig, episode, settings: dict):
+        self.rec = Recorder(cfg, episode.config.n_robots)
+        self.rec.close_on_signals()
+        w = episode.world
+        self.wviz = WorldViz(self.rec, w.gmap.cell_size, w.n_robots)
+        self.wviz.static(w.gmap.occupied, settings)
+        episode.on_step = lambda ep, rec: self.log(ep, ep.history[-1].channel_events)
+        self.log(episode, [])
+
+    def log(self, ep, events: list[dict]) -> None:
+        w = ep.world
+        self.wviz.step(w.step_count, w.clock_s, w.node_xy[w.nodes], w.alive, w.explored, w.explored_rate, events,
+                       ep.channel.counters)
+        for r in ep.robots:
+            if w.alive[r.robot]:
+                log_robot(self.rec, r, w.step_count, w.clock_s)
+
+    def close(self) -> None:
+        self.rec.close()
+
+
+def rerun_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    import os
+
+    return subprocess.run(["rerun", *args], capture_output=True, text=True, timeout=timeout,
+                          env=os.environ | {"CI": os.environ.get("CI", "1")})
+
+
+def verify(path: str | Path) -> tuple[bool, str]:
+    r = rerun_cli("rrd", "verify", str(path))
+    return r.returncode == 0, (r.stdout + r.stderr).strip()
+
+
+def merge(parts: list[Path], out: Path) -> None:
+    r = rerun_cli("rrd", "merge", "--continue-on-error", *map(str, parts), "-o", str(out))
+    if r.returncode != 0:
+        raise RuntimeError(f"rerun rrd merge failed: {r.stderr.strip()[-300:]}")
+
+
+def read_columns(path: str | Path, entities: list[str], index: str = "step"):
+    """Rows (pyarrow Table) of the given entity paths, one row per ``index`` value."""
+    import rerun as rr
+
+    with rr.server.Server(datasets={"run": [str(path)]}) as srv:
+        ds = rr.catalog.CatalogClient(srv.url()).get_dataset("run")
+        return ds.filter_contents(entities).reader(index=index).to_arrow_table()
+
+
+def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> int:
+    """Draw a recording's world view (map, explored area, trajectories, robots) to MP4 or GIF.
+
+    Returns the number of frames (one per step)."""
+    table = read_columns(path, ["/world/**"])
+    cols = table.column_names
+    steps = table.column("step").to_pylist()
+    map_col = next(c for c in cols if c.startswith("/world/map:") and "buffer" in c)
+    fmt_col = next(c for c in cols if c.startswith("/world/map:") and "format" in c)
+    pos_col = next(c for c in cols if c.startswith("/world/robots:") and c.endswith(":positions"))
+    first = next(v for v in table.column(map_col).to_pylist() if v)
+    fmt = next(v for v in table.column(fmt_col).to_pylist() if v)[0]
+    h, w = fmt["height"], fmt["width"]
+    base = np.frombuffer(bytes(first[0]), np.uint8).reshape(h, w, -1)
+    base = np.repeat(base, 3, axis=2) if base.shape[2] == 1 else base.copy()
+    base = cv2.resize(base, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    positions = table.column(pos_col).to_pylist()
+    n = max(len(p) for p in positions if p)
+    trails: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    frames = []
+    for k, step in enumerate(steps):
+        img = base.copy()
+        for i in range(n):
+            if positions[k]:
+                x, y = positions[k][i]
+                trails[i].append((int(x * scale), int(y * scale)))
+            col = tuple(int(t) for t in robot_colour(i))
+            if len(trails[i]) > 1:
+                cv2.polylines(img, [np.array(trails[i], np.int32).reshape(-1, 1, 2)], False, col, 2, cv2.LINE_AA)
+            if trails[i]:
+                cv2.circle(img, trails[i][-1], 3 * scale, col, -1, cv2.LINE_AA)
+        cv2.putText(img, f"step {step}", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (200, 30, 30), 2, cv2.LINE_AA)
+        frames.append(img)
+    out = Path(out)
+    if out.suffix.lower() == ".gif":
+        from PIL import Image
+
+        ims = [Image.fromarray(f) for f in frames]
+        ims[0].save(out, save_all=True, append_images=ims[1:], duration=int(1000 / fps), loop=0)
+    else:
+        vw = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (frames[0].shape[1], frames[0].shape[0]))
+        if not vw.isOpened():
+            raise RuntimeError(f"{out}: opencv cannot write this video format; use .mp4 or .gif")
+        for f in frames:
+            vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+        vw.release()
+    return len(frames)
