@@ -400,8 +400,12 @@ def train(
     seed: int = O.SeedOpt,
     ship: Optional[Path] = typer.Option(None, "--ship", help="Copy the best policy to this file (e.g. agent/checkpoints/learned.pt)."),
     layers: int = typer.Option(6, "--layers", help="Encoder layers (paper: 6)."),
+    mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert) or sac (fine-tune with the privileged critic)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="sac: policy checkpoint to start from (e.g. runs/train/best.pt)."),
+    updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
 ) -> None:
-    """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger); resumable."""
+    """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger), then
+    optionally SAC with a privileged critic. Resumable: rerun the same command to continue."""
     from agent.networks import NetConfig
     from agent.training.imitation import ImitationConfig, ImitationTrainer
 
@@ -418,6 +422,18 @@ def train(
         raise UsageError("--robots, --iterations, --epochs and --batch-teams must be >= 1")
     if maps is not None and not any(maps.glob("*.png")):
         raise UsageError(f"{maps}: no .png maps in it")
+    if mode == "sac":
+        from agent.training.sac import SACConfig, train_sac
+
+        if init is not None and not init.exists():
+            raise UsageError(f"--init {init}: checkpoint not found")
+        train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
+                            robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
+                            detach_messages=detach_messages, workers=workers, ray_address=address,
+                            net=NetConfig(layers=layers).to_dict()))
+        return
+    if mode != "imitation":
+        raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
     cfg = ImitationConfig(out=str(out), maps=str(maps) if maps else None, robots=robots, seed=seed, iterations=iterations,
                           episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,

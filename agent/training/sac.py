@@ -1,0 +1,320 @@
+"""Discrete soft actor-critic with a privileged critic (DESIGN.md s.3), fine-tuning the policy.
+
+Actor: the communicating policy on each robot's own-belief graph (parameter sharing across
+robots; messages recomputed from the team mates' stored observations, so the actor's gradient
+reaches the message layer). Critics: two Q-networks and their targets on the ground-truth graph
+(the same lattice built on the true map, utility = unexplored true free area), no communication.
+Temperature alpha is learned towards a target entropy. Rewards are the paper's (agent.reward).
+Rollouts run on Ray actors with the latest weights; the learner samples team transitions.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from agent.networks import GraphBatch, NetConfig, PolicyNet, QNet, collate, team_messages
+
+TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
+
+
+@dataclass
+class SACConfig:
+    out: str = "runs/sac"
+    init: str | None = None  # a policy checkpoint to start from (e.g. the imitation best.pt)
+    maps: str | None = None
+    robots: int = 4
+    seed: int = 0
+    updates: int = 200
+    episodes_per_round: int = 4
+    updates_per_round: int = 20
+    batch_teams: int = 16
+    lr: float = 1e-5  # the paper's
+    gamma: float = 1.0  # the paper's (episodes are finite)
+    tau: float = 0.005
+    replay: int = 20000
+    start_after: int = 200  # team steps in replay before updates start
+    target_entropy_ratio: float = 0.3
+    detach_messages: bool = False
+    workers: int = 2
+    ray_address: str | None = None
+    max_steps: int = 128
+    net: dict = field(default_factory=lambda: NetConfig().to_dict())
+
+
+# ------------------------------------------------------------------------------ data
+def truth_item(world, robot: int, student_action_nodes: np.ndarray) -> tuple:
+    """The critic's view of robot ``robot``: the ground-truth graph around it, as (features,
+    neighbours, current) plus the truth indices of the student's action slots."""
+    from agent.graph import InformativeGraph
+
+    t = world.truth
+    g = InformativeGraph.__new__(InformativeGraph)  # same observation builder, true-map arrays
+    g.lattice, g.node_cells, g.node_xy, g.neighbours = world.lattice, world.node_cells, world.node_xy, t.neighbours
+    g.edges, g.node_free = t.edges, t.node_free
+    g.utility = t.utility(world.explored) / TRUTH_UTILITY_DIVISOR
+    others = {j: world.nodes[j] for j in range(world.n_robots) if j != robot and world.alive[j]}
+    obs = g.observe(robot, world.step_count, world.nodes[robot], others)
+    index = {int(n): k for k, n in enumerate(obs.node_ids) if n >= 0}
+    slots = np.array([index.get(int(n), obs.current) for n in student_action_nodes], np.int64)
+    return obs.features, obs.neighbours.astype(np.int16), obs.current, slots
+
+
+def collate_truth(items: list[tuple], n_slots: int) -> GraphBatch:
+    g = collate([(f, nb.astype(np.int64), c) for f, nb, c, _ in items])
+    slots = torch.zeros(len(items), n_slots, dtype=torch.long)
+    mask = torch.zeros(len(items), n_slots, dtype=torch.bool)
+    for k, (_, _, _, s) in enumerate(items):
+        slots[k, : len(s)] = torch.from_numpy(s)
+        mask[k, : len(s)] = True
+    g.slots, g.slot_mask = slots, mask
+    return g
+
+
+def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tuple[list[dict], dict]:
+    """One episode with the sampling policy; returns team transitions and a summary."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners.learned import LearnedPlanner
+    from agent.reward import RewardConfig, step_rewards
+    from agent.training.imitation import ImitationConfig, _map_for
+    from world.world import WorldConfig
+
+    gmap = _map_for(ImitationConfig(maps=cfg.maps), map_index)
+    ep = Episode(gmap, lambda i: LearnedPlanner(net, sample=True),
+                 EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
+    w, rcfg = ep.world, RewardConfig()
+    prev_moves = np.zeros((cfg.robots, 2))
+    out: list[dict] = []
+    pending: dict | None = None
+    while not ep.done:
+        inboxes = ep.exchange()
+        alive = sorted(inboxes)
+        s_items, t_items, actions, targets = [], [], [], [None] * cfg.robots
+        for i in alive:
+            r = ep.robots[i]
+            latest = r.receive(inboxes[i])
+            obs = r.observe()
+            node = int(r.planner.decide(obs, latest, r))
+            acts = obs.action_nodes()
+            slot = int(np.flatnonzero(obs.node_ids[acts] == node)[0])
+            s_items.append((obs.features, obs.neighbours.astype(np.int16), obs.current))
+            t_items.append(truth_item(w, i, obs.node_ids[acts]))
+            actions.append(slot)
+            targets[i] = node
+        if pending is not None:  # the previous transition's next state is this state
+            pending["next_student"], pending["next_truth"] = s_items, t_items
+            out.append(pending)
+        before = int(w.explored.sum())
+        start = w.node_xy[w.nodes].copy()
+        util = w.truth.utility(w.explored)
+        ep.advance(targets)
+        moves = w.node_xy[w.nodes] - start
+        rew = step_rewards(rcfg, util[np.array(w.nodes)], prev_moves, moves, int(w.explored.sum()) - before, w.success)
+        prev_moves = moves
+        pending = {"student": s_items, "truth": t_items, "action": actions, "reward": [float(rew[i]) for i in alive],
+                   "done": bool(w.done)}
+    if pending is not None:
+        pending["next_student"], pending["next_truth"] = pending["student"], pending["truth"]
+        out.append(pending)
+    s = ep.summary()
+    return out, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"],
+                 "return": float(sum(np.mean(t["reward"]) for t in out))}
+
+
+class SACWorker:
+    def __init__(self, cfg_dict: dict):
+        torch.set_num_threads(1)
+        self.cfg = SACConfig(**cfg_dict)
+        self.net = PolicyNet(NetConfig(**self.cfg.net)).eval()
+
+    def set_weights(self, state: dict) -> None:
+        self.net.load_state_dict(state)
+
+    def collect(self, jobs: list[tuple[int, int]]) -> list[tuple[list[dict], dict]]:
+        return [sac_rollout(self.net, self.cfg, m, s) for m, s in jobs]
+
+
+# ------------------------------------------------------------------------------ learner
+class SACLearner:
+    def __init__(self, cfg: SACConfig):
+        self.cfg = cfg
+        c = NetConfig(**cfg.net)
+        self.actor = PolicyNet(c)
+        if cfg.init:
+            blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
+            self.actor.load_state_dict(blob["policy"])
+        self.q1, self.q2 = QNet(c), QNet(c)
+        self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.log_alpha = torch.zeros((), requires_grad=True)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.lr)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
+
+    def _batch(self, teams: list[dict], which: str):
+        s_items, t_items, team = [], [], []
+        for k, tr in enumerate(teams):
+            key_s, key_t = ("student", "truth") if which == "now" else ("next_student", "next_truth")
+            for s, t in zip(tr[key_s], tr[key_t]):
+                s_items.append((s[0], s[1].astype(np.int64), s[2]))
+                t_items.append(t)
+                team.append(k)
+        g = collate(s_items)
+        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team)
+
+    def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool) -> torch.Tensor:
+        h, mu = self.actor.encode(g)
+        rec, mask = team_messages(mu.detach() if detach else mu, team)
+        return self.actor.decide(g, h, mu, rec, mask)
+
+    def _critic_terms(self, teams: list[dict]):
+        """Q(s, a) of both critics and the soft Bellman target y (no gradient through y)."""
+        g, gt, team = self._batch(teams, "now")
+        g2, gt2, team2 = self._batch(teams, "next")
+        a = torch.tensor([x for tr in teams for x in tr["action"]])
+        r = torch.tensor([x for tr in teams for x in tr["reward"]], dtype=torch.float32)
+        d = torch.tensor([float(tr["done"]) for tr in teams for _ in tr["action"]])
+        with torch.no_grad():
+            alpha = self.log_alpha.exp()
+            logp2 = self._policy(g2, team2, True)
+            qt = torch.min(self.q1_t(gt2), self.q2_t(gt2))
+            v2 = (logp2.exp() * (qt - alpha * torch.nan_to_num(logp2, neginf=0.0))).sum(-1)
+            y = r + self.cfg.gamma * (1 - d) * v2
+        q1 = self.q1(gt).gather(1, a[:, None]).squeeze(1)
+        q2 = self.q2(gt).gather(1, a[:, None]).squeeze(1)
+        return q1, q2, y, (g, gt, team)
+
+    def update(self, teams: list[dict]) -> dict:
+        cfg = self.cfg
+        q1, q2, y, (g, gt, team) = self._critic_terms(teams)
+        loss_q = F.mse_loss(q1, y) + F.mse_loss(q2, y)
+        self.opt_q.zero_grad()
+        loss_q.backward()
+        self.opt_q.step()
+        alpha = self.log_alpha.exp().detach()
+        logp = self._policy(g, team, cfg.detach_messages)
+        p = logp.exp()
+        with torch.no_grad():
+            qmin = torch.min(self.q1(gt), self.q2(gt))
+        lp0 = torch.nan_to_num(logp, neginf=0.0)  # masked slots have p = 0
+        loss_pi = (p * (alpha * lp0 - qmin)).sum(-1).mean()
+        self.opt_actor.zero_grad()
+        loss_pi.backward()
+        self.opt_actor.step()
+        entropy = -(p * lp0).sum(-1).detach()
+        target = cfg.target_entropy_ratio * torch.log(g.slot_mask.sum(-1).float().clamp(min=2))
+        loss_alpha = -(self.log_alpha * (target - entropy).mean())  # alpha grows when entropy is below target
+        self.opt_alpha.zero_grad()
+        loss_alpha.backward()
+        self.opt_alpha.step()
+        with torch.no_grad():
+            for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t)):
+                for p_, pt in zip(net.parameters(), tgt.parameters()):
+                    pt.mul_(1 - cfg.tau).add_(cfg.tau * p_)
+        return {"loss_q": loss_q.item(), "loss_pi": loss_pi.item(), "alpha": float(alpha), "entropy": float(entropy.mean())}
+
+    def critic_loss(self, teams: list[dict]) -> float:
+        """Critic loss on a batch without updating (for tests and logging)."""
+        with torch.no_grad():
+            q1, q2, y, _ = self._critic_terms(teams)
+            return float(F.mse_loss(q1, y) + F.mse_loss(q2, y))
+
+    def state(self) -> dict:
+        return {"policy": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
+                "q1_t": self.q1_t.state_dict(), "q2_t": self.q2_t.state_dict(), "log_alpha": self.log_alpha.detach(),
+                "opt_actor": self.opt_actor.state_dict(), "opt_q": self.opt_q.state_dict(),
+                "opt_alpha": self.opt_alpha.state_dict(), "net_config": self.cfg.net}
+
+    def load(self, blob: dict) -> None:
+        for k in ("q1", "q2", "q1_t", "q2_t"):
+            getattr(self, k).load_state_dict(blob[k])
+        self.actor.load_state_dict(blob["policy"])
+        with torch.no_grad():
+            self.log_alpha.copy_(blob["log_alpha"])
+        for k in ("opt_actor", "opt_q", "opt_alpha"):
+            getattr(self, k).load_state_dict(blob[k])
+
+
+def train_sac(cfg: SACConfig) -> None:
+    """Rounds of: rollouts on Ray actors with the latest policy -> replay -> SAC updates."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    learner = SACLearner(cfg)
+    done_updates, replay = 0, []
+    ck = out / "ckpt.pt"
+    if ck.exists():
+        blob = torch.load(ck, map_location="cpu", weights_only=False)
+        learner.load(blob)
+        done_updates = blob["updates"]
+        replay = torch.load(out / "replay.pt", weights_only=False) if (out / "replay.pt").exists() else []
+        print(f"resumed after {done_updates} updates, replay {len(replay)}")
+    if cfg.workers > 0:
+        import ray
+
+        if not ray.is_initialized():
+            ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers,
+                     include_dashboard=False, log_to_driver=False, configure_logging=False)
+        workers = [ray.remote(num_cpus=1)(SACWorker).remote(asdict(cfg)) for _ in range(cfg.workers)]
+    else:
+        workers = [SACWorker(asdict(cfg))]
+    bar = tqdm(total=cfg.updates, initial=done_updates, desc="SAC updates", unit="upd")
+    round_ = done_updates // max(cfg.updates_per_round, 1)
+    while done_updates < cfg.updates:
+        t0 = time.time()
+        state = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+        jobs = [(int(rng.integers(0, 1 << 30)), 500_000 + 1000 * round_ + k) for k in range(cfg.episodes_per_round)]
+        if cfg.workers > 0:
+            import ray
+
+            ref = ray.put(state)
+            ray.get([w.set_weights.remote(ref) for w in workers])
+            res = sum(ray.get([w.collect.remote(jobs[k::len(workers)]) for k, w in enumerate(workers)]), [])
+        else:
+            workers[0].set_weights(state)
+            res = workers[0].collect(jobs)
+        env_steps = sum(e["steps"] for _, e in res) * cfg.robots
+        for trans, _ in res:
+            replay += trans
+        replay = replay[-cfg.replay:]
+        t_roll = time.time() - t0
+        stats = []
+        t1 = time.time()
+        if len(replay) >= cfg.start_after:
+            for _ in range(cfg.updates_per_round):
+                idx = rng.choice(len(replay), cfg.batch_teams, replace=False)
+                stats.append(learner.update([replay[i] for i in idx]))
+                done_updates += 1
+                bar.update()
+        t_upd = time.time() - t1
+        row = {"round": round_, "updates": done_updates, "replay": len(replay),
+               "env_steps_per_s": env_steps / max(t_roll, 1e-9), "updates_per_s": len(stats) / max(t_upd, 1e-9),
+               "rollout_success": float(np.mean([e["success"] for _, e in res])),
+               "rollout_D": float(np.mean([e["D"] for _, e in res])),
+               "rollout_return": float(np.mean([e["return"] for _, e in res]))}
+        if stats:
+            row |= {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+        new = not (out / "metrics.csv").exists()
+        with open(out / "metrics.csv", "a", newline="") as f:
+            wcsv = csv.DictWriter(f, list(row))
+            if new:
+                wcsv.writeheader()
+            wcsv.writerow(row)
+        tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+        blob = learner.state() | {"updates": done_updates, "config": asdict(cfg)}
+        torch.save(blob, out / "ckpt.pt.tmp")
+        (out / "ckpt.pt.tmp").replace(ck)
+        torch.save({"policy": learner.actor.state_dict(), "net_config": cfg.net,
+                    "trained": {"method": "SAC fine-tune", "updates": done_updates}}, out / "policy.pt")
+        torch.save(replay, out / "replay.pt")
+        round_ += 1
+    bar.close()

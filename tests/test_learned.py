@@ -1,0 +1,167 @@
+"""The learned planner's networks, messages, imitation data, SAC updates, checkpoints, Ray rollouts."""
+
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+import torch
+
+from agent.episode import Episode, EpisodeConfig
+from agent.networks import NetConfig, PolicyNet, collate, obs_item, team_messages
+from agent.planners.greedy import GreedyPlanner
+from agent.planners.learned import LearnedPlanner, load_policy
+from comms.schema import LEARNED_BYTES, RobotMessage, decode_message
+from world.world import WorldConfig
+
+SMALL = NetConfig(layers=2)
+
+
+@pytest.fixture(scope="module")
+def observations(dungeon):
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=8)))
+    obs = []
+    for _ in range(6):
+        ep.step()
+        obs += [r.observe() for r in ep.robots]
+    return obs
+
+
+def test_masks_never_choose_padding_or_non_neighbours(observations):
+    torch.manual_seed(0)
+    net = PolicyNet(SMALL)
+    g = collate([obs_item(o) for o in observations])
+    assert g.feats.shape[1] == max(o.n_nodes for o in observations)  # padded to the batch's largest graph
+    h, mu = net.encode(g)
+    logp = net.decide(g, h, mu, torch.zeros(len(observations), 0, 64), torch.zeros(len(observations), 0, dtype=torch.bool))
+    p = logp.exp()
+    assert torch.allclose(p.sum(-1), torch.ones(len(observations)), atol=1e-5)
+    assert (p[~g.slot_mask] == 0).all()
+    for k, o in enumerate(observations):
+        assert g.slot_mask[k].sum() == len(o.action_nodes())
+
+
+def test_padding_does_not_change_outputs(observations):
+    torch.manual_seed(1)
+    net = PolicyNet(SMALL).eval()
+    small = min(observations, key=lambda o: o.n_nodes)
+    big = max(observations, key=lambda o: o.n_nodes)
+    alone = collate([obs_item(small)])
+    padded = collate([obs_item(small), obs_item(big)])
+    with torch.no_grad():
+        _, mu_a = net.encode(alone)
+        _, mu_p = net.encode(padded)
+    assert torch.allclose(mu_a[0], mu_p[0], atol=1e-5)
+
+
+def test_message_is_exactly_64_float32_on_the_wire(observations):
+    net = PolicyNet(SMALL).eval()
+    with torch.no_grad():
+        _, mu = net.encode(collate([obs_item(observations[0])]))
+    m = RobotMessage.learned(0, 3, 1.0, 2.0, 5, mu[0].numpy())
+    assert len(m.payload) == LEARNED_BYTES == 256
+    back = decode_message(m.encode())
+    assert np.array_equal(back.vector(), mu[0].numpy())
+
+
+def test_permutation_invariance_and_zero_messages(observations):
+    torch.manual_seed(2)
+    net = PolicyNet(SMALL).eval()
+    g = collate([obs_item(observations[0])])
+    with torch.no_grad():
+        h, mu = net.encode(g)
+        msgs = torch.randn(1, 3, 64)
+        ones = torch.ones(1, 3, dtype=torch.bool)
+        a = net.decide(g, h, mu, msgs, ones)
+        b = net.decide(g, h, mu, msgs[:, [2, 0, 1]], ones)
+        none = net.decide(g, h, mu, torch.zeros(1, 0, 64), torch.zeros(1, 0, dtype=torch.bool))
+        all_masked = net.decide(g, h, mu, msgs, torch.zeros(1, 3, dtype=torch.bool))
+    assert torch.allclose(a, b, atol=1e-5)
+    assert torch.isfinite(none[g.slot_mask]).all()
+    assert torch.allclose(none, all_masked, atol=1e-6)  # every message lost == alone
+    assert not torch.allclose(a, none)  # messages do matter
+
+
+def test_team_messages_route_and_gradients_reach_senders(observations):
+    net = PolicyNet(SMALL)
+    items = [obs_item(o) for o in observations[:6]]
+    g = collate(items)
+    team = torch.tensor([0, 0, 0, 1, 1, 1])
+    h, mu = net.encode(g)
+    rec, mask = team_messages(mu, team)
+    assert rec.shape == (6, 2, 64) and mask.all()
+    assert torch.allclose(rec[0], mu[[1, 2]])
+    logp = net.decide(g, h, mu, rec, mask)
+    logp[0, 0].backward()  # robot 0's decision ...
+    grads = net.msg_proj.weight.grad
+    assert grads is not None and grads.abs().sum() > 0  # ... trains the message layer through robots 1, 2
+
+
+def test_checkpoint_round_trip_and_planner(tmp_path, dungeon):
+    net = PolicyNet(SMALL)
+    path = tmp_path / "p.pt"
+    torch.save({"policy": net.state_dict(), "net_config": SMALL.to_dict()}, path)
+    back = load_policy(path)
+    for (k, v), (_, w) in zip(net.state_dict().items(), back.state_dict().items()):
+        assert torch.equal(v, w), k
+    ep = Episode(dungeon, lambda i: LearnedPlanner(back), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=5)))
+    s = ep.run()
+    one = len(RobotMessage.learned(0, 0, 0.0, 0.0, 0, np.zeros(64)).encode())
+    assert s["steps"] == 5
+    assert all(abs(b - 5 * one) <= 5 * 8 for b in s["upload_bytes"])  # 256-byte vector + small header
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"nope")
+    from agent.planners import CheckpointError
+
+    with pytest.raises(CheckpointError):
+        load_policy(bad)
+
+
+def test_imitation_labels_follow_the_expert_and_train(dungeon):
+    from agent.training.imitation import ImitationConfig, batch_loss, rollout
+
+    cfg = ImitationConfig(robots=3, max_steps=30, net=SMALL.to_dict())
+    samples, info = rollout(None, cfg, 3, 1, 1.0)
+    assert info["steps"] == len(samples) and len(samples) > 3
+    for s in samples:
+        for nb, c, y in zip(s["neigh"], s["current"], s["label"]):
+            assert 0 <= y < (nb[c] >= 0).sum()
+    torch.manual_seed(0)
+    net = PolicyNet(SMALL)
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    rng = np.random.default_rng(0)
+    first = batch_loss(net, samples[:8], False, 0.0, rng)[0].item()
+    for _ in range(25):
+        loss, _ = batch_loss(net, samples[:8], False, 0.0, rng)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.5 * first
+
+
+def test_sac_updates_reduce_critic_loss():
+    from agent.training.sac import SACConfig, SACLearner, SACWorker
+
+    cfg = SACConfig(robots=2, max_steps=8, lr=3e-4, net=SMALL.to_dict(), workers=0)
+    trans, info = SACWorker(asdict(cfg)).collect([(0, 1)])[0]
+    assert len(trans) == info["steps"]
+    torch.manual_seed(0)
+    learner = SACLearner(cfg)
+    before = learner.critic_loss(trans)
+    for _ in range(30):
+        learner.update(trans)
+    assert learner.critic_loss(trans) < 0.5 * before
+
+
+def test_tiny_ray_rollout():
+    ray = pytest.importorskip("ray")
+    from agent.training.imitation import ImitationConfig, RolloutWorker
+
+    cfg = ImitationConfig(robots=2, max_steps=6, net=SMALL.to_dict())
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        w = ray.remote(num_cpus=1)(RolloutWorker).remote(asdict(cfg))
+        ray.get(w.set_weights.remote(PolicyNet(SMALL).state_dict()))
+        (samples, info), = ray.get(w.collect.remote([(5, 2, 0.5, True)], True))
+        assert info["steps"] == len(samples) <= 6 and len(samples[0]["label"]) == 2
+    finally:
+        ray.shutdown()
