@@ -30,6 +30,16 @@ class TeamExpert:
         new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
         self.graph.update(new, self.union.merge(new))
 
+    @staticmethod
+    def _dist_matrix(obs: Observation, n_real: int, sources: list[int]) -> np.ndarray:
+        """Graph distances (m) from each source to every real node of an observation."""
+        rows = np.repeat(np.arange(n_real), obs.neighbours.shape[1])
+        cols = obs.neighbours[:n_real].ravel()
+        ok = (cols >= 0) & (cols != rows)
+        w = np.linalg.norm(obs.xy[rows[ok]] - obs.xy[cols[ok]], axis=1)
+        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+        return np.atleast_2d(dijkstra(mat, directed=False, indices=sources))
+
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
         """robot -> label slot (index into the robot's own action list)."""
         self.visited.update(robot_nodes.values())
@@ -39,15 +49,20 @@ class TeamExpert:
         index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
         out: dict[int, int] = {}
         targets = {r: index[t] for r, t in plan.first.items() if t in index}
-        if targets:
+        # a robot the min-max routes leave idle (more robots than viewpoints) still heads for the
+        # nearest viewpoint: "stay" would teach the student to stop while work remains
+        vps = [index[v] for v in plan.viewpoints if v in index]
+        idle = [r for r in robot_nodes if r not in targets and robot_nodes[r] in index]
+        if vps and idle:
             n_real = len(index)
-            rows = np.repeat(np.arange(n_real), obs_u.neighbours.shape[1])
-            cols = obs_u.neighbours[:n_real].ravel()
-            ok = (cols >= 0) & (cols != rows)
-            w = np.linalg.norm(obs_u.xy[rows[ok]] - obs_u.xy[cols[ok]], axis=1)
-            mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+            d_all = self._dist_matrix(obs_u, n_real, [index[robot_nodes[r]] for r in idle])
+            for k, r in enumerate(idle):
+                best = min(vps, key=lambda v: (d_all[k][v], v))
+                if np.isfinite(d_all[k][best]):
+                    targets[r] = best
+        if targets:
             robots = sorted(targets)
-            dist = dijkstra(mat, directed=False, indices=[targets[r] for r in robots])
+            dist = self._dist_matrix(obs_u, len(index), [targets[r] for r in robots])
             dist_to = {r: dist[k] for k, r in enumerate(robots)}
         xy = self.lattice.node_xy()
         for r, obs in student_obs.items():

@@ -392,6 +392,7 @@ def train(
     betas: str = typer.Option("1,0.5,0.3,0.2,0.1,0", "--betas", help="Probability the expert drives, per iteration (the last repeats)."),
     epochs: int = typer.Option(3, "--epochs", help="Passes over the aggregated data after each collection."),
     batch_teams: int = typer.Option(16, "--batch-teams", help="Team steps per batch (x robots graphs)."),
+    batches_per_iter: Optional[int] = typer.Option(None, "--batches-per-iter", help="Cap on gradient updates per DAgger iteration."),
     lr: float = typer.Option(3e-4, "--lr", help="Adam learning rate."),
     detach_messages: bool = typer.Option(False, "--detach-messages", help="Stop gradients at the messages (the original code's choice)."),
     link_drop: float = typer.Option(0.2, "--link-drop", help="Training-time probability of dropping a team mate's message, in [0, 1)."),
@@ -436,6 +437,7 @@ def train(
         raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
     cfg = ImitationConfig(out=str(out), maps=str(maps) if maps else None, robots=robots, seed=seed, iterations=iterations,
                           episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
+                          batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, net=NetConfig(layers=layers).to_dict())
     ImitationTrainer(cfg).run()

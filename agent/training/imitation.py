@@ -37,6 +37,7 @@ class ImitationConfig:
     episodes_per_iter: tuple[int, ...] = (120, 60, 60, 60)
     betas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # probability the expert drives, per iteration
     epochs_per_iter: int = 3
+    batches_per_iter: int | None = None  # cap on updates per iteration (data keeps growing)
     batch_teams: int = 16  # team steps per batch (x robots graphs)
     lr: float = 3e-4
     detach_messages: bool = False
@@ -102,7 +103,8 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                 targets[i] = int(r.planner.decide(obs[i], latest[i], r))
         ep.advance(targets)
     s = ep.summary()
-    return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index}
+    return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index,
+                     "explored": s["explored_rate"]}
 
 
 class RolloutWorker:
@@ -232,10 +234,15 @@ class ImitationTrainer:
     def train_epochs(self) -> dict:
         self.net.train()
         losses, accs, t0, n = [], [], time.time(), 0
-        for _ in range(self.cfg.epochs_per_iter):
+        bt = self.cfg.batch_teams
+        per_epoch = len(self.data) // bt
+        total = per_epoch * self.cfg.epochs_per_iter
+        if self.cfg.batches_per_iter:
+            total = min(total, self.cfg.batches_per_iter)
+        bar = tqdm(total=total, desc="train", unit="batch", leave=False)
+        while len(losses) < total:
             order = self.rng.permutation(len(self.data))
-            bt = self.cfg.batch_teams
-            for k in tqdm(range(0, len(order) - bt + 1, bt), desc="train", unit="batch", leave=False):
+            for k in range(0, min(len(order) - bt + 1, (total - len(losses)) * bt), bt):
                 loss, acc = batch_loss(self.net, [self.data[j] for j in order[k:k + bt]], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng)
                 self.opt.zero_grad()
@@ -245,6 +252,8 @@ class ImitationTrainer:
                 losses.append(loss.item())
                 accs.append(acc)
                 n += bt * self.cfg.robots
+                bar.update()
+        bar.close()
         self.net.eval()
         dt = time.time() - t0
         return {"loss": float(np.mean(losses[-200:])) if losses else float("nan"),
@@ -255,6 +264,7 @@ class ImitationTrainer:
         jobs = [(10_000 + k, 7 + k, 0.0, False) for k in range(self.cfg.eval_maps)]
         res = [r for _, r in self._map(jobs, use_student=True)]
         return {"eval_success": float(np.mean([r["success"] for r in res])),
+                "eval_explored": float(np.mean([r["explored"] for r in res])),
                 "eval_D": float(np.mean([r["D"] for r in res]))}
 
     def run(self) -> None:
@@ -267,14 +277,14 @@ class ImitationTrainer:
             row |= self.evaluate()
             row["team_steps_total"] = len(self.data)
             row["wall_s"] = round(self.wall_before + time.time() - self.t_start, 1)
-            score = (row["eval_success"], -row["eval_D"])
+            score = (row["eval_success"], round(row["eval_explored"], 2), -row["eval_D"])
             improved = self.best is None or score > self.best
             if improved:
                 self.best = score
                 torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,
                             "trained": {"method": "BC+DAgger from the mTSP expert", "iteration": it,
                                         "team_steps": len(self.data), "wall_s": row["wall_s"],
-                                        "eval": {k: row[k] for k in ("eval_success", "eval_D")}}},
+                                        "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}}},
                            self.out / "best.pt")
                 if self.cfg.ship_to:
                     shutil.copy(self.out / "best.pt", self.cfg.ship_to)
