@@ -152,3 +152,16 @@ def test_ctrl_c_leaves_no_orphans():
     p.communicate(timeout=30)
     time.sleep(0.5)
     assert not [l for l in children_of(p.pid) if f" {p.pid} " in l or "launch.cli world" in l or "launch.cli robot" in l]
+
+
+def test_bandwidth_cap_holds_back_maps_but_not_small_messages(tmp_path):
+    res = {}
+    for planner in ("mtsp", "frontier"):
+        out = tmp_path / f"{planner}.json"
+        r = bw("run", "--robots", "3", "--planner", planner, "--generate", "6", "--max-steps", "8",
+               "--bandwidth", "9.6kbps", "--queue", "2", "--summary-json", str(out))
+        assert r.returncode == 0, r.stderr
+        res[planner] = json.loads(out.read_text())["messages"]
+    m, f = res["mtsp"], res["frontier"]
+    assert m["delivered"] < 0.5 * m["sent"] and m["dropped"]["queue"] + m["in_flight"] > 0  # 62.5 kB maps: 52 s each
+    assert f["delivered"] == f["sent"] and f["in_flight"] == 0

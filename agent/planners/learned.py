@@ -42,6 +42,8 @@ def shared_policy(path: str | Path | None = None) -> PolicyNet:
     """One loaded network per process, shared by every robot planner in it (weights are read-only)."""
     key = str(path or DEFAULT_CHECKPOINT)
     if key not in _CACHE:
+        # one decision is a small graph: extra intra-op threads only fight the other robots' processes
+        torch.set_num_threads(1)
         _CACHE[key] = load_policy(path)
     return _CACHE[key]
 
