@@ -141,13 +141,28 @@ def _gather_nodes(h: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(h, 1, idx[..., None].expand(-1, -1, h.shape[-1]))
 
 
-class PolicyNet(nn.Module):
-    def __init__(self, c: NetConfig | None = None):
+class _GraphStateNet(nn.Module):
+    """Shared trunk of actor and critic: graph encoder, then the current-state decoder (the current
+    node cross-attending to all nodes)."""
+
+    def __init__(self, c: NetConfig | None):
         super().__init__()
         c = c or NetConfig()
         self.config = c
         self.encoder = GraphEncoder(c)
         self.state_dec = Block(c)
+
+    def graph_state(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(node features (B, N, d), current node feature (B, 1, d), decoded state (B, 1, d))."""
+        h = self.encoder(g.feats, g.adj)
+        cur = _gather_nodes(h, g.current[:, None])
+        return h, cur, self.state_dec(cur, h, g.node_mask[:, None, :])
+
+
+class PolicyNet(_GraphStateNet):
+    def __init__(self, c: NetConfig | None = None):
+        super().__init__(c)
+        c = self.config
         self.msg_proj = nn.Linear(2 * c.d, MESSAGE_DIM)
         self.coop_in = nn.Linear(MESSAGE_DIM, c.d)
         self.coop_dec = Block(c)
@@ -157,9 +172,7 @@ class PolicyNet(nn.Module):
 
     def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (node features (B, N, d), message mu (B, 64))."""
-        h = self.encoder(g.feats, g.adj)
-        cur = _gather_nodes(h, g.current[:, None])  # (B, 1, d)
-        dec = self.state_dec(cur, h, g.node_mask[:, None, :])
+        h, cur, dec = self.graph_state(g)
         mu = self.msg_proj(torch.cat([dec, cur], -1)).squeeze(1)
         return h, mu
 
@@ -181,21 +194,16 @@ class PolicyNet(nn.Module):
         return F.log_softmax(logits, -1)
 
 
-class QNet(nn.Module):
+class QNet(_GraphStateNet):
     """Privileged critic: Q(s, slot) from the ground-truth graph; no communication layer."""
 
     def __init__(self, c: NetConfig | None = None):
-        super().__init__()
-        c = c or NetConfig()
-        self.config = c
-        self.encoder = GraphEncoder(c)
-        self.state_dec = Block(c)
+        super().__init__(c)
+        c = self.config
         self.head = nn.Sequential(nn.Linear(2 * c.d, c.d), nn.ReLU(), nn.Linear(c.d, 1))
 
     def forward(self, g: GraphBatch) -> torch.Tensor:
-        h = self.encoder(g.feats, g.adj)
-        cur = _gather_nodes(h, g.current[:, None])
-        state = self.state_dec(cur, h, g.node_mask[:, None, :])  # (B, 1, d)
+        h, _, state = self.graph_state(g)
         k = _gather_nodes(h, g.slots)
         q = self.head(torch.cat([state.expand(-1, k.shape[1], -1), k], -1)).squeeze(-1)
         return q.masked_fill(~g.slot_mask, 0.0)
