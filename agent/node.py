@@ -15,7 +15,8 @@ from world.sensing import Scan
 
 
 def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], spacing_m: float = 4.0,
-              utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print, recorder=None) -> int:
+              utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print, recorder=None,
+              checkpoint: str | None = None) -> int:
     """Serve robot ``robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
     conf = client_auth(Z.make_config("client", connect=connect))  # credentials from the environment
@@ -48,7 +49,7 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
                         break
                     if agent is None:
                         lat = Lattice(m.map_shape, m.cell_size, spacing_m)
-                        agent = RobotAgent(robot, n, lat, make_planner(planner), utility_radius_m,
+                        agent = RobotAgent(robot, n, lat, make_planner(planner, checkpoint), utility_radius_m,
                                            seed=seed * 1000 + robot)
                     agent.sense(Scan(m.window, m.origin, m.cell), m.node, m.step)
                     if rec is not None:

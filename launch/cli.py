@@ -115,21 +115,22 @@ def sim(
     image: Optional[Path] = O.ImageOpt,
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
+    checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     from agent.episode import Episode, EpisodeConfig
-    from agent.planners import make_planner, planner_names
+    from agent.planners import check_planner, make_planner
     from world.world import WorldConfig
 
     O.check_episode(robots, threshold, max_steps)
-    if planner not in planner_names():
-        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    ck = str(checkpoint) if checkpoint else None
+    check_planner(planner, ck)
     link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
     gmap = O.resolve_map(map_file, generate, cell_size)
     cfg = EpisodeConfig(n_robots=robots, seed=seed, world=WorldConfig(threshold=threshold, max_steps=max_steps), link=link)
     rcfg = O.recorder_config(record, viewer)
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(planner), cfg)
+    ep = Episode(gmap, lambda i: make_planner(planner, ck), cfg)
     recorder = None
     if rcfg is not None:
         from tools.recording import EpisodeRecorder
@@ -184,9 +185,10 @@ def bench(
     loss: float = O.LossOpt,
     gilbert: Optional[str] = O.GilbertOpt,
     range_m: Optional[float] = O.RangeOpt,
+    checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume."""
-    from agent.planners import planner_names
+    from agent.planners import check_planner, planner_names
     from tools.bench import BenchError, BenchSpec, list_maps, run_bench
 
     if (maps is None) == (generate is None):
@@ -196,6 +198,8 @@ def bench(
     bad = [p for p in ps if p not in planner_names()]
     if bad or not ps:
         raise UsageError(f"unknown planner(s) {bad}; choose from: {', '.join(planner_names())}")
+    for p in ps:
+        check_planner(p, str(checkpoint) if checkpoint else None)
     for n in ns:
         O.check_episode(n, threshold, max_steps)
     if workers < 1:
@@ -210,7 +214,7 @@ def bench(
     if not names:
         raise UsageError("--generate must be >= 1")
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link.describe() | {"gilbert": link.gilbert},
-                     paper_maps=maps is not None)
+                     paper_maps=maps is not None, checkpoint=str(checkpoint) if checkpoint else None)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)
     print((out / "table.md").read_text())
@@ -294,16 +298,17 @@ def robot(
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
+    checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys."""
     from agent.node import run_robot
-    from agent.planners import planner_names
+    from agent.planners import check_planner
 
-    if planner not in planner_names():
-        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    check_planner(planner, str(checkpoint) if checkpoint else None)
     if not 0 <= id < robots:
         raise UsageError(f"--id must be in 0..{robots - 1}, got {id}")
-    run_robot(id, robots, planner, seed, connect.split(","), recorder=O.recorder_config(record, viewer, recording_id))
+    run_robot(id, robots, planner, seed, connect.split(","), recorder=O.recorder_config(record, viewer, recording_id),
+              checkpoint=str(checkpoint) if checkpoint else None)
 
 
 @app.command()
@@ -336,19 +341,19 @@ def run(
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
+    checkpoint: Optional[Path] = O.CheckpointOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """Launch the world server and N robot processes over Zenoh on this machine; print the summary.
 
     By default every process gets its own credentials and the world's router lets robot i publish
     only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
-    from agent.planners import planner_names
+    from agent.planners import check_planner
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
 
     O.check_episode(robots, threshold, max_steps)
-    if planner not in planner_names():
-        raise UsageError(f"unknown planner {planner!r}; choose one of: {', '.join(planner_names())}")
+    check_planner(planner, str(checkpoint) if checkpoint else None)
     O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
     O.resolve_map(map_file, generate, cell_size)  # fail here, with a clear error, not inside a child
     faults = _faults(kill, stall, robots)
@@ -364,7 +369,7 @@ def run(
                       ("--gilbert", gilbert), ("--range", range_m), ("--max-message-bytes", max_message_bytes), ("--queue", queue)):
         if val is not None:
             wargs += [flag, str(val)]
-    rargs = ["--planner", planner, "--seed", str(seed)]
+    rargs = ["--planner", planner, "--seed", str(seed)] + (["--checkpoint", str(checkpoint)] if checkpoint else [])
     t0 = time.perf_counter()
     try:
         O.recorder_config(record, viewer)  # validate before anything starts

@@ -38,6 +38,7 @@ GilbertOpt = typer.Option(None, "--gilbert", help="Bursty loss: 'P_GB,P_BG', Gil
 RangeOpt = typer.Option(None, "--range", help="Communication range in metres (no link beyond it; default unlimited).")
 MaxMsgOpt = typer.Option(None, "--max-message-bytes", help="Size cap per message in bytes; larger ones are dropped and counted (default: none).")
 QueueOpt = typer.Option(None, "--queue", help="Messages in flight per directed link before tail drop (default unbounded).")
+CheckpointOpt = typer.Option(None, "--checkpoint", help="Policy checkpoint for the learned planners (default: the shipped agent/checkpoints/learned.pt).")
 SummaryOpt = typer.Option(None, "--summary-json", help="Write the run summary to this JSON file.")
 ImageOpt = typer.Option(None, "--image", help="Write a PNG of the final true map, explored union and trajectories.")
 

@@ -46,6 +46,7 @@ class BenchSpec:
     seed: int = 0
     link: dict = field(default_factory=dict)  # LinkConfig fields
     paper_maps: bool = False
+    checkpoint: str | None = None  # policy of the learned planners (None = shipped)
 
     def tasks(self) -> list[tuple[int, str, str, int]]:
         return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
@@ -69,7 +70,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
     cfg = EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps),
                         link=LinkConfig(**spec.link))
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(planner), cfg)
+    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint), cfg)
     s = ep.run()
     wall = time.perf_counter() - t0
     worst = int(np.argmax(s["distance_per_robot_m"]))

@@ -53,7 +53,27 @@ class CheckpointError(ValueError):
     """A checkpoint file that is missing or not a policy checkpoint."""
 
 
-def make_planner(name: str, **options: object) -> Planner:
+LEARNED = ("learned", "learned-global")
+
+
+def make_planner(name: str, checkpoint: str | None = None, **options: object) -> Planner:
+    """A planner by name; ``checkpoint`` selects the policy of the learned planners (default: shipped)."""
     if name not in REGISTRY:
         raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
+    if name in LEARNED and checkpoint is not None:
+        options["checkpoint"] = checkpoint
     return REGISTRY[name](**options)
+
+
+def check_planner(name: str, checkpoint: str | None = None) -> None:
+    """Fail early, with a clear message, on an unknown name or a missing policy checkpoint."""
+    if name not in REGISTRY:
+        raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
+    if name in LEARNED:
+        from pathlib import Path
+
+        default = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"
+        path = Path(checkpoint) if checkpoint else default
+        if not path.exists():
+            raise CheckpointError(f"{path}: no policy checkpoint for planner {name!r} "
+                                  "(train one with `bwexplore train --ship agent/checkpoints/learned.pt` or pass --checkpoint)")
