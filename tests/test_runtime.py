@@ -49,7 +49,7 @@ def test_router_client_delivery_and_liveliness():
     assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive
 
 
-@pytest.mark.parametrize("planner", ["greedy", "frontier"])
+@pytest.mark.parametrize("planner", ["greedy", "frontier", "learned"])
 def test_distributed_equals_in_process(tmp_path, planner):
     out = tmp_path / "d.json"
     r = bw("run", "--robots", "3", "--planner", planner, "--generate", "4", "--seed", "2", "--max-steps", "40",
