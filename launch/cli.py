@@ -316,7 +316,7 @@ def robot(
 @with_scenario
 def run(
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner for every robot: greedy, frontier, mtsp."),
+    planner: str = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), learned-global, mtsp, frontier, greedy."),
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,

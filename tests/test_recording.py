@@ -62,7 +62,7 @@ def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
 
 def test_distributed_recording_merges_all_processes_and_survives_a_kill(tmp_path):
     path = tmp_path / "run.rrd"
-    r = bw("run", "--robots", "3", "--generate", "3", "--max-steps", "15", "--kill", "2@6", "--record", str(path))
+    r = bw("run", "--robots", "3", "--planner", "greedy", "--generate", "3", "--max-steps", "15", "--kill", "2@6", "--record", str(path))
     assert r.returncode == 0, r.stderr
     ok, msg = verify(path)
     assert ok, msg

@@ -65,7 +65,7 @@ def test_distributed_equals_in_process(tmp_path, planner):
 
 def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
     out = tmp_path / "k.json"
-    r = bw("run", "--robots", "4", "--generate", "7", "--loss", "0.3", "--kill", "2@5", "--summary-json", str(out))
+    r = bw("run", "--robots", "4", "--planner", "greedy", "--generate", "7", "--loss", "0.3", "--kill", "2@5", "--summary-json", str(out))
     assert r.returncode == 0, r.stderr
     s = json.loads(out.read_text())
     assert s["success"] and s["lost_robots"] == [2]
@@ -77,7 +77,7 @@ def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
 
 def test_stalled_robot_holds_then_resumes(tmp_path):
     out = tmp_path / "s.json"
-    r = bw("run", "--robots", "2", "--generate", "3", "--max-steps", "12", "--deadline", "1", "--stall", "1@3:3",
+    r = bw("run", "--robots", "2", "--planner", "greedy", "--generate", "3", "--max-steps", "12", "--deadline", "1", "--stall", "1@3:3",
            "--summary-json", str(out))
     assert r.returncode == 0, r.stderr
     s = json.loads(out.read_text())
@@ -102,7 +102,7 @@ def test_bad_run_values_are_one_line_errors():
 def rogue_run(tmp_path, secure: bool):
     port = Z.free_port()
     out = tmp_path / "m.json"
-    args = ["--robots", "2", "--generate", "5", "--max-steps", "15", "--port", str(port), "--summary-json", str(out)]
+    args = ["--robots", "2", "--planner", "greedy", "--generate", "5", "--max-steps", "15", "--port", str(port), "--summary-json", str(out)]
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", *args] + ([] if secure else ["--insecure"]),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     return p, port, out
@@ -145,7 +145,7 @@ def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
 
 
 def test_ctrl_c_leaves_no_orphans():
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--generate", "1"],
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(4)
     p.send_signal(signal.SIGINT)
