@@ -113,6 +113,15 @@ class InformativeGraph:
         self.radius_cells = utility_radius_m / lattice.cell_size
         self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
 
+    @classmethod
+    def from_arrays(cls, lattice: Lattice, node_free: np.ndarray, edges: np.ndarray, utility: np.ndarray,
+                    utility_radius_m: float = 16.0) -> "InformativeGraph":
+        """A graph over given node/edge/utility arrays (e.g. the ground-truth graph), so the critic's
+        observation is built by the very same code as the robots'."""
+        g = cls(lattice, utility_radius_m)
+        g.node_free, g.edges, g.utility = node_free, edges, utility
+        return g
+
     # ---------------------------------------------------------------- updates
     def _nodes_near(self, bbox: BBox, margin: float) -> np.ndarray:
         r0, c0, r1, c1 = bbox

@@ -52,16 +52,17 @@ class SACConfig:
 
 
 # ------------------------------------------------------------------------------ data
-def truth_item(world, robot: int, student_action_nodes: np.ndarray) -> tuple:
-    """The critic's view of robot ``robot``: the ground-truth graph around it, as (features,
-    neighbours, current) plus the truth indices of the student's action slots."""
+def truth_graph(world):
+    """The ground-truth graph as an InformativeGraph (built once per episode; see truth_item)."""
     from agent.graph import InformativeGraph
 
     t = world.truth
-    g = InformativeGraph.__new__(InformativeGraph)  # same observation builder, true-map arrays
-    g.lattice, g.node_cells, g.node_xy, g.neighbours = world.lattice, world.node_cells, world.node_xy, t.neighbours
-    g.edges, g.node_free = t.edges, t.node_free
-    g.utility = t.utility(world.explored) / TRUTH_UTILITY_DIVISOR
+    return InformativeGraph.from_arrays(world.lattice, t.node_free, t.edges, np.zeros(world.lattice.n_nodes))
+
+
+def truth_item(g, world, robot: int, student_action_nodes: np.ndarray) -> tuple:
+    """The critic's view of robot ``robot`` on the ground-truth graph ``g`` (its utility set for
+    this step): (features, neighbours, current) plus the truth indices of the student's action slots."""
     others = {j: world.nodes[j] for j in range(world.n_robots) if j != robot and world.alive[j]}
     obs = g.observe(robot, world.step_count, world.nodes[robot], others)
     index = {int(n): k for k, n in enumerate(obs.node_ids) if n >= 0}
@@ -93,12 +94,15 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
                  EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     w, rcfg = ep.world, RewardConfig()
     prev_moves = np.zeros((cfg.robots, 2))
+    tg = truth_graph(w)
     out: list[dict] = []
     pending: dict | None = None
     while not ep.done:
         inboxes = ep.exchange()
         alive = sorted(inboxes)
         s_items, t_items, actions, targets = [], [], [], [None] * cfg.robots
+        util = w.truth.utility(w.explored)  # once per step, for the critic's graph and for r_o
+        tg.utility = util / TRUTH_UTILITY_DIVISOR
         for i in alive:
             r = ep.robots[i]
             latest = r.receive(inboxes[i])
@@ -107,7 +111,7 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
             acts = obs.action_nodes()
             slot = int(np.flatnonzero(obs.node_ids[acts] == node)[0])
             s_items.append((obs.features, obs.neighbours.astype(np.int16), obs.current))
-            t_items.append(truth_item(w, i, obs.node_ids[acts]))
+            t_items.append(truth_item(tg, w, i, obs.node_ids[acts]))
             actions.append(slot)
             targets[i] = node
         if pending is not None:  # the previous transition's next state is this state
@@ -115,7 +119,6 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
             out.append(pending)
         before = int(w.explored.sum())
         start = w.node_xy[w.nodes].copy()
-        util = w.truth.utility(w.explored)
         ep.advance(targets)
         moves = w.node_xy[w.nodes] - start
         rew = step_rewards(rcfg, util[np.array(w.nodes)], prev_moves, moves, int(w.explored.sum()) - before, w.success)
