@@ -23,7 +23,7 @@ class TeamExpert:
         self.lattice = lattice
         self.union = Belief.empty(lattice.shape)
         self.graph = InformativeGraph(lattice, utility_radius_m)
-        self.visited: set[int] = set()
+        self.visited = np.zeros(lattice.n_nodes, bool)
         self.max_viewpoints = max_viewpoints
 
     def absorb(self, beliefs: list[np.ndarray]) -> None:
@@ -42,10 +42,10 @@ class TeamExpert:
 
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
         """robot -> label slot (index into the robot's own action list)."""
-        self.visited.update(robot_nodes.values())
+        self.visited[list(robot_nodes.values())] = True
         anchor = min(robot_nodes)
-        obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes)
-        plan = plan_team(obs_u, self.union.grid, self.graph, robot_nodes, self.visited, self.max_viewpoints)
+        obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes, visited=self.visited)
+        plan = plan_team(obs_u, self.union.grid, self.graph, robot_nodes, self.max_viewpoints)
         index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
         out: dict[int, int] = {}
         targets = {r: index[t] for r, t in plan.first.items() if t in index}

@@ -161,8 +161,14 @@ class InformativeGraph:
 
     # ---------------------------------------------------------------- observation
     def observe(self, robot: int, step: int, current_node: int, other_nodes: dict[int, int] | None = None,
-                guidepost_targets: int = 2) -> Observation:
-        """Compact observation around ``current_node``; ``other_nodes`` maps robot -> lattice node."""
+                guidepost_targets: int = 2, visited: np.ndarray | None = None) -> Observation:
+        """Compact observation around ``current_node``; ``other_nodes`` maps robot -> lattice node.
+
+        ``visited`` (lattice-sized bool) marks nodes some robot has stood on: their utility reads 0.
+        Everything observable from a node was sensed when a robot stood there, so frontier cells
+        still counted there cannot be cleared from it (shadow cells at doorways); left in, they
+        would pull every planner back to nodes already visited.
+        """
         other_nodes = other_nodes or {}
         comp = reachable_from(current_node, self.edges, self.neighbours)
         comp[current_node] = True
@@ -184,7 +190,9 @@ class InformativeGraph:
         neigh[:n_real, 1:] = np.take_along_axis(targets, order, 1)
         all_ids = np.concatenate([ids, np.array(extra, np.int64)]) if extra else ids
         xy = self.node_xy[all_ids]
-        util = np.concatenate([self.utility[ids], np.zeros(len(extra), np.int64)])
+        util = np.concatenate([self.utility[ids], np.zeros(len(extra), self.utility.dtype)])
+        if visited is not None:
+            util[:n_real][visited[ids]] = 0
         cur = int(index[current_node])
         # shortest paths over the real nodes
         rows = np.repeat(np.arange(n_real), N_STENCIL + 1)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
 from agent.planners.base import Planner
@@ -38,11 +40,13 @@ class RobotAgent:
         self.planner.reset(self.robot, self.n_robots, self.seed)
         self._obs: Observation | None = None
         self.last_obs: Observation | None = None  # the graph the last decision was taken on
+        self.visited = np.zeros(self.lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
 
     # ------------------------------------------------------------ world -> robot
     def sense(self, scan: Scan, node: int, step: int) -> None:
         self.node = int(node)
         self.step = int(step)
+        self.visited[self.node] = True
         bbox = self.belief.apply(scan)
         self.graph.update(self.belief.grid, bbox)
         self._obs = None
@@ -50,7 +54,7 @@ class RobotAgent:
     # ------------------------------------------------------------ robot -> radio
     def observe(self) -> Observation:
         if self._obs is None:
-            self._obs = self.graph.observe(self.robot, self.step, self.node, self.others)
+            self._obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited)
         return self._obs
 
     def compose(self) -> RobotMessage:
@@ -79,6 +83,7 @@ class RobotAgent:
         for s, m in latest.items():
             if 0 <= m.node < self.lattice.n_nodes and self.others.get(s) != m.node:
                 self.others[s] = m.node
+                self.visited[m.node] = True
                 self._obs = None
             if m.kind in MAP_KINDS:
                 bbox = self.belief.merge(m.belief())

@@ -24,7 +24,6 @@ class FrontierPlanner:
     def reset(self, robot: int, n_robots: int, seed: int) -> None:
         self.robot = robot
         self.goal = -1  # lattice node id of the current goal
-        self.visited: set[int] = set()
         self.others_goals: dict[int, int] = {}
 
     def compose(self, obs, agent) -> RobotMessage:
@@ -38,12 +37,10 @@ class FrontierPlanner:
             if m.kind == KIND_GOAL:
                 self.others_goals[m.sender] = m.goal()
         here = int(obs.node_ids[obs.current])
-        self.visited.add(here)
         reachable = (obs.utility > 0) & np.isfinite(obs.dist_m) & (obs.dist_m > 0) & (obs.node_ids >= 0)
         # never target a node another robot stands on (it may be a dead robot that never leaves)
         reachable &= ~np.isin(obs.node_ids, [n for r, n in agent.others.items() if r != self.robot])
-        fresh = reachable & ~np.isin(obs.node_ids, list(self.visited))
-        cand = np.flatnonzero(fresh if fresh.any() else reachable)
+        cand = np.flatnonzero(reachable)
         if len(cand) == 0:
             self.goal = -1
             return here

@@ -9,29 +9,22 @@ from comms.schema import RobotMessage
 
 class GreedyPlanner:
     """Head for the nearest node with utility > 0 along the graph; stay when nothing is left.
-
-    Nodes the robot already stood on are skipped: everything observable from a node was sensed
-    when the robot was there, so a utility left on it comes from frontier cells it cannot clear
-    (shadow-line cells at doorways), and re-targeting it would make the robot oscillate.
-    """
+    (Visited nodes read utility 0 in the observation, so the robot never oscillates back.)"""
 
     name = "greedy"
     shares_map = False
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None:
         self.robot = robot
-        self.visited: set[int] = set()
 
     def compose(self, obs, agent) -> RobotMessage:
         return agent.base_message()
 
     def decide(self, obs, inbox, agent) -> int:
-        self.visited.add(int(obs.node_ids[obs.current]))
         reachable = (obs.utility > 0) & np.isfinite(obs.dist_m) & (obs.dist_m > 0)
         # never target a node another robot stands on (it may be a dead robot that never leaves)
         reachable &= ~np.isin(obs.node_ids, [n for r, n in agent.others.items() if r != self.robot])
-        fresh = reachable & ~np.isin(obs.node_ids, list(self.visited))
-        cand = np.flatnonzero(fresh if fresh.any() else reachable)
+        cand = np.flatnonzero(reachable)
         if len(cand) == 0:
             return int(obs.node_ids[obs.current])
         # ties broken by node id so the choice is deterministic

@@ -130,16 +130,13 @@ class TeamPlan:
     first: dict[int, int]  # robot -> lattice id of the first viewpoint of its route
 
 
-def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], visited: set[int], max_viewpoints: int = 40,
+def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], max_viewpoints: int = 40,
               time_limit_s: float = 1.0) -> TeamPlan:
     """Viewpoint cover + min-max mTSP on one graph, for every robot of ``team`` (robot -> lattice
     node) standing in it. Used by each mTSP robot on its shared map, and by the imitation expert."""
     real = obs.node_ids >= 0
-    # everything observable from a node was sensed when a robot stood there, so utility left on
-    # visited nodes is unclearable (doorway shadow cells): never route to them
-    useful = (obs.utility > 0) & real & np.isfinite(obs.dist_m)
-    fresh = useful & ~np.isin(obs.node_ids, list(visited))
-    util_nodes = np.flatnonzero(fresh if fresh.any() else useful & (obs.dist_m > 0))
+    # (visited nodes already read utility 0 in the observation)
+    util_nodes = np.flatnonzero((obs.utility > 0) & real & np.isfinite(obs.dist_m))
     if len(util_nodes) == 0:
         return TeamPlan([], [], {})
     chosen, _, _ = cover_viewpoints(belief, graph.frontier, graph.node_cells, obs.node_ids[util_nodes],
@@ -170,7 +167,6 @@ class MTSPPlanner:
         self.compressed_upload_bytes = 0  # what the same messages would cost zlib-compressed
         self.last_routes: list[list[int]] = []
         self.last_viewpoints: list[int] = []
-        self.team_visited: set[int] = set()  # nodes any robot stood on (known from shared positions)
 
     def compose(self, obs, agent) -> RobotMessage:
         b = agent.belief.grid
@@ -185,11 +181,8 @@ class MTSPPlanner:
         return msg
 
     def decide(self, obs, inbox, agent) -> int:
-        self.team_visited.add(int(obs.node_ids[obs.current]))
-        self.team_visited.update(int(n) for n in agent.others.values())
         team = {self.robot: int(obs.node_ids[obs.current])} | {r: n for r, n in agent.others.items() if r != self.robot}
-        plan = plan_team(obs, agent.belief.grid, agent.graph, team, self.team_visited, self.max_viewpoints,
-                         self.time_limit_s)
+        plan = plan_team(obs, agent.belief.grid, agent.graph, team, self.max_viewpoints, self.time_limit_s)
         self.last_routes, self.last_viewpoints = plan.routes, plan.viewpoints
         target = plan.first.get(self.robot)
         if target is None:
