@@ -53,8 +53,9 @@ def bench(gmap, n: int, steps: int) -> dict[str, list[float]]:
             r.observe()
             t4 = time.perf_counter()
             t["scan+belief"].append(t1 - t0)
-            t["frontier"].append(parts["frontier"])
-            t["graph (nodes+edges+utility)"].append(parts["graph"])
+            if bbox is not None:  # frontier and graph work only happens when the belief grew
+                t["frontier"].append(parts["frontier"])
+                t["graph (nodes+edges+utility)"].append(parts["graph"])
             t["observation"].append(t4 - t3)
         t["team step (no planning)"].append(time.perf_counter() - t_team)
     return t
