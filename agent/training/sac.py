@@ -44,6 +44,7 @@ class SACConfig:
     replay: int = 20000
     start_after: int = 200  # team steps in replay before updates start
     target_entropy_ratio: float = 0.3
+    init_alpha: float = 0.05  # fine-tuning a cloned policy: alpha = 1 (from scratch) drowned it in entropy
     detach_messages: bool = False
     workers: int = 2
     ray_address: str | None = None
@@ -75,7 +76,7 @@ def collate_truth(items: list[tuple], n_slots: int) -> GraphBatch:
     slots = torch.zeros(len(items), n_slots, dtype=torch.long)
     mask = torch.zeros(len(items), n_slots, dtype=torch.bool)
     for k, (_, _, _, s) in enumerate(items):
-        slots[k, : len(s)] = torch.from_numpy(s)
+        slots[k, : len(s)] = torch.from_numpy(np.array(s, np.int64))
         mask[k, : len(s)] = True
     g.slots, g.slot_mask = slots, mask
     return g
@@ -157,7 +158,7 @@ class SACLearner:
             self.actor.load_state_dict(blob["policy"])
         self.q1, self.q2 = QNet(c), QNet(c)
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
-        self.log_alpha = torch.zeros((), requires_grad=True)
+        self.log_alpha = torch.tensor(float(np.log(cfg.init_alpha)), requires_grad=True)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
         self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.lr)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
