@@ -31,14 +31,68 @@ class Faults:
     stall: dict[int, tuple[int, float]] = field(default_factory=dict)  # robot -> (step, seconds)
 
 
+class ForkedChild:
+    """A child OS process forked from this (already imported) launcher, running one CLI command.
+
+    Forking skips each child's interpreter start and imports (numpy, numba kernels, Zenoh, ...):
+    five fresh interpreters on two cores cost seconds before the first step. The child gets its own
+    session (process group), its own log file and its own environment, exactly like a spawned one.
+    """
+
+    def __init__(self, argv: list[str], log_path: Path, env: dict[str, str]):
+        self.pid = os.fork()
+        if self.pid == 0:  # child
+            code = 1
+            try:
+                os.setsid()
+                fd = os.open(str(log_path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+                os.dup2(fd, 1)
+                os.dup2(fd, 2)
+                null = os.open(os.devnull, os.O_RDONLY)
+                os.dup2(null, 0)
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.environ.update(env)
+                from launch.cli import app
+
+                try:
+                    app(args=argv, prog_name="bwexplore", standalone_mode=False)
+                    code = 0
+                except SystemExit as exc:
+                    code = exc.code if isinstance(exc.code, int) else 1
+                except BaseException:
+                    import traceback
+
+                    traceback.print_exc()
+                    code = 1
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if t_end is not None and time.monotonic() > t_end:
+                raise subprocess.TimeoutExpired(str(self.pid), timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+
 class ProcessGroup:
     def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
+        self.procs: list[ForkedChild] = []
 
-    def start(self, args: list[str], log_path: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
-        f = open(log_path, "wb")
-        p = subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             start_new_session=True, env=os.environ | (env or {}))
+    def start(self, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> ForkedChild:
+        p = ForkedChild(argv, log_path, env or {})
         self.procs.append(p)
         return p
 
@@ -64,7 +118,9 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     tmp.mkdir(parents=True, exist_ok=True)
     summary_path = tmp / "summary.json"
     endpoint = f"tcp/127.0.0.1:{port}"
-    py = [sys.executable, "-m", "launch.cli"]
+    py: list[str] = []  # children run CLI commands in forked processes (see ForkedChild)
+    import agent.node  # noqa: F401  (imported once here, inherited by every forked child)
+    import world.server  # noqa: F401
     group = ProcessGroup()
     creds: dict[str, str] = {}
     if secure:
@@ -93,7 +149,6 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     try:
         world = group.start(py + ["world", "--listen", endpoint, "--robots", str(n), "--summary-json", str(summary_path)]
                             + world_args + rec_args(0), tmp / "world.log")
-        time.sleep(0.3)  # let the router bind before clients connect (they also retry)
         robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args
                               + rec_args(i + 1),
                               tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]

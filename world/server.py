@@ -194,6 +194,7 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
         send_scans(done=True)
         s.put(Z.KEY_CONTROL, msgpack.packb(["done", world.step_count]))
         wall = time.perf_counter() - wall0
+        log(f"world: {world.step_count} steps in {wall:.2f} s ({wall / max(world.step_count, 1) * 1e3:.1f} ms/step)")
         live_sub.undeclare()
     if viz is not None:
         viz.rec.close()
@@ -205,7 +206,7 @@ def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int,
         messages=channel.summary(), messages_per_robot=[k.to_dict() for k in c],
         drops_per_robot=[sum(k.dropped.values()) for k in c], lost_robots=sorted(lost),
         channel=link.describe(), trajectories=[list(map(int, t)) for t in world.trajectories],
-        wall_time_s=round(wall, 3),
+        step_loop_s=round(wall, 3),
     )
     if summary_path is not None:
         summary_path.write_text(json.dumps(summary, indent=2))
