@@ -41,6 +41,7 @@ class RobotAgent:
         self._obs: Observation | None = None
         self.last_obs: Observation | None = None  # the graph the last decision was taken on
         self.visited = np.zeros(self.lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
+        self.belief_changed = True  # did the last scan add anything (visualisation logs only changes)
 
     # ------------------------------------------------------------ world -> robot
     def sense(self, scan: Scan, node: int, step: int) -> None:
@@ -48,6 +49,7 @@ class RobotAgent:
         self.step = int(step)
         self.visited[self.node] = True
         bbox = self.belief.apply(scan)
+        self.belief_changed = bbox is not None
         self.graph.update(self.belief.grid, bbox)
         self._obs = None
 

@@ -38,11 +38,14 @@ def test_sim_recording_verifies_and_has_one_row_per_step(sim_recording):
     t = read_columns(path, ["/**"])
     assert t.column("step").to_pylist() == list(range(summary["steps"] + 1))
     found = entities(t)
-    for e in WORLD + ["/channel/links", "/channel/bytes/0", "/channel/drops", "/settings",
+    for e in WORLD + ["/channel/links", "/channel/bytes", "/channel/drops", "/settings",
                       "/robots/0/belief", "/robots/1/graph/nodes", "/robots/1/graph/edges", "/robots/0/frontiers"]:
         assert e in found, e
-    beliefs = t.column("/robots/0/belief:Image:buffer").to_pylist()
-    assert all(b is not None for b in beliefs)  # one belief per step
+    for e in ("/world/robots:Points2D:positions", "/world/explored_rate:Scalars:scalars",
+              "/robots/0/graph/nodes:Points2D:positions", "/channel/bytes:Scalars:scalars"):
+        assert all(v is not None for v in t.column(e).to_pylist()), e  # one entry per step
+    beliefs = [b is not None for b in t.column("/robots/0/belief:Image:buffer").to_pylist()]
+    assert beliefs[0] and sum(beliefs) >= 3  # logged whenever a scan added to it
     labels = [l for row in t.column("/channel/links:LineStrips2D:labels").to_pylist() if row for l in row]
     assert any("delivered" in l for l in labels) and any("loss" in l for l in labels)
 

@@ -118,6 +118,7 @@ class WorldViz:
         self.rec, self.cs, self.n = rec, cell_size, n
         self.trails: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._named = False
+        self._explored_cells = -1
 
     def static(self, occupied: np.ndarray, settings: dict) -> None:
         self.rec.log("world/map", gray(grid_image(occupied)), static=True)
@@ -136,8 +137,11 @@ class WorldViz:
         r.log("world/robots", rr.Points2D(pts, colors=cols, radii=3.0, labels=[f"robot {i}" for i in range(self.n)],
                                           class_ids=np.arange(self.n)))
         r.log("world/trajectories", rr.LineStrips2D([np.asarray(t) for t in self.trails], colors=cols, radii=0.6))
-        r.log("world/explored", rr.Image(np.where(explored, np.uint8(120), np.uint8(0)), color_model="L",
-                                         opacity=0.35, draw_order=1.0))
+        n_explored = int(explored.sum())
+        if n_explored != self._explored_cells:  # the viewer shows the latest image; skip repeats
+            self._explored_cells = n_explored
+            r.log("world/explored", rr.Image(np.where(explored, np.uint8(120), np.uint8(0)), color_model="L",
+                                             opacity=0.35, draw_order=1.0))
         r.log("world/explored_rate", rr.Scalars(float(explored_rate)))
         latest: dict[tuple[int, int], dict] = {}
         for e in events:
@@ -152,12 +156,11 @@ class WorldViz:
                                                            for s, t in keys]))
         else:
             r.log("channel/links", rr.Clear(recursive=False))
-        for i, c in enumerate(counters):
-            r.log(f"channel/bytes/{i}", rr.Scalars([float(c.upload_bytes), float(c.download_bytes)]))
+        r.log("channel/bytes", rr.Scalars([float(v) for c in counters for v in (c.upload_bytes, c.download_bytes)]))
         causes = list(counters[0].dropped) if counters else []
         r.log("channel/drops", rr.Scalars([float(sum(c.dropped[k] for c in counters)) for k in causes]))
         if not self._named:
             self._named = True
-            for i in range(self.n):
-                r.log(f"channel/bytes/{i}", rr.SeriesLines(names=[f"robot {i} upload", f"robot {i} download"]), static=True)
+            r.log("channel/bytes", rr.SeriesLines(names=[f"robot {i} {d}" for i in range(self.n)
+                                                          for d in ("upload", "download")]), static=True)
             r.log("channel/drops", rr.SeriesLines(names=causes), static=True)
