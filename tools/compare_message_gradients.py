@@ -15,27 +15,16 @@ import argparse
 import numpy as np
 import torch
 
-from agent.networks import NetConfig, PolicyNet, collate, team_messages
-from agent.training.imitation import batch_loss
+from agent.networks import NetConfig, PolicyNet
+from agent.training.imitation import batch_loss, team_logp
 
 
 @torch.no_grad()
 def agreement(net: PolicyNet, teams: list[dict], drop_all: bool) -> float:
     hits = total = 0
     for k in range(0, len(teams), 16):
-        chunk = teams[k:k + 16]
-        items, tid, y = [], [], []
-        for t, s in enumerate(chunk):
-            for f, nb, c, lab in zip(s["feats"], s["neigh"], s["current"], s["label"]):
-                items.append((f, nb.astype(np.int64), c))
-                tid.append(t)
-                y.append(lab)
-        g = collate(items)
-        h, mu = net.encode(g)
-        keep = torch.zeros(len(items), len(items), dtype=torch.bool) if drop_all else None
-        rec, mask = team_messages(mu, torch.tensor(tid), keep)
-        pred = net.decide(g, h, mu, rec, mask).argmax(-1)
-        hits += int((pred == torch.tensor(y)).sum())
+        logp, y = team_logp(net, teams[k:k + 16], False, 0.0 if drop_all else None, None)
+        hits += int((logp.argmax(-1) == y).sum())
         total += len(y)
     return hits / total
 

@@ -30,7 +30,7 @@ def main() -> None:
         "",
         f"- Architecture: DESIGN.md s.3, config `{blob['net_config']}`, {n_params:,} parameters "
         f"({Path(a.checkpoint).stat().st_size / 1e6:.1f} MB float32).",
-        f"- Message: the 64-float current-state vector, 256 bytes on the wire.",
+        "- Message: the 64-float current-state vector, 256 bytes on the wire.",
         f"- Training: {meta.get('method', '?')}; selected at DAgger iteration {meta.get('iteration', '?')}, "
         f"{meta.get('team_steps', '?')} team steps of data (x 4 robots), {float(meta.get('wall_s', 0)) / 60:.0f} min wall "
         "on the 2-core CPU machine (torch 2.13 CPU), N = 4 robots, maps from the paper's training set.",

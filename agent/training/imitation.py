@@ -125,8 +125,11 @@ class RolloutWorker:
 
 
 # ------------------------------------------------------------------------------ learner
-def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator
-               ) -> tuple[torch.Tensor, float]:
+def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
+              rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
+    mates' freshly computed messages (each link kept with probability ``keep_p``; None = all
+    kept, 0 = all lost), and the expert labels."""
     items, team_ids, labels = [], [], []
     for t, s in enumerate(teams):
         for f, nb, c, y in zip(s["feats"], s["neigh"], s["current"], s["label"]):
@@ -136,10 +139,16 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
     g = collate(items)
     h, mu = net.encode(g)
     b = len(items)
-    keep = torch.from_numpy(rng.random((b, b)) >= link_drop) if link_drop > 0 else None
+    keep = None
+    if keep_p is not None and keep_p < 1:
+        keep = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
     rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids), keep)
-    logp = net.decide(g, h, mu, rec, mask)
-    y = torch.tensor(labels)
+    return net.decide(g, h, mu, rec, mask), torch.tensor(labels)
+
+
+def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator
+               ) -> tuple[torch.Tensor, float]:
+    logp, y = team_logp(net, teams, detach, 1.0 - link_drop, rng)
     loss = F.nll_loss(logp, y)
     acc = float((logp.argmax(-1) == y).float().mean())
     return loss, acc
