@@ -54,6 +54,3 @@ class Belief:
         rows = np.flatnonzero(changed.any(1))
         cols = np.flatnonzero(changed.any(0))
         return int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1
-
-    def known_free(self) -> np.ndarray:
-        return self.grid == FREE

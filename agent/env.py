@@ -10,19 +10,18 @@ paper's (``agent.reward``) with the privileged r_o term computed on the true map
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from agent.episode import Episode, EpisodeConfig
-from agent.graph import N_FEATURES, Observation
+from agent.graph import K_ACTIONS, N_FEATURES, Observation
 from agent.planners.greedy import GreedyPlanner
-from agent.reward import RewardConfig, step_rewards
-from world.lattice import N_STENCIL
+from agent.reward import RewardConfig, TeamReward
+from world.lattice import Lattice
 from world.maps import GridMap, generate_dungeon
-
-K_ACTIONS = N_STENCIL + 1
 
 
 def pad_observation(obs: Observation, max_nodes: int) -> dict[str, np.ndarray]:
@@ -48,15 +47,12 @@ class ExplorationEnv(ParallelEnv):
         self.n_robots = n_robots
         self.fixed_map = gmap
         self.new_map_each_reset = new_map_each_reset
-        self.config = config or EpisodeConfig(n_robots=n_robots)
-        self.config.n_robots = n_robots
+        self.config = replace(config or EpisodeConfig(), n_robots=n_robots)
         self.reward_cfg = reward or RewardConfig()
         self.possible_agents = [f"robot_{i}" for i in range(n_robots)]
         self.agents: list[str] = []
         self._seed = 0
         probe = gmap or generate_dungeon(0)
-        from world.lattice import Lattice
-
         self.max_nodes = Lattice(probe.shape, probe.cell_size, self.config.world.node_spacing_m).n_nodes + n_robots
 
     @functools.lru_cache(maxsize=None)
@@ -82,39 +78,32 @@ class ExplorationEnv(ParallelEnv):
         gmap = self.fixed_map
         if gmap is None or self.new_map_each_reset:
             gmap = generate_dungeon(self._seed)
-        self.config.seed = self._seed
-        self.episode = Episode(gmap, lambda i: GreedyPlanner(), self.config)
+        self.episode = Episode(gmap, lambda i: GreedyPlanner(), replace(self.config, seed=self._seed))
+        self.reward = TeamReward(self.reward_cfg, self.n_robots)
         self.agents = list(self.possible_agents)
-        self._prev_moves = np.zeros((self.n_robots, 2))
         obs = {a: self._obs(i) for i, a in enumerate(self.agents)}
         return obs, {a: {} for a in self.agents}
 
     def _obs(self, i: int) -> dict[str, np.ndarray]:
+        # the step's observation: the one the next step's message and decision use
         return pad_observation(self.episode.robots[i].observe(), self.max_nodes)
 
     def step(self, actions: dict[str, int]):
         ep, w = self.episode, self.episode.world
-        inboxes = ep.exchange()
-        targets: list[int | None] = [None] * self.n_robots
-        for i, agent in enumerate(self.possible_agents):
-            if agent not in self.agents or i not in inboxes:
-                continue
-            r = ep.robots[i]
-            r.receive(inboxes[i])
-            obs = r.observe()
-            acts = obs.action_nodes()
-            a = int(actions.get(agent, 0))
-            j = acts[a] if 0 <= a < len(acts) else acts[0]  # out-of-mask actions mean "stay"
-            node = int(obs.node_ids[j])
-            targets[i] = node if node >= 0 else int(obs.node_ids[obs.current])
-        before = w.explored.sum()
-        start_xy = w.node_xy[w.nodes].copy()
-        util = w.truth.utility(w.explored)
-        rec = ep.advance(targets)
-        moves = w.node_xy[w.nodes] - start_xy
-        new_cells = int(w.explored.sum() - before)
-        rew = step_rewards(self.reward_cfg, util[np.array(w.nodes)], self._prev_moves, moves, new_cells, w.success)
-        self._prev_moves = moves
+
+        def choose(ep, obs, latest) -> dict[int, int]:
+            self.reward.before_move(w)
+            out = {}
+            for i, o in obs.items():
+                acts = o.action_nodes()
+                a = int(actions.get(self.possible_agents[i], 0))
+                j = acts[a] if 0 <= a < len(acts) else acts[0]  # out-of-mask actions mean "stay"
+                node = int(o.node_ids[j])
+                out[i] = node if node >= 0 else int(o.node_ids[o.current])
+            return out
+
+        rec = ep.step(choose)
+        rew = self.reward.after_move(w, rec)
         term = w.success
         trunc = (not term) and w.step_count >= self.config.world.max_steps
         agents = list(self.agents)

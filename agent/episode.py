@@ -1,11 +1,13 @@
-"""In-process multi-robot episodes: the simulation core that training, tests, benchmarks and the
-distributed runtime's equivalence check all share.
+"""In-process multi-robot episodes: the one step loop that sim, bench, the PettingZoo env, imitation
+and SAC rollouts and the benchmarks all drive (the world server runs the same world-side phases
+from ``world.core`` with robots behind Zenoh).
 
-One decision step, in the order the distributed runtime follows:
-  1. each robot gets its scan and pose (already done for step 0 at reset);
-  2. robots compose messages; the channel carries them (link model, simulated time);
-  3. robots decide on what was delivered by the decision deadline;
-  4. the world moves robots (conflicts resolved, travel time on the clock) and scans again.
+One decision step (see ``world.core`` for the world's side and ``agent.robot`` for the robot's):
+  1. every live robot composes its message from this step's observation (built once, here);
+  2. the channel carries the messages (link model, simulated time), each decoded once;
+  3. robots receive, then decide on the same observation -- or a ``choose`` hook decides for them
+     (an expert, a DAgger mix, a PettingZoo user's actions);
+  4. the world moves robots; every live robot senses at its new node; ``on_step`` hooks run.
 """
 
 from __future__ import annotations
@@ -13,16 +15,19 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-
+from agent.graph import Observation
 from agent.planners.base import Planner
 from agent.robot import RobotAgent
-from comms.link import Channel, LinkConfig
-from comms.schema import decode_message
+from comms.link import LinkConfig
+from comms.schema import RobotMessage
+from world.core import StepRecord, WorldStep, summarize
 from world.maps import GridMap
-from world.world import MoveReport, World, WorldConfig
+from world.world import WorldConfig
+
+__all__ = ["Episode", "EpisodeConfig", "StepRecord", "Chooser"]
 
 
-@dataclass
+@dataclass(frozen=True)
 class EpisodeConfig:
     n_robots: int = 4
     seed: int = 0
@@ -31,13 +36,9 @@ class EpisodeConfig:
     decision_window_s: float = 1.0  # simulated time between publishing messages and deciding
 
 
-@dataclass
-class StepRecord:
-    step: int
-    nodes: list[int]
-    report: MoveReport
-    explored_rate: float
-    channel_events: list[dict]
+# (episode, robot -> this step's observation, robot -> newest message per team mate) -> robot -> lattice
+# node; robots left out decide with their own planner.
+Chooser = Callable[["Episode", dict[int, Observation], dict[int, list[RobotMessage]]], dict[int, int]]
 
 
 class Episode:
@@ -47,82 +48,50 @@ class Episode:
                  on_step: Callable[["Episode", StepRecord], None] | None = None):
         self.gmap = gmap
         self.config = config
-        self.world = World(gmap, config.n_robots, config.world, config.seed)
-        self.channel = Channel(config.n_robots, config.link, seed=config.seed + 7919)
-        self.robots = [
-            RobotAgent(i, config.n_robots, self.world.lattice, planner_factory(i),
-                       config.world.utility_radius_m, seed=config.seed * 1000 + i)
-            for i in range(config.n_robots)
-        ]
-        self.on_step = on_step
+        self.core = WorldStep(gmap, config.n_robots, config.world, config.link, config.seed, config.decision_window_s)
+        self.world, self.channel = self.core.world, self.core.channel
+        spec = config.world.lattice_spec
+        self.robots = [RobotAgent(i, config.n_robots, self.world.lattice, planner_factory(i), spec,
+                                  seed=self.core.seeds.robot(i)) for i in range(config.n_robots)]
+        self.on_step: list[Callable[[Episode, StepRecord], None]] = [on_step] if on_step else []
         self.history: list[StepRecord] = []
-        for i, r in enumerate(self.robots):
-            r.sense(self.world.sense(i), self.world.nodes[i], 0)
+        self._sense(self.core.scans())
+
+    def _sense(self, scans: dict) -> None:
+        w = self.world
+        for i, scan in scans.items():
+            self.robots[i].sense(scan, w.nodes[i], w.step_count)
 
     @property
     def done(self) -> bool:
-        return self.world.done
+        return self.core.done
 
-    def exchange(self) -> dict[int, list]:
-        """Phase 1 of a step: robots compose and broadcast; the channel delivers by the deadline.
-        Returns receiver -> decoded messages."""
-        w, ch = self.world, self.channel
-        t = w.clock_s
-        alive = [i for i in range(w.n_robots) if w.alive[i]]
-        ch.set_positions({i: tuple(w.node_xy[w.nodes[i]]) for i in alive})
+    def step(self, choose: Chooser | None = None) -> StepRecord:
+        alive = self.core.alive_robots()
+        outgoing = {}
         for i in alive:
-            ch.send(i, self.robots[i].compose().encode(), t)
-        delivered = ch.advance(t + self.config.decision_window_s)
-        inboxes: dict[int, list] = {}
+            msg = self.robots[i].compose()
+            outgoing[i] = (msg.encode(), msg)
+        delivered = self.core.deliver(outgoing)
+        latest = {i: self.robots[i].receive([d.message for d in delivered.get(i, [])]) for i in alive}
+        chosen = choose(self, {i: self.robots[i].observe() for i in alive}, latest) if choose else {}
+        targets: list[int | None] = [None] * self.world.n_robots
         for i in alive:
-            # the channel delivers only messages it decoded and validated
-            inboxes[i] = [decode_message(data) for data in delivered.get(i, [])]
-        return inboxes
-
-    def advance(self, targets: list[int | None]) -> StepRecord:
-        """Phase 2: the world moves robots to their waypoints, then every live robot senses."""
-        w = self.world
-        report = w.move(targets)
-        for i in range(w.n_robots):
-            if w.alive[i]:
-                self.robots[i].sense(w.sense(i), w.nodes[i], w.step_count)
-        rec = StepRecord(w.step_count, list(w.nodes), report, w.explored_rate, self.channel.drain_events())
+            targets[i] = int(chosen[i]) if i in chosen else self.robots[i].decide(latest[i])
+        rec, scans = self.core.move(targets)
+        self._sense(scans)
         self.history.append(rec)
-        if self.on_step is not None:
-            self.on_step(self, rec)
+        for hook in self.on_step:
+            hook(self, rec)
         return rec
 
-    def step(self) -> StepRecord:
-        inboxes = self.exchange()
-        targets: list[int | None] = [None] * self.world.n_robots
-        for i, inbox in inboxes.items():
-            targets[i] = self.robots[i].decide(inbox)
-        return self.advance(targets)
-
-    def run(self, progress: Callable[[int], None] | None = None) -> dict:
+    def run(self, progress: Callable[[int], None] | None = None, choose: Chooser | None = None) -> dict:
         while not self.done:
-            self.step()
+            self.step(choose)
             if progress:
                 progress(self.world.step_count)
         return self.summary()
 
     def summary(self) -> dict:
-        m = self.world.metrics()
-        c = self.channel.counters
-        m.update(
-            robots=self.config.n_robots,
-            planner=getattr(self.robots[0].planner, "name", "?"),
-            threshold=self.config.world.threshold,
-            planning_time_s_per_robot=[round(r.planning_time_s / max(r.decisions, 1), 6) for r in self.robots],
-            upload_bytes=[k.upload_bytes for k in c],
-            download_bytes=[k.download_bytes for k in c],
-            messages=self.channel.summary(),
-            lost_robots=[i for i in range(self.config.n_robots) if not self.world.alive[i]],
-            channel=self.config.link.describe(),
-            trajectories=[list(map(int, t)) for t in self.world.trajectories],
-        )
-        return m
-
-
-def run_episode(gmap: GridMap, planner_factory: Callable[[int], Planner], config: EpisodeConfig) -> dict:
-    return Episode(gmap, planner_factory, config).run()
+        return summarize(self.core, [r.mean_planning_time_s() for r in self.robots],
+                         planner=getattr(self.robots[0].planner, "name", "?"))

@@ -9,8 +9,6 @@ towards more progress. The student, which sees only its own belief and messages,
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
@@ -30,16 +28,6 @@ class TeamExpert:
         new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
         self.graph.update(new, self.union.merge(new))
 
-    @staticmethod
-    def _dist_matrix(obs: Observation, n_real: int, sources: list[int]) -> np.ndarray:
-        """Graph distances (m) from each source to every real node of an observation."""
-        rows = np.repeat(np.arange(n_real), obs.neighbours.shape[1])
-        cols = obs.neighbours[:n_real].ravel()
-        ok = (cols >= 0) & (cols != rows)
-        w = np.linalg.norm(obs.xy[rows[ok]] - obs.xy[cols[ok]], axis=1)
-        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
-        return np.atleast_2d(dijkstra(mat, directed=False, indices=sources))
-
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
         """robot -> label slot (index into the robot's own action list)."""
         self.visited[list(robot_nodes.values())] = True
@@ -54,15 +42,14 @@ class TeamExpert:
         vps = [index[v] for v in plan.viewpoints if v in index]
         idle = [r for r in robot_nodes if r not in targets and robot_nodes[r] in index]
         if vps and idle:
-            n_real = len(index)
-            d_all = self._dist_matrix(obs_u, n_real, [index[robot_nodes[r]] for r in idle])
+            d_all = obs_u.distances_from([index[robot_nodes[r]] for r in idle])
             for k, r in enumerate(idle):
                 best = min(vps, key=lambda v: (d_all[k][v], v))
                 if np.isfinite(d_all[k][best]):
                     targets[r] = best
         if targets:
             robots = sorted(targets)
-            dist = self._dist_matrix(obs_u, len(index), [targets[r] for r in robots])
+            dist = obs_u.distances_from([targets[r] for r in robots])
             dist_to = {r: dist[k] for k, r in enumerate(robots)}
         xy = self.lattice.node_xy()
         for r, obs in student_obs.items():

@@ -24,6 +24,7 @@ from world.lattice import N_STENCIL, Lattice, reachable_from, update_edges
 POS_SCALE_M = 40.0  # node positions are given relative to the robot, divided by this
 UTILITY_SCALE = 30.0  # the original code divides utilities by 30
 N_FEATURES = 5  # dx, dy, utility, guidepost, occupancy
+K_ACTIONS = N_STENCIL + 1  # an action is a slot of the current node's neighbour list: stay + 24 stencil neighbours
 
 
 @nb.njit(cache=True, nogil=True)
@@ -48,6 +49,26 @@ def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out)
         out[i] = count if count > 1 else 0  # tiny utilities (<= 1) count as 0
 
 
+@dataclass(frozen=True)
+class GraphStructure:
+    """The expensive part of an observation: the connected component around the robot's node,
+    its neighbour table and shortest paths from the node. It depends only on the graph (the
+    belief) and the node, so it is reused until either changes (e.g. by robots that hold)."""
+
+    ids: np.ndarray  # (n_real,) lattice ids of the component
+    index: np.ndarray  # (n_lattice,) lattice id -> compact index, -1 outside
+    neighbours: np.ndarray  # (n_real, K) compact, self first, -1 padded
+    current: int
+    csr: csr_matrix  # edge lengths (m) between compact nodes
+    dist_m: np.ndarray  # (n_real,) from the current node
+    pred: np.ndarray  # (n_real,)
+
+
+def shortest_paths(csr: csr_matrix, sources, predecessors: bool = False):
+    """The one shortest-path helper (metres over graph edges): every planner and the expert use it."""
+    return dijkstra(csr, directed=False, indices=sources, return_predecessors=predecessors)
+
+
 @dataclass
 class Observation:
     """Robot i's view of its graph at one step, in compact node indices (0..n-1).
@@ -67,15 +88,25 @@ class Observation:
     utility: np.ndarray  # (n,) raw counts
     dist_m: np.ndarray  # (n,) shortest path length from the current node (inf when unreachable)
     pred: np.ndarray  # (n,) predecessor on that path (-9999 at the source / unreachable)
+    structure: GraphStructure | None = None
 
     @property
     def n_nodes(self) -> int:
         return len(self.node_ids)
 
+    @property
+    def n_real(self) -> int:
+        return int((self.node_ids >= 0).sum())
+
     def action_nodes(self) -> np.ndarray:
         """Compact indices of the nodes the robot may move to this step (current node first)."""
         row = self.neighbours[self.current]
         return row[row >= 0]
+
+    def distances_from(self, sources) -> np.ndarray:
+        """Graph distances (m) from each compact source node to every real node: (len(sources), n_real)."""
+        csr = self.structure.csr if self.structure is not None else _csr(self.neighbours[: self.n_real], self.xy)
+        return np.atleast_2d(shortest_paths(csr, sources))
 
     def path_to(self, j: int) -> list[int]:
         """Compact node path current -> j (empty when unreachable)."""
@@ -97,6 +128,15 @@ class Observation:
         return int(self.node_ids[nxt])
 
 
+def _csr(neigh_real: np.ndarray, xy: np.ndarray) -> csr_matrix:
+    n_real = len(neigh_real)
+    rows = np.repeat(np.arange(n_real), neigh_real.shape[1])
+    cols = neigh_real.ravel()
+    ok = (cols >= 0) & (cols != rows)
+    w = np.linalg.norm(xy[rows[ok]] - xy[cols[ok]], axis=1)
+    return csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
+
+
 class InformativeGraph:
     """Per-robot graph state, kept in lattice index space and compacted on demand."""
 
@@ -112,6 +152,9 @@ class InformativeGraph:
         self.frontier = np.zeros(lattice.shape, bool)
         self.radius_cells = utility_radius_m / lattice.cell_size
         self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
+        self.version = 0  # bumped on every change, so cached structures know they are stale
+        self._structure: GraphStructure | None = None
+        self._structure_key: tuple[int, int] | None = None
 
     @classmethod
     def from_arrays(cls, lattice: Lattice, node_free: np.ndarray, edges: np.ndarray, utility: np.ndarray,
@@ -137,6 +180,7 @@ class InformativeGraph:
         """
         if bbox is None:
             return
+        self.version += 1
         t0 = time.perf_counter()
         update_frontier(self.frontier, belief, bbox)
         t1 = time.perf_counter()
@@ -151,6 +195,7 @@ class InformativeGraph:
 
     def rebuild(self, belief: np.ndarray) -> None:
         """Full recomputation (reference for the incremental path, and after a map merge)."""
+        self.version += 1
         self.frontier = frontier_mask(belief)
         self.node_free = belief[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
         update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges)
@@ -160,6 +205,33 @@ class InformativeGraph:
         )
 
     # ---------------------------------------------------------------- observation
+    def structure(self, current_node: int) -> GraphStructure:
+        """Component, neighbour table and shortest paths around ``current_node`` (cached until the
+        graph changes or the node does)."""
+        key = (self.version, int(current_node))
+        if self._structure is not None and self._structure_key == key:
+            return self._structure
+        comp = reachable_from(current_node, self.edges, self.neighbours)
+        comp[current_node] = True
+        ids = np.flatnonzero(comp)
+        index = np.full(self.lattice.n_nodes, -1, np.int64)
+        index[ids] = np.arange(len(ids))
+        n_real = len(ids)
+        # neighbour lists: self first, then graph neighbours (stencil order = nearest first)
+        neigh = np.full((n_real, N_STENCIL + 1), -1, np.int64)
+        neigh[:, 0] = np.arange(n_real)
+        e = self.edges[ids]
+        targets = index[np.where(e, self.neighbours[ids], 0)]
+        targets[~e] = -1
+        order = np.argsort(targets < 0, axis=1, kind="stable")  # stable left-pack of valid entries per row
+        neigh[:, 1:] = np.take_along_axis(targets, order, 1)
+        cur = int(index[current_node])
+        csr = _csr(neigh, self.node_xy[ids])
+        dist, pred = shortest_paths(csr, cur, predecessors=True)
+        self._structure = GraphStructure(ids, index, neigh, cur, csr, dist, pred)
+        self._structure_key = key
+        return self._structure
+
     def observe(self, robot: int, step: int, current_node: int, other_nodes: dict[int, int] | None = None,
                 guidepost_targets: int = 2, visited: np.ndarray | None = None) -> Observation:
         """Compact observation around ``current_node``; ``other_nodes`` maps robot -> lattice node.
@@ -167,42 +239,30 @@ class InformativeGraph:
         ``visited`` (lattice-sized bool) marks nodes some robot has stood on: their utility reads 0.
         Everything observable from a node was sensed when a robot stood there, so frontier cells
         still counted there cannot be cleared from it (shadow cells at doorways); left in, they
-        would pull every planner back to nodes already visited.
+        would pull every planner back to nodes already visited. The graph part comes from
+        ``structure`` (cached); the team mates, visited nodes, guidepost and features are a cheap
+        overlay on it.
         """
         other_nodes = other_nodes or {}
-        comp = reachable_from(current_node, self.edges, self.neighbours)
-        comp[current_node] = True
-        ids = np.flatnonzero(comp)
-        index = np.full(self.lattice.n_nodes, -1, np.int64)
-        index[ids] = np.arange(len(ids))
-        extra = [n for r, n in sorted(other_nodes.items()) if r != robot and index[n] < 0]
-        extra = list(dict.fromkeys(extra))
+        st = self.structure(current_node)
+        ids, index, cur = st.ids, st.index, st.current
+        extra = list(dict.fromkeys(n for r, n in sorted(other_nodes.items()) if r != robot and index[n] < 0))
         n_real = len(ids)
         n = n_real + len(extra)
-        # neighbour lists: self first, then graph neighbours (stencil order = nearest first)
-        neigh = np.full((n, N_STENCIL + 1), -1, np.int64)
-        neigh[:, 0] = np.arange(n)
-        e = self.edges[ids]
-        targets = index[np.where(e, self.neighbours[ids], 0)]
-        targets[~e] = -1
-        # stable left-pack of valid entries per row
-        order = np.argsort(targets < 0, axis=1, kind="stable")
-        neigh[:n_real, 1:] = np.take_along_axis(targets, order, 1)
-        all_ids = np.concatenate([ids, np.array(extra, np.int64)]) if extra else ids
+        if extra:
+            neigh = np.full((n, N_STENCIL + 1), -1, np.int64)
+            neigh[:n_real] = st.neighbours
+            neigh[n_real:, 0] = np.arange(n_real, n)
+            all_ids = np.concatenate([ids, np.array(extra, np.int64)])
+        else:
+            neigh, all_ids = st.neighbours, ids
         xy = self.node_xy[all_ids]
-        util = np.concatenate([self.utility[ids], np.zeros(len(extra), self.utility.dtype)])
+        util = np.zeros(n, self.utility.dtype)
+        util[:n_real] = self.utility[ids]
         if visited is not None:
             util[:n_real][visited[ids]] = 0
-        cur = int(index[current_node])
-        # shortest paths over the real nodes
-        rows = np.repeat(np.arange(n_real), N_STENCIL + 1)
-        cols = neigh[:n_real].ravel()
-        ok = (cols >= 0) & (cols != rows)
-        w = np.linalg.norm(xy[rows[ok]] - xy[cols[ok]], axis=1)
-        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
-        dist, pred = dijkstra(mat, directed=False, indices=cur, return_predecessors=True)
-        dist = np.concatenate([dist, np.full(len(extra), np.inf)])
-        pred = np.concatenate([pred, np.full(len(extra), -9999)])
+        dist = np.concatenate([st.dist_m, np.full(len(extra), np.inf)]) if extra else st.dist_m
+        pred = np.concatenate([st.pred, np.full(len(extra), -9999)]) if extra else st.pred
         guide = self._guidepost(dist, pred, util, cur, guidepost_targets)
         occ = np.zeros(n, np.float32)
         occ[cur] = -1.0
@@ -212,8 +272,8 @@ class InformativeGraph:
         occ[n_real:] = 1.0
         rel = (xy - xy[cur]) / POS_SCALE_M
         feats = np.column_stack([rel, util / UTILITY_SCALE, guide, occ]).astype(np.float32)
-        node_ids = np.concatenate([ids, np.full(len(extra), -1, np.int64)])
-        return Observation(robot, step, node_ids, xy, feats, neigh, cur, util, dist, pred)
+        node_ids = np.concatenate([ids, np.full(len(extra), -1, np.int64)]) if extra else ids
+        return Observation(robot, step, node_ids, xy, feats, neigh, cur, util, dist, pred, st)
 
     @staticmethod
     def _guidepost(dist: np.ndarray, pred: np.ndarray, util: np.ndarray, cur: int, k: int) -> np.ndarray:

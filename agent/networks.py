@@ -21,11 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agent.graph import N_FEATURES, Observation
-from world.lattice import N_STENCIL
-
-K_ACTIONS = N_STENCIL + 1  # stay + 24 stencil neighbours
-MESSAGE_DIM = 64
+from agent.graph import K_ACTIONS, N_FEATURES, Observation
+from comms.schema import LEARNED_DIM as MESSAGE_DIM  # one constant: the wire format fixes it
 
 
 @dataclass
@@ -101,8 +98,6 @@ class GraphBatch:
     slots: torch.Tensor  # (B, K) long: node index of each action slot (0 where invalid)
     slot_mask: torch.Tensor  # (B, K) bool
 
-    def to(self, device: torch.device | str) -> "GraphBatch":
-        return GraphBatch(*(getattr(self, f).to(device) for f in ("feats", "node_mask", "adj", "current", "slots", "slot_mask")))
 
 
 def collate(items: list[tuple[np.ndarray, np.ndarray, int]]) -> GraphBatch:

@@ -1,32 +1,50 @@
-"""The robot process: one RobotAgent behind Zenoh. It hears only its own scan and inbox keys."""
+"""The robot process: one RobotAgent behind Zenoh. It hears only its own scan and inbox keys.
+
+The world's first scan tells the robot the map's shape and cell size and the lattice spec (node
+spacing, utility radius): the robot has no defaults of its own for them.
+"""
 
 from __future__ import annotations
 
 import queue
 import time
+from dataclasses import dataclass
+from typing import Callable
 
 from agent.planners import make_planner
 from agent.robot import RobotAgent
 from comms import zenoh_io as Z
 from comms.security import client_auth
 from comms.schema import MessageError, decode_inbox, decode_message, decode_scan, encode_action
-from world.lattice import Lattice
+from world.core import seeds_for
+from world.lattice import Lattice, LatticeSpec
 from world.sensing import Scan
 
 
-def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], spacing_m: float = 4.0,
-              utility_radius_m: float = 16.0, idle_timeout_s: float = 120.0, log=print, recorder=None,
-              checkpoint: str | None = None) -> int:
-    """Serve robot ``robot`` until the world says done; returns the number of decisions made."""
+@dataclass(frozen=True)
+class RobotProcessConfig:
+    robot: int
+    n_robots: int
+    planner: str
+    seed: int  # the run's seed (the robot's own stream is derived in world.core.seeds_for)
+    connect: tuple[str, ...]
+    checkpoint: str | None = None
+    idle_timeout_s: float = 120.0
+    recorder: object | None = None  # world.viz.RecorderConfig
+
+
+def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
+    """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
-    conf = client_auth(Z.make_config("client", connect=connect))  # credentials from the environment
+    conf = client_auth(Z.make_config("client", connect=list(cfg.connect)))  # credentials from the environment
+    robot, n = cfg.robot, cfg.n_robots
+    planner = make_planner(cfg.planner, cfg.checkpoint)  # a bad checkpoint fails here, before joining
     agent: RobotAgent | None = None
-    malformed = 0
     rec = None
-    if recorder is not None:
+    if cfg.recorder is not None:
         from world.viz import Recorder
 
-        rec = Recorder(recorder, n, send_blueprint=False)
+        rec = Recorder(cfg.recorder, n, send_blueprint=False)
         rec.close_on_signals()
     with Z.open_session(conf) as s:
         subs = [s.declare_subscriber(k, lambda smp, tag=tag: q.put((tag, smp.payload.to_bytes())))
@@ -37,8 +55,8 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
             try:
                 tag, data = q.get(timeout=1.0)
             except queue.Empty:
-                if time.monotonic() - last > idle_timeout_s:
-                    log(f"robot {robot}: no word from the world for {idle_timeout_s} s, leaving")
+                if time.monotonic() - last > cfg.idle_timeout_s:
+                    log(f"robot {robot}: no word from the world for {cfg.idle_timeout_s} s, leaving")
                     break
                 continue
             last = time.monotonic()
@@ -48,9 +66,9 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
                     if m.done:
                         break
                     if agent is None:
-                        lat = Lattice(m.map_shape, m.cell_size, spacing_m)
-                        agent = RobotAgent(robot, n, lat, make_planner(planner, checkpoint), utility_radius_m,
-                                           seed=seed * 1000 + robot)
+                        lat = Lattice(m.map_shape, m.cell_size, m.spacing_m)
+                        agent = RobotAgent(robot, n, lat, planner, LatticeSpec(m.spacing_m, m.utility_radius_m),
+                                           seed=seeds_for(cfg.seed, n).robot(robot))
                     agent.sense(Scan(m.window, m.origin, m.cell), m.node, m.step)
                     if rec is not None:
                         from agent.viz import log_robot
@@ -65,12 +83,10 @@ def run_robot(robot: int, n: int, planner: str, seed: int, connect: list[str], s
                         try:
                             msgs.append(decode_message(b))
                         except MessageError:
-                            malformed += 1
-                    target = agent.decide(msgs)
-                    s.put(Z.key_action(robot), encode_action(robot, step, target,
-                                                             agent.planning_time_s / max(agent.decisions, 1)))
+                            pass  # the channel validated what it delivered; a robot never crashes on bytes
+                    target = agent.decide(agent.receive(msgs))
+                    s.put(Z.key_action(robot), encode_action(robot, step, target, agent.mean_planning_time_s()))
             except MessageError as exc:
-                malformed += 1
                 log(f"robot {robot}: dropped a malformed {tag} message ({exc})")
         token.undeclare()
         for sub in subs:

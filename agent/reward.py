@@ -32,3 +32,26 @@ def step_rewards(cfg: RewardConfig, observed_cells: np.ndarray, prev_moves: np.n
     r_f = cfg.finish_bonus if finished else 0.0
     r_c = cfg.distance_scale * np.linalg.norm(moves, axis=1)
     return (r_o + lam + xi + r_f - r_c).astype(np.float32)
+
+
+class TeamReward:
+    """The reward of each step of an episode, computed the same way wherever one is needed (the
+    PettingZoo env, SAC rollouts): call ``before_move`` in the step's choose hook (it returns the
+    true-map utility, which the privileged critic also uses), then ``after_move`` with the record."""
+
+    def __init__(self, cfg: RewardConfig, n_robots: int):
+        self.cfg = cfg
+        self.prev_moves = np.zeros((n_robots, 2))
+        self.util: np.ndarray | None = None
+
+    def before_move(self, world) -> np.ndarray:
+        self.util = world.truth.utility(world.explored)
+        return self.util
+
+    def after_move(self, world, rec) -> np.ndarray:
+        if self.util is None:
+            raise RuntimeError("TeamReward.after_move without before_move in the same step")
+        rew = step_rewards(self.cfg, self.util[np.array(world.nodes)], self.prev_moves, rec.moves_xy,
+                           rec.new_cells, world.success)
+        self.prev_moves, self.util = rec.moves_xy, None
+        return rew

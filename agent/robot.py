@@ -1,81 +1,99 @@
 """One robot's whole decision state: belief, informative graph, what it knows of the others.
 
-The in-process runner and the distributed robot process both drive this class, so a robot behaves
-the same wherever it runs: it sees only its own scans and the messages delivered to it.
+The in-process episode and the distributed robot process both drive this class, in one order:
+``sense`` (pose + scan) -> ``compose`` -> ``receive`` (what the channel delivered) -> ``decide``.
+The step's observation is built once, on first use, and kept for the step. A planner whose
+message is computed from it (learned: the state vector) builds it at ``compose``, before
+receiving, so the message it sends and the observation its decision and training use are the
+same; what it hears this step enters the next step's observation. The others build it at
+``decide``, after receiving fresh team positions and shared maps. A robot sees only its own
+scans and its inbox.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
-from agent.planners.base import Planner
+from agent.planners.base import Planner, RobotView
 from comms.schema import MAP_KINDS, RobotMessage
-from world.lattice import Lattice
+from world.lattice import Lattice, LatticeSpec
 from world.sensing import Scan
 
 
-@dataclass
 class RobotAgent:
-    robot: int
-    n_robots: int
-    lattice: Lattice
-    planner: Planner
-    utility_radius_m: float = 16.0
-    seed: int = 0
-    node: int = -1
-    step: int = 0
-    others: dict[int, int] = field(default_factory=dict)  # last known lattice node of other robots
-    planning_time_s: float = 0.0
-    decisions: int = 0
-
-    def __post_init__(self) -> None:
-        self.belief = Belief.empty(self.lattice.shape)
-        self.graph = InformativeGraph(self.lattice, self.utility_radius_m)
-        self.node_xy = self.lattice.node_xy()
-        self.planner.reset(self.robot, self.n_robots, self.seed)
-        self._obs: Observation | None = None
-        self.last_obs: Observation | None = None  # the graph the last decision was taken on
-        self.visited = np.zeros(self.lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
+    def __init__(self, robot: int, n_robots: int, lattice: Lattice, planner: Planner, spec: LatticeSpec,
+                 seed: int = 0):
+        self.robot = robot
+        self.n_robots = n_robots
+        self.lattice = lattice
+        self.planner = planner
+        self.node = -1
+        self.step = 0
+        self.others: dict[int, int] = {}  # last heard lattice node of each team mate
+        self.planning_time_s = 0.0
+        self.decisions = 0
+        self.observation_builds = 0  # exactly one per step (tested)
+        self.belief = Belief.empty(lattice.shape)
+        self.graph = InformativeGraph(lattice, spec.utility_radius_m)
+        self.node_xy = lattice.node_xy()
+        self.visited = np.zeros(lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
         self.belief_changed = True  # did the last scan add anything (visualisation logs only changes)
+        self.obs: Observation | None = None  # this step's observation (None until compose)
+        self.sent: RobotMessage | None = None  # this step's message
+        self.view = RobotView(robot, n_robots, self.node_xy, self.belief.grid, self.graph, self.others)
+        self.timings: dict[str, list[float]] | None = None  # set to {} to time each phase (tools/bench_sim.py)
+        planner.reset(robot, n_robots, seed)
 
     # ------------------------------------------------------------ world -> robot
     def sense(self, scan: Scan, node: int, step: int) -> None:
         self.node = int(node)
         self.step = int(step)
         self.visited[self.node] = True
+        t0 = time.perf_counter()
         bbox = self.belief.apply(scan)
         self.belief_changed = bbox is not None
-        self.graph.update(self.belief.grid, bbox)
-        self._obs = None
+        parts: dict | None = {} if self.timings is not None else None
+        t1 = time.perf_counter()
+        self.graph.update(self.belief.grid, bbox, parts)
+        if self.timings is not None:
+            self._time("belief", t1 - t0)
+            if parts:  # frontier and graph work only happens when the belief grew
+                self._time("frontier", parts["frontier"])
+                self._time("graph", parts["graph"])
+        self.obs = None
+
+    def _time(self, phase: str, seconds: float) -> None:
+        self.timings.setdefault(phase, []).append(seconds)
 
     # ------------------------------------------------------------ robot -> radio
     def observe(self) -> Observation:
-        if self._obs is None:
-            self._obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited)
-        return self._obs
+        """This step's observation, built on first use and then kept for the whole step."""
+        if self.obs is None:
+            t0 = time.perf_counter()
+            self.obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited)
+            self.observation_builds += 1
+            if self.timings is not None:
+                self._time("observation", time.perf_counter() - t0)
+        return self.obs
 
     def compose(self) -> RobotMessage:
         t0 = time.perf_counter()
-        msg = self.planner.compose(self.observe(), self)
-        self.planning_time_s += time.perf_counter() - t0
-        return msg
-
-    def base_message(self) -> RobotMessage:
-        """Position-only message; planners add their payload to it."""
+        obs = self.observe() if self.planner.composes_from_observation else None
+        payload = self.planner.compose(obs, self.view)
         x, y = self.node_xy[self.node]
-        return RobotMessage(self.robot, self.step, float(x), float(y), self.node)
+        self.sent = RobotMessage.of(self.robot, self.step, float(x), float(y), self.node, payload)
+        self.planning_time_s += time.perf_counter() - t0
+        return self.sent
 
     # ------------------------------------------------------------ radio -> robot -> world
     def receive(self, inbox: list[RobotMessage]) -> list[RobotMessage]:
-        """Take in delivered messages: others' positions, and shared maps merged into the belief.
-
-        Returns the newest message per other robot (stale duplicates are dropped here).
-        """
+        """Take in delivered messages: team mates' positions and shared maps merged into the belief
+        (seen by this step's observation if it is not built yet, else by the next). Returns the
+        newest message per team mate, by sender."""
         latest: dict[int, RobotMessage] = {}
         for m in inbox:
             if m.sender == self.robot or not (0 <= m.sender < self.n_robots):
@@ -83,22 +101,20 @@ class RobotAgent:
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
         for s, m in latest.items():
-            if 0 <= m.node < self.lattice.n_nodes and self.others.get(s) != m.node:
+            if 0 <= m.node < self.lattice.n_nodes:
                 self.others[s] = m.node
                 self.visited[m.node] = True
-                self._obs = None
             if m.kind in MAP_KINDS:
-                bbox = self.belief.merge(m.belief())
-                if bbox is not None:
-                    self.graph.update(self.belief.grid, bbox)
-                    self._obs = None
+                self.graph.update(self.belief.grid, self.belief.merge(m.belief()))
         return [latest[s] for s in sorted(latest)]
 
-    def decide(self, inbox: list[RobotMessage]) -> int:
+    def decide(self, latest: list[RobotMessage]) -> int:
+        """The next waypoint, from this step's observation and the (already received) messages."""
         t0 = time.perf_counter()
-        latest = self.receive(inbox)
-        self.last_obs = self.observe()
-        target = int(self.planner.decide(self.last_obs, latest, self))
+        target = int(self.planner.decide(self.observe(), latest, self.view))
         self.planning_time_s += time.perf_counter() - t0
         self.decisions += 1
         return target
+
+    def mean_planning_time_s(self) -> float:
+        return self.planning_time_s / max(self.decisions, 1)

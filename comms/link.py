@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from comms.schema import MessageError, decode_message
+from comms.schema import MessageError, RobotMessage, decode_message
 
 DROP_CAUSES = ("size", "malformed", "range", "burst", "loss", "queue", "receiver_lost")
 
@@ -58,7 +58,7 @@ def parse_rate(text: str | float | int | None) -> float | None:
     return value
 
 
-@dataclass
+@dataclass(frozen=True)
 class LinkConfig:
     """Per-link radio settings; every time is simulated seconds, every size bytes."""
 
@@ -92,12 +92,6 @@ class LinkConfig:
             raise ChannelConfigError(f"queue must hold >= 1 message, got {self.queue}")
         return self
 
-    @property
-    def ideal(self) -> bool:
-        return (self.bandwidth_bps is None and self.latency_s == 0 and self.jitter_s == 0 and self.loss == 0
-                and self.gilbert is None and self.range_m is None and self.max_message_bytes is None
-                and self.queue is None)
-
     def describe(self) -> dict:
         d = asdict(self)
         d["gilbert"] = list(self.gilbert) if self.gilbert else None
@@ -123,13 +117,22 @@ class RobotCounters:
         return asdict(self)
 
 
+@dataclass(frozen=True)
+class Delivery:
+    """One delivered copy: the wire bytes (what a radio carries on) and the message they decode
+    to, decoded once when the channel validated it, so no receiver decodes it again."""
+
+    data: bytes
+    message: RobotMessage
+
+
 @dataclass(order=True)
 class _InFlight:
     arrival: float
     seq: int
     sender: int = field(compare=False)
     receiver: int = field(compare=False)
-    data: bytes = field(compare=False)
+    delivery: Delivery = field(compare=False)
 
 
 class Channel:
@@ -164,8 +167,11 @@ class Channel:
         c.dropped[cause] += copies
         self.events.append({"from": s, "to": r, "bytes": nbytes, "outcome": cause})
 
-    def send(self, sender: int, data: bytes, t: float) -> None:
-        """Sender broadcasts ``data`` at simulated time ``t`` to every other live robot."""
+    def send(self, sender: int, data: bytes, t: float, message: RobotMessage | None = None) -> RobotMessage | None:
+        """Sender broadcasts ``data`` at simulated time ``t`` to every other live robot.
+
+        ``message``, when the caller already decoded ``data``, saves decoding it again. Returns the
+        validated message, or None when the broadcast was dropped whole (size cap, malformed)."""
         cfg = self.config
         receivers = [r for r in range(self.n) if r != sender and self.alive[r]]
         size = len(data)
@@ -173,15 +179,16 @@ class Channel:
         if cfg.max_message_bytes is not None and size > cfg.max_message_bytes:
             for r in receivers:
                 self._drop(sender, r, "size", size)
-            return
+            return None
         try:
-            msg = decode_message(data)
+            msg = message if message is not None else decode_message(data)
             if msg.sender != sender:
                 raise MessageError(f"claims sender {msg.sender}")
         except MessageError:
             for r in receivers:
                 self._drop(sender, r, "malformed", size)
-            return
+            return None
+        delivery = Delivery(data, msg)
         # transmitter: token bucket / serialisation, once per broadcast
         depart = t
         if cfg.bandwidth_bps is not None:
@@ -220,10 +227,11 @@ class Channel:
             jitter = self.rng.uniform(-cfg.jitter_s, cfg.jitter_s) if cfg.jitter_s > 0 else 0.0
             arrival = depart + max(0.0, cfg.latency_s + jitter)
             self._seq += 1
-            heapq.heappush(self._flight, _InFlight(arrival, self._seq, sender, r, data))
+            heapq.heappush(self._flight, _InFlight(arrival, self._seq, sender, r, delivery))
             self._in_flight[sender, r] += 1
             c.sent += 1
             c.sent_bytes += size
+        return msg
 
     def _in_range(self, s: int, r: int) -> bool:
         if s not in self.positions or r not in self.positions:
@@ -232,29 +240,29 @@ class Channel:
         return math.hypot(x1 - x0, y1 - y0) <= self.config.range_m
 
     # ------------------------------------------------------------------ outputs
-    def advance(self, t: float) -> dict[int, list[bytes]]:
-        """Deliver everything that has arrived by ``t``: receiver -> payloads, in arrival order."""
-        out: dict[int, list[bytes]] = {}
+    def advance(self, t: float) -> dict[int, list[Delivery]]:
+        """Deliver everything that has arrived by ``t``: receiver -> deliveries, in arrival order."""
+        out: dict[int, list[Delivery]] = {}
         while self._flight and self._flight[0].arrival <= t:
             m = heapq.heappop(self._flight)
             self._in_flight[m.sender, m.receiver] -= 1
             if not self.alive[m.receiver]:
                 self._drop_in_flight(m, "receiver_lost")
                 continue
-            size = len(m.data)
+            size = len(m.delivery.data)
             cs, cr = self.counters[m.sender], self.counters[m.receiver]
             cs.delivered += 1
             cs.delivered_bytes += size
             cr.download_bytes += size
             cr.download_messages += 1
-            out.setdefault(m.receiver, []).append(m.data)
+            out.setdefault(m.receiver, []).append(m.delivery)
             self.events.append({"from": m.sender, "to": m.receiver, "bytes": size, "outcome": "delivered"})
         return out
 
     def _drop_in_flight(self, m: _InFlight, cause: str) -> None:
         # a copy already counted as sent: move it to dropped
         self.counters[m.sender].dropped[cause] += 1
-        self.events.append({"from": m.sender, "to": m.receiver, "bytes": len(m.data), "outcome": cause})
+        self.events.append({"from": m.sender, "to": m.receiver, "bytes": len(m.delivery.data), "outcome": cause})
 
     def in_flight(self, sender: int | None = None) -> int:
         if sender is None:

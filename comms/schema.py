@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
-LEARNED_DIM = 64
+SCHEMA_VERSION = 2  # 2: scan messages carry the lattice spec
+LEARNED_DIM = 64  # the learned planner's message: one 1 x 64 float32 vector
 LEARNED_BYTES = LEARNED_DIM * 4  # one 1x64 float32 vector
 
 # payload kinds
@@ -33,7 +33,39 @@ class MessageError(ValueError):
     """A message that does not decode or breaks the schema."""
 
 
-@dataclass
+@dataclass(frozen=True)
+class Payload:
+    """What a planner adds to its robot's message; the robot owns the header (sender, step, pose)."""
+
+    kind: str = KIND_NONE
+    data: bytes = b""
+    shape: tuple[int, int] = (0, 0)  # map payloads: (H, W)
+
+    @classmethod
+    def vector(cls, vec: np.ndarray) -> "Payload":
+        v = np.asarray(vec, dtype="<f4").ravel()
+        if v.size != LEARNED_DIM:
+            raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
+        return cls(KIND_LEARNED, v.tobytes())
+
+    @classmethod
+    def map(cls, belief: np.ndarray, compress: bool = False) -> "Payload":
+        raw = np.ascontiguousarray(belief, np.int8).tobytes()
+        return cls(KIND_MAP_Z, zlib.compress(raw, 6), tuple(belief.shape)) if compress else \
+            cls(KIND_MAP, raw, tuple(belief.shape))
+
+    @classmethod
+    def map_and_vector(cls, belief: np.ndarray, vec: np.ndarray) -> "Payload":
+        v = cls.vector(vec).data
+        raw = np.ascontiguousarray(belief, np.int8).tobytes()
+        return cls(KIND_MAP_LEARNED, v + raw, tuple(belief.shape))
+
+    @classmethod
+    def goal(cls, node: int) -> "Payload":
+        return cls(KIND_GOAL, np.array([node], "<i4").tobytes())
+
+
+@dataclass(frozen=True)
 class RobotMessage:
     """What one robot broadcasts per step: small state plus one payload."""
 
@@ -55,30 +87,19 @@ class RobotMessage:
             use_bin_type=True,
         )
 
-    # ---- payload helpers
+    # ---- building from a header and a planner's payload
+    @classmethod
+    def of(cls, sender: int, step: int, x: float, y: float, node: int, payload: Payload) -> "RobotMessage":
+        return cls(sender, step, x, y, node, payload.kind, payload.data, payload.shape)
+
     @classmethod
     def learned(cls, sender: int, step: int, x: float, y: float, node: int, vec: np.ndarray) -> "RobotMessage":
-        v = np.asarray(vec, dtype="<f4").ravel()
-        if v.size != LEARNED_DIM:
-            raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
-        return cls(sender, step, x, y, node, KIND_LEARNED, v.tobytes())
+        return cls.of(sender, step, x, y, node, Payload.vector(vec))
 
     @classmethod
     def with_map(cls, sender: int, step: int, x: float, y: float, node: int, belief: np.ndarray,
                  compress: bool = False) -> "RobotMessage":
-        raw = np.ascontiguousarray(belief, np.int8).tobytes()
-        kind = KIND_MAP_Z if compress else KIND_MAP
-        data = zlib.compress(raw, 6) if compress else raw
-        return cls(sender, step, x, y, node, kind, data, tuple(belief.shape))
-
-    @classmethod
-    def with_map_and_vector(cls, sender: int, step: int, x: float, y: float, node: int, belief: np.ndarray,
-                            vec: np.ndarray) -> "RobotMessage":
-        v = np.asarray(vec, dtype="<f4").ravel()
-        if v.size != LEARNED_DIM:
-            raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
-        raw = np.ascontiguousarray(belief, np.int8).tobytes()
-        return cls(sender, step, x, y, node, KIND_MAP_LEARNED, v.tobytes() + raw, tuple(belief.shape))
+        return cls.of(sender, step, x, y, node, Payload.map(belief, compress))
 
     def vector(self) -> np.ndarray:
         if self.kind not in VECTOR_KINDS:
@@ -144,12 +165,14 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
 
 # ----------------------------------------------------------------------------- world <-> robot
 def encode_scan(robot: int, step: int, node: int, origin: tuple[int, int], cell: tuple[int, int],
-                window: np.ndarray, map_shape: tuple[int, int], cell_size: float, done: bool = False) -> bytes:
-    """World -> robot: the robot's pose (lattice node) and its scan window (int8, 1 byte a cell)."""
+                window: np.ndarray, map_shape: tuple[int, int], cell_size: float, done: bool = False,
+                spacing_m: float = 4.0, utility_radius_m: float = 16.0) -> bytes:
+    """World -> robot: the robot's pose (lattice node), its scan window (int8, 1 byte a cell) and
+    the lattice spec (node spacing, utility radius) the world's graph is built with."""
     w = np.ascontiguousarray(window, np.int8)
     return msgpack.packb([SCHEMA_VERSION, "s", int(robot), int(step), int(node), list(map(int, origin)),
                           list(map(int, cell)), list(w.shape), w.tobytes(), list(map(int, map_shape)),
-                          float(cell_size), bool(done)], use_bin_type=True)
+                          float(cell_size), bool(done), float(spacing_m), float(utility_radius_m)], use_bin_type=True)
 
 
 @dataclass
@@ -163,16 +186,19 @@ class ScanMessage:
     map_shape: tuple[int, int]
     cell_size: float
     done: bool
+    spacing_m: float
+    utility_radius_m: float
 
 
 def decode_scan(data: bytes) -> ScanMessage:
     try:
         v = msgpack.unpackb(data, raw=False)
-        ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done = v
-        if ver != SCHEMA_VERSION or tag != "s":
+        if not isinstance(v, list) or len(v) < 2 or v[0] != SCHEMA_VERSION or v[1] != "s":
             raise MessageError("not a scan message of this schema version")
+        ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done, spacing, radius = v
         window = np.frombuffer(raw, np.int8).reshape(shape)
-        return ScanMessage(robot, step, node, tuple(origin), tuple(cell), window, tuple(map_shape), cs, done)
+        return ScanMessage(robot, step, node, tuple(origin), tuple(cell), window, tuple(map_shape), cs, done,
+                           spacing, radius)
     except MessageError:
         raise
     except Exception as exc:

@@ -15,7 +15,9 @@ from rich.console import Console
 from rich.table import Table
 
 from launch import options as O
-from launch.options import USER_ERRORS, UsageError
+from launch.options import USER_ERRORS
+from launch.settings import UsageError, apply_scenario, check_episode, link_from, settings_from
+from launch.webview import hosts_web_viewer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Distributed multi-robot exploration under tight communication bandwidth.")
@@ -39,22 +41,13 @@ def user_errors(fn):
     return wrapper
 
 
-def _flag_given(flag: str) -> bool:
-    return any(a == flag or a.startswith(flag + "=") for a in sys.argv[1:])
-
-
 def with_scenario(fn):
-    """Fill settings from the --scenario file unless the flag is on the command line (flags win)."""
+    """Fill parameters from the --scenario file where no flag was given on the command line (flags
+    win); the values are converted by the flags' own types (see launch.settings.apply_scenario)."""
 
     @wraps(fn)
     def wrapper(*args, **kwargs):
-        name = kwargs.get("scenario")
-        if name:
-            keys = {param: key for key, param in O.SCENARIO_KEYS.items()}
-            for param, value in O.load_scenario(name).items():
-                if param in kwargs and not _flag_given("--" + keys[param]):
-                    kwargs[param] = value
-        return fn(*args, **kwargs)
+        return fn(*args, **apply_scenario(kwargs, kwargs["ctx"]))
 
     return wrapper
 
@@ -92,7 +85,9 @@ def print_summary(summary: dict) -> None:
 @app.command()
 @user_errors
 @with_scenario
+@hosts_web_viewer
 def sim(
+    ctx: typer.Context,
     robots: int = O.RobotsOpt,
     planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, learned, learned-global."),
     map_file: Optional[Path] = O.MapOpt,
@@ -115,40 +110,37 @@ def sim(
     image: Optional[Path] = O.ImageOpt,
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
+    viewer_host: str = O.ViewerHostOpt,
+    viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
+    s = settings_from(locals())
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import check_planner, make_planner
-    from world.world import WorldConfig
 
-    O.check_episode(robots, threshold, max_steps)
-    ck = str(checkpoint) if checkpoint else None
-    check_planner(planner, ck)
-    link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
-    gmap = O.resolve_map(map_file, generate, cell_size)
-    cfg = EpisodeConfig(n_robots=robots, seed=seed, world=WorldConfig(threshold=threshold, max_steps=max_steps), link=link)
+    check_planner(s.team.planner, s.team.checkpoint)
+    gmap = s.map.load()
     rcfg = O.recorder_config(record, viewer)
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(planner, ck), cfg)
+    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint),
+                 EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
     recorder = None
     if rcfg is not None:
-        from tools.recording import EpisodeRecorder
+        from launch.recording import EpisodeRecorder
 
-        recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", "planner": planner, "robots": robots, "seed": seed,
-                                               "map": str(map_file or f"generated:{generate or 0}"), **link.describe()})
+        recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", **s.describe()})
     try:
         summary = ep.run()
     finally:
         if recorder is not None:
             recorder.close()
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
-    summary["map"] = str(map_file) if map_file else f"generated:{generate or 0}"
-    summary["drops_per_robot"] = [sum(c.dropped.values()) for c in ep.channel.counters]
+    summary["map"] = s.map.name
     print_summary(summary)
     write_summary(summary, summary_json)
     if image is not None:
-        from tools.images import draw_episode, write_rgb
+        from world.images import draw_episode, write_rgb
 
         xy = [ep.world.node_xy[t] for t in ep.world.trajectories]
         try:
@@ -169,7 +161,9 @@ def _int_list(text: str, flag: str) -> list[int]:
 
 @app.command()
 @user_errors
+@with_scenario
 def bench(
+    ctx: typer.Context,
     maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files (the paper's PNG format)."),
     count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order (1, 2, ..., 10, ...)."),
     generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
@@ -181,15 +175,21 @@ def bench(
     workers: int = typer.Option(max(1, (os.cpu_count() or 1)), "--workers", help="Parallel worker processes."),
     out: Path = typer.Option(Path("runs/bench"), "--out", help="Output folder (episodes/*.json, episodes.csv, table.md, plots)."),
     bandwidth: Optional[str] = O.BandwidthOpt,
+    burst: int = O.BurstOpt,
     latency: float = O.LatencyOpt,
+    jitter: float = O.JitterOpt,
     loss: float = O.LossOpt,
     gilbert: Optional[str] = O.GilbertOpt,
     range_m: Optional[float] = O.RangeOpt,
+    max_message_bytes: Optional[int] = O.MaxMsgOpt,
+    queue: Optional[int] = O.QueueOpt,
+    scenario: Optional[str] = O.ScenarioOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
-    """Run every (map, planner, N) episode and write the paper's results table; reruns resume."""
+    """Run every (map, planner, N) episode and write the paper's results table; reruns resume
+    (an episode is reused only when every setting that made it matches)."""
     from agent.planners import check_planner, planner_names
-    from tools.bench import BenchError, BenchSpec, list_maps, run_bench
+    from launch.bench import BenchError, BenchSpec, list_maps, run_bench
 
     if (maps is None) == (generate is None):
         raise UsageError("give exactly one of --maps DIR or --generate K")
@@ -201,20 +201,20 @@ def bench(
     for p in ps:
         check_planner(p, str(checkpoint) if checkpoint else None)
     for n in ns:
-        O.check_episode(n, threshold, max_steps)
+        check_episode(n, threshold, max_steps)
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
     if count is not None and count < 1:
         raise UsageError(f"--count must be >= 1, got {count}")
-    link = O.link_config(bandwidth, 0, latency, 0.0, loss, gilbert, range_m, None, None)
+    link = link_from(locals())
     try:
         names = list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(max(generate, 0))]
     except BenchError as exc:
         raise UsageError(str(exc)) from None
     if not names:
         raise UsageError("--generate must be >= 1")
-    spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link.describe() | {"gilbert": link.gilbert},
-                     paper_maps=maps is not None, checkpoint=str(checkpoint) if checkpoint else None)
+    spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
+                     checkpoint=str(checkpoint) if checkpoint else None)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)
     print((out / "table.md").read_text())
@@ -238,6 +238,9 @@ def _faults(kill: list[str], stall: list[str], n: int):
     bad = [i for i in list(f.kill) + list(f.stall) if not 0 <= i < n]
     if bad:
         raise UsageError(f"fault names robot(s) {bad}, but robots are 0..{n - 1}")
+    neg = [k for k in kill + stall if int(k.split("@")[1].split(":")[0]) < 0]
+    if neg or any(secs <= 0 for _, secs in f.stall.values()):
+        raise UsageError(f"fault steps must be >= 0 and stall seconds > 0, got {' '.join(neg) or stall}")
     return f
 
 
@@ -245,6 +248,7 @@ def _faults(kill: list[str], stall: list[str], n: int):
 @user_errors
 @with_scenario
 def world(
+    ctx: typer.Context,
     listen: str = typer.Option("tcp/127.0.0.1:7447", "--listen", help="Zenoh endpoint the world's router listens on."),
     connect: Optional[str] = typer.Option(None, "--connect", help="Zenoh endpoint(s) of another router (e.g. a zenohd), comma separated."),
     robots: int = O.RobotsOpt,
@@ -254,7 +258,7 @@ def world(
     seed: int = O.SeedOpt,
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
-    deadline: float = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds."),
+    deadline: float = O.DeadlineOpt,
     bandwidth: Optional[str] = O.BandwidthOpt,
     burst: int = O.BurstOpt,
     latency: float = O.LatencyOpt,
@@ -272,19 +276,13 @@ def world(
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
 ) -> None:
     """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
-    from world.server import ServerConfig, serve
-    from world.world import WorldConfig
+    from launch.run import serve_world
 
-    O.check_episode(robots, threshold, max_steps)
-    link = O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
-    gmap = O.resolve_map(map_file, generate, cell_size)
+    s = settings_from(locals())
     if users is not None and not users.exists():
         raise UsageError(f"{users}: users file not found")
-    settings = {"command": "run", "robots": robots, "seed": seed, "map": str(map_file or f"generated:{generate or 0}"),
-                "threshold": threshold, "max_steps": max_steps, **link.describe()}
-    scfg = ServerConfig(listen=[listen], connect=connect.split(",") if connect else None, deadline_s=deadline,
-                        users_file=users, recorder=O.recorder_config(record, viewer, recording_id), settings=settings)
-    serve(gmap, robots, WorldConfig(threshold=threshold, max_steps=max_steps), link, seed, scfg, summary_json)
+    serve_world(s, [listen], connect.split(",") if connect else None, users,
+                O.recorder_config(record, viewer, recording_id), summary_json)
 
 
 @app.command()
@@ -300,21 +298,25 @@ def robot(
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
     checkpoint: Optional[Path] = O.CheckpointOpt,
 ) -> None:
-    """One robot process: belief, graph, planner; talks only through its own Zenoh keys."""
-    from agent.node import run_robot
+    """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
+    shape and the lattice spec come from the world with the first scan."""
+    from agent.node import RobotProcessConfig, run_robot
     from agent.planners import check_planner
 
     check_planner(planner, str(checkpoint) if checkpoint else None)
     if not 0 <= id < robots:
         raise UsageError(f"--id must be in 0..{robots - 1}, got {id}")
-    run_robot(id, robots, planner, seed, connect.split(","), recorder=O.recorder_config(record, viewer, recording_id),
-              checkpoint=str(checkpoint) if checkpoint else None)
+    run_robot(RobotProcessConfig(id, robots, planner, seed, tuple(connect.split(",")),
+                                 str(checkpoint) if checkpoint else None,
+                                 recorder=O.recorder_config(record, viewer, recording_id)))
 
 
 @app.command()
 @user_errors
 @with_scenario
+@hosts_web_viewer
 def run(
+    ctx: typer.Context,
     robots: int = O.RobotsOpt,
     planner: str = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), learned-global, mtsp, frontier, greedy."),
     map_file: Optional[Path] = O.MapOpt,
@@ -324,7 +326,7 @@ def run(
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
     port: Optional[int] = typer.Option(None, "--port", help="Loopback TCP port of the world's Zenoh router (default: a free one)."),
-    deadline: float = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds."),
+    deadline: float = O.DeadlineOpt,
     bandwidth: Optional[str] = O.BandwidthOpt,
     burst: int = O.BurstOpt,
     latency: float = O.LatencyOpt,
@@ -341,6 +343,8 @@ def run(
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
+    viewer_host: str = O.ViewerHostOpt,
+    viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
@@ -348,39 +352,31 @@ def run(
 
     By default every process gets its own credentials and the world's router lets robot i publish
     only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
+    s = settings_from(locals())
     from agent.planners import check_planner
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
 
-    O.check_episode(robots, threshold, max_steps)
-    check_planner(planner, str(checkpoint) if checkpoint else None)
-    O.link_config(bandwidth, burst, latency, jitter, loss, gilbert, range_m, max_message_bytes, queue)
-    O.resolve_map(map_file, generate, cell_size)  # fail here, with a clear error, not inside a child
-    faults = _faults(kill, stall, robots)
+    check_planner(s.team.planner, s.team.checkpoint)
+    s.map.load()  # fail here, with a clear error, not inside a child
+    faults = _faults(kill, stall, s.team.robots)
     if port is None:
         port = free_port()
     elif not 1 <= port <= 65535:
         raise UsageError(f"--port must be in 1..65535, got {port}")
     elif port_in_use(port):
         raise UsageError(f"port {port} is in use on 127.0.0.1; pick another --port or leave it out")
-    wargs = ["--seed", str(seed), "--threshold", str(threshold), "--max-steps", str(max_steps), "--deadline", str(deadline),
-             "--burst", str(burst), "--latency", str(latency), "--jitter", str(jitter), "--loss", str(loss)]
-    for flag, val in (("--map", map_file), ("--generate", generate), ("--cell-size", cell_size), ("--bandwidth", bandwidth),
-                      ("--gilbert", gilbert), ("--range", range_m), ("--max-message-bytes", max_message_bytes), ("--queue", queue)):
-        if val is not None:
-            wargs += [flag, str(val)]
-    rargs = ["--planner", planner, "--seed", str(seed)] + (["--checkpoint", str(checkpoint)] if checkpoint else [])
+    O.recorder_config(record, viewer)  # validate before anything starts
     t0 = time.perf_counter()
     try:
-        O.recorder_config(record, viewer)  # validate before anything starts
-        summary = launch(wargs, robots, rargs, port, faults, timeout, secure=not insecure, record=record, viewer=viewer)
+        summary = launch(s, port, faults, timeout, secure=not insecure)
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")
         raise typer.Exit(130) from None
     except (TimeoutError, RuntimeError) as exc:
         raise UsageError(str(exc)) from None
-    summary["planner"] = planner
-    summary["map"] = str(map_file) if map_file else f"generated:{generate or 0}"
+    summary["planner"] = s.team.planner
+    summary["map"] = s.map.name
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     print_summary(summary)
     write_summary(summary, summary_json)
@@ -469,7 +465,7 @@ def render(
     fps: int = typer.Option(8, "--fps", help="Frames (steps) per second."),
 ) -> None:
     """Render a recording's world view (map, explored area, trajectories) to a video, one frame per step."""
-    from tools.recording import render as render_video
+    from launch.recording import render as render_video
 
     if not file.exists():
         raise UsageError(f"{file}: recording not found")
@@ -514,7 +510,7 @@ def maps_show(
     cell_size: Optional[float] = O.CellSizeOpt,
 ) -> None:
     """Draw a map (walls, free space, start region) to a PNG and print its statistics."""
-    from tools.images import write_rgb
+    from world.images import write_rgb
     from world.maps import draw_map, load_map
 
     m = load_map(file, cell_size)
@@ -525,6 +521,21 @@ def maps_show(
     w, h = m.size_m
     console.print(f"{file}: {m.shape[1]}x{m.shape[0]} cells of {m.cell_size} m ({w:.0f} x {h:.0f} m), "
                   f"free {m.free_count / m.occupied.size * 100:.1f}%, start region {int(m.start_mask.sum())} cells -> {out}")
+
+
+@app.command()
+@user_errors
+def view(
+    file: Path = typer.Argument(..., help="A recording written with --record (.rrd)."),
+    port: int = typer.Option(9090, "--port", help="HTTP port of the web viewer; its gRPC proxy takes PORT+1."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on; 0.0.0.0 exposes the recording to the "
+                             "network WITHOUT authentication."),
+    linger: Optional[float] = typer.Option(None, "--linger", help="Stop after this many seconds (default: at Ctrl-C)."),
+) -> None:
+    """Serve a finished recording in Rerun's web viewer on this machine; open the printed address."""
+    from launch.webview import view_recording
+
+    view_recording(file, port, host, linger)
 
 
 LIST_FLAGS = {"--robots", "--planners"}

@@ -1,7 +1,5 @@
-"""Flags shared by the episode commands (sim, run, bench), and turning them into configs.
-
-Each flag is declared once here so `--help` reads the same everywhere and a value is validated
-in one place; user mistakes become :class:`UsageError` with a one-line message.
+"""Flags shared by the episode commands (sim, world, run, bench): each is declared once here so
+`--help` reads the same everywhere; ``launch.settings`` turns them into the one settings tree.
 """
 
 from __future__ import annotations
@@ -12,12 +10,9 @@ from typing import Optional
 import typer
 
 from agent.planners import CheckpointError, UnknownPlannerError
-from comms.link import ChannelConfigError, LinkConfig, parse_rate
-from world.maps import GridMap, MapError, generate_dungeon, load_map
-
-
-class UsageError(ValueError):
-    """A bad command-line value; printed as one line, exit code 2."""
+from comms.link import ChannelConfigError
+from launch.settings import UsageError, list_scenarios, load_scenario  # noqa: F401  (re-exported for the CLI)
+from world.maps import MapError
 
 
 # ---------------------------------------------------------------- option declarations
@@ -43,49 +38,15 @@ SummaryOpt = typer.Option(None, "--summary-json", help="Write the run summary to
 ImageOpt = typer.Option(None, "--image", help="Write a PNG of the final true map, explored union and trajectories.")
 
 
-def resolve_map(map_file: Optional[Path], generate: Optional[int], cell_size: Optional[float]) -> GridMap:
-    if map_file is not None and generate is not None:
-        raise UsageError("give either --map or --generate, not both")
-    if map_file is None:
-        return generate_dungeon(0 if generate is None else generate)
-    return load_map(map_file, cell_size)
-
-
-def check_episode(robots: int, threshold: float, max_steps: int) -> None:
-    if robots < 1:
-        raise UsageError(f"--robots must be >= 1, got {robots}")
-    if not 0.0 < threshold <= 1.0:
-        raise UsageError(f"--threshold must be in (0, 1], got {threshold}")
-    if max_steps < 1:
-        raise UsageError(f"--max-steps must be >= 1, got {max_steps}")
-
-
-def parse_gilbert(text: Optional[str]) -> tuple[float, float] | None:
-    if text is None or text.strip().lower() in ("", "none", "off"):
-        return None
-    try:
-        a, b = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"--gilbert takes two probabilities 'P_GB,P_BG', got {text!r}") from None
-    return a, b
-
-
-def link_config(bandwidth: Optional[str], burst: int, latency_ms: float, jitter_ms: float, loss: float,
-                gilbert: Optional[str], range_m: Optional[float], max_message_bytes: Optional[int],
-                queue: Optional[int]) -> LinkConfig:
-    try:
-        return LinkConfig(
-            bandwidth_bps=parse_rate(bandwidth), burst_bytes=burst, latency_s=latency_ms / 1e3,
-            jitter_s=jitter_ms / 1e3, loss=loss, gilbert=parse_gilbert(gilbert), range_m=range_m,
-            max_message_bytes=max_message_bytes, queue=queue,
-        ).validate()
-    except ChannelConfigError as exc:
-        raise UsageError(str(exc)) from None
-
-
 RecordOpt = typer.Option(None, "--record", help="Write a Rerun recording (.rrd) of the run here.")
-ViewerOpt = typer.Option(None, "--viewer", help="Stream to a Rerun viewer: 'spawn' starts one locally, or give its gRPC url "
-                         "(e.g. rerun+http://HOST:9876/proxy).")
+ViewerOpt = typer.Option(None, "--viewer", help="Watch the run in Rerun: 'web' or 'web:PORT' (sim, run) hosts the web viewer "
+                         "here and prints the address to open (PORT default 9090, its gRPC proxy on PORT+1; loopback unless "
+                         "--viewer-host); 'spawn' starts a native viewer; or give a viewer's gRPC url (e.g. rerun+http://HOST:9876/proxy).")
+ViewerHostOpt = typer.Option("127.0.0.1", "--viewer-host", help="Address the --viewer web servers listen on; 0.0.0.0 exposes "
+                             "them to the network WITHOUT authentication (anyone who reaches the ports sees the run).")
+ViewerLingerOpt = typer.Option(None, "--viewer-linger", help="With --viewer web: keep serving this many seconds after the "
+                               "episode (default: until Ctrl-C).")
+VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
 def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id: str = "bwexplore"):
@@ -95,56 +56,17 @@ def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id:
         return None
     if record is not None and record.suffix != ".rrd":
         raise UsageError(f"--record {record}: the file must end in .rrd")
+    if viewer is not None and viewer != "spawn" and not viewer.startswith(VIEWER_SCHEMES):
+        if viewer == "web" or viewer.startswith("web:"):
+            raise UsageError(f"--viewer {viewer}: the web viewer is hosted by `bwexplore sim` and `bwexplore run`; "
+                             "a world or robot process takes the viewer's gRPC url (rerun+http://HOST:PORT/proxy)")
+        raise UsageError(f"--viewer {viewer}: give 'web[:PORT]', 'spawn' or a gRPC url rerun+http://HOST:PORT/proxy")
     spawn = viewer == "spawn"
     return RecorderConfig(path=str(record) if record else None, viewer_url=None if spawn else viewer, spawn=spawn,
                           recording_id=recording_id)
 
 
 ScenarioOpt = typer.Option(None, "--scenario", help="A TOML file of run settings, or a preset name (see `bwexplore scenarios`); flags given on the command line override it.")
-
-SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-# TOML keys (the flags' names without dashes) -> command parameter names
-SCENARIO_KEYS = {"bandwidth": "bandwidth", "burst": "burst", "latency": "latency", "jitter": "jitter", "loss": "loss",
-                 "gilbert": "gilbert", "range": "range_m", "max-message-bytes": "max_message_bytes", "queue": "queue",
-                 "robots": "robots", "planner": "planner", "threshold": "threshold", "max-steps": "max_steps",
-                 "seed": "seed", "generate": "generate", "map": "map_file", "deadline": "deadline"}
-
-
-def scenario_path(name: str) -> Path:
-    p = Path(name)
-    if p.suffix == ".toml" or p.exists():
-        return p
-    return SCENARIO_DIR / f"{name}.toml"
-
-
-def list_scenarios() -> list[tuple[str, str, dict]]:
-    """(name, source note, settings) of the shipped presets."""
-    out = []
-    for f in sorted(SCENARIO_DIR.glob("*.toml")):
-        notes = [ln.lstrip("# ").rstrip() for ln in f.read_text().splitlines() if ln.startswith("#")]
-        out.append((f.stem, " ".join(notes), load_scenario(str(f))))
-    return out
-
-
-def load_scenario(name: str) -> dict:
-    """Settings of a scenario file, keyed by command parameter name; errors name file and key."""
-    import tomllib
-
-    path = scenario_path(name)
-    if not path.exists():
-        presets = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
-        raise UsageError(f"{name}: no such scenario file or preset (presets: {presets})")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise UsageError(f"{path}: not valid TOML ({exc})") from None
-    unknown = sorted(set(data) - set(SCENARIO_KEYS))
-    if unknown:
-        raise UsageError(f"{path}: unknown setting(s) {unknown}; allowed: {', '.join(sorted(SCENARIO_KEYS))}")
-    out = {SCENARIO_KEYS[k]: v for k, v in data.items()}
-    if "map_file" in out:
-        out["map_file"] = Path(out["map_file"])
-    return out
-
+DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 
 USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)

@@ -18,11 +18,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import msgpack
+import setproctitle
 
 from comms import zenoh_io as Z
 from comms.security import ENV_PASSWORD, ENV_USER, OPERATOR, client_auth, make_credentials, robot_user
+from launch.settings import RunSettings
 
 
 @dataclass
@@ -32,14 +35,16 @@ class Faults:
 
 
 class ForkedChild:
-    """A child OS process forked from this (already imported) launcher, running one CLI command.
+    """A child OS process forked from this (already imported) launcher, running one function.
 
     Forking skips each child's interpreter start and imports (numpy, numba kernels, Zenoh, ...):
     five fresh interpreters on two cores cost seconds before the first step. The child gets its own
-    session (process group), its own log file and its own environment, exactly like a spawned one.
+    session (process group), its own log file, its own environment and its own name in ``ps``
+    (e.g. ``bwexplore robot 2``), and it receives its settings as objects, not as argv to parse.
     """
 
-    def __init__(self, argv: list[str], log_path: Path, env: dict[str, str]):
+    def __init__(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str]):
+        self.title = title
         self.pid = os.fork()
         if self.pid == 0:  # child
             code = 1
@@ -53,17 +58,17 @@ class ForkedChild:
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 os.environ.update(env)
-                from launch.cli import app
-
+                setproctitle.setproctitle(title)
                 try:
-                    app(args=argv, prog_name="bwexplore", standalone_mode=False)
+                    target()
                     code = 0
                 except SystemExit as exc:
                     code = exc.code if isinstance(exc.code, int) else 1
-                except BaseException:
+                except BaseException as exc:
                     import traceback
 
                     traceback.print_exc()
+                    print(f"{title} failed: {type(exc).__name__}: {exc}", flush=True)  # last line: the one-line cause
                     code = 1
             finally:
                 sys.stdout.flush()
@@ -91,8 +96,8 @@ class ProcessGroup:
     def __init__(self) -> None:
         self.procs: list[ForkedChild] = []
 
-    def start(self, argv: list[str], log_path: Path, env: dict[str, str] | None = None) -> ForkedChild:
-        p = ForkedChild(argv, log_path, env or {})
+    def start(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str] | None = None) -> ForkedChild:
+        p = ForkedChild(target, title, log_path, env or {})
         self.procs.append(p)
         return p
 
@@ -110,36 +115,48 @@ class ProcessGroup:
                 p.wait()
 
 
-def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faults: Faults,
-           timeout_s: float, workdir: Path | None = None, log=print, secure: bool = True,
-           record: Path | None = None, viewer: str | None = None) -> dict:
+def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
+                recorder, summary_path: Path | None) -> dict:
+    """The world server process's main: the settings tree in, the summary out."""
+    from world.server import ServerConfig, WorldServer
+
+    scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
+                        users_file=users, recorder=recorder, settings={"command": "run", **s.describe()})
+    return WorldServer(s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg).serve(summary_path)
+
+
+def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
+           log=print, secure: bool = True) -> dict:
     """Run world + robots; returns the world's summary dict."""
+    import world.server  # noqa: F401  (imported once here, inherited by the forked world)
+    from agent.node import RobotProcessConfig, run_robot
+    from launch.options import recorder_config
+
+    n = s.team.robots
     tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
     summary_path = tmp / "summary.json"
     endpoint = f"tcp/127.0.0.1:{port}"
-    py: list[str] = []  # children run CLI commands in forked processes (see ForkedChild)
-    import agent.node  # noqa: F401  (imported once here, inherited by every forked child)
-    import world.server  # noqa: F401
     group = ProcessGroup()
     creds: dict[str, str] = {}
+    users_file = None
     if secure:
         users_file, creds = make_credentials(n, tmp)
-        world_args = world_args + ["--users", str(users_file)]
 
     # One recording per run: every process logs its own part under one shared recording id (to a
     # viewer directly, and/or to a part file); the parts are merged into ``record`` at the end.
+    record, viewer = s.recording.record, s.recording.viewer
     rec_id = f"bwexplore-{os.getpid()}-{int(time.time())}"
     parts = [tmp / "world.rrd"] + [tmp / f"robot{i}.rrd" for i in range(n)]
 
-    def rec_args(k: int) -> list[str]:
-        a = ["--recording-id", rec_id] if (record or viewer) else []
-        if record:
-            a += ["--record", str(parts[k])]
+    def rec_cfg(k: int):
+        if not (record or viewer):
+            return None
+        v = None
         if viewer:
-            a += ["--viewer", "spawn" if viewer == "spawn" and k == 0 else
-                  ("rerun+http://127.0.0.1:9876/proxy" if viewer == "spawn" else viewer)]
-        return a
+            v = "spawn" if viewer == "spawn" and k == 0 else (
+                "rerun+http://127.0.0.1:9876/proxy" if viewer == "spawn" else viewer)
+        return recorder_config(parts[k] if record else None, v, rec_id)
 
     def env_for(user: str) -> dict[str, str]:
         return {ENV_USER: user, ENV_PASSWORD: creds[user]} if secure else {}
@@ -147,11 +164,14 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
     old_term = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        world = group.start(py + ["world", "--listen", endpoint, "--robots", str(n), "--summary-json", str(summary_path)]
-                            + world_args + rec_args(0), tmp / "world.log")
-        robots = [group.start(py + ["robot", "--id", str(i), "--robots", str(n), "--connect", endpoint] + robot_args
-                              + rec_args(i + 1),
-                              tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
+        world = group.start(lambda: serve_world(s, [endpoint], None, users_file, rec_cfg(0), summary_path),
+                            "bwexplore world", tmp / "world.log")
+        robots = [group.start(
+            lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
+                                                     recorder=rec_cfg(i + 1))),
+            f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
+        print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
+              + f" (logs in {tmp})", file=sys.stderr, flush=True)
         watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR))
                    if (faults.kill or faults.stall) else None)
         t_end = time.monotonic() + timeout_s
@@ -162,7 +182,7 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
         if watcher:
             watcher.close()
         if world.returncode != 0 or not summary_path.exists():
-            tail = (tmp / "world.log").read_text(errors="replace").strip().splitlines()[-3:]
+            tail = (tmp / "world.log").read_text(errors="replace").strip().splitlines()[-1:]
             raise RuntimeError(f"world server failed (exit {world.returncode}): {' | '.join(tail)} (logs in {tmp})")
         for p in robots:  # robots leave on the world's 'done'; give them a moment
             with contextlib.suppress(subprocess.TimeoutExpired):
@@ -173,7 +193,7 @@ def launch(world_args: list[str], n: int, robot_args: list[str], port: int, faul
         group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
         signal.signal(signal.SIGTERM, old_term)
     if record:
-        from tools.recording import merge, verify
+        from launch.recording import merge, verify
 
         merge([p for p in parts if p.exists()], record)
         ok, msg = verify(record)
@@ -196,7 +216,7 @@ def _signal_group(pid: int, sig: int) -> None:
 class _FaultWatcher:
     """Follows the world's step announcements and injects kill / stall faults into robot processes."""
 
-    def __init__(self, endpoint: str, robots: list[subprocess.Popen], faults: Faults, log,
+    def __init__(self, endpoint: str, robots: list[ForkedChild], faults: Faults, log,
                  password: str | None) -> None:
         self.robots, self.faults, self.log = robots, faults, log
         self._stack = contextlib.ExitStack()

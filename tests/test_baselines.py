@@ -55,7 +55,11 @@ def test_mtsp_deterministic_and_map_bytes_are_encoded_sizes(dungeon):
     steps = sa["steps"]
     assert abs(sa["upload_bytes"][0] - steps * one) <= steps * 8  # only small header ints differ
     assert sa["download_bytes"][0] == sa["upload_bytes"][1] + sa["upload_bytes"][2]  # ideal channel
-    assert a.robots[0].planner.compressed_upload_bytes < sa["upload_bytes"][0] / 5
+    # compressed-size accounting lives in bench only (nothing else reads it)
+    from launch.bench import BenchSpec, run_one
+
+    rec = run_one(BenchSpec(["generated:3"], ["mtsp"], [3], max_steps=8, seed=2), 0, "generated:3", "mtsp", 3)
+    assert 0 < rec["UV_z_bytes"] < rec["UV_bytes"] / 5
 
 
 def test_frontier_message_fits_learned_budget(dungeon):

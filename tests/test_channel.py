@@ -37,7 +37,8 @@ def test_bandwidth_serialises_maps_while_small_messages_pass():
     big = RobotMessage.with_map(0, 0, 0.0, 0.0, 0, np.zeros((250, 250), np.int8)).encode()
     ch.send(0, big, 0.0)
     assert not ch.advance(51.0).get(1)  # 62.5 kB at 9.6 kbps holds the link for ~52 s
-    assert ch.advance(53.0)[1] == [big]
+    got = ch.advance(53.0)[1]
+    assert [d.data for d in got] == [big] and got[0].message.sender == 0  # decoded once, by the channel
     ch.send(1, learned(1), 0.0)
     assert ch.advance(0.3)[0]  # 270 bytes: 0.22 s
     invariant(ch)
@@ -72,7 +73,7 @@ def test_size_range_queue_malformed_and_spoofing():
     ch.send(1, b"\x93garbage", 0.0)
     assert ch.counters[1].dropped["malformed"] == 4
     invariant(ch)
-    assert ch.advance(10.0)[1] == [learned(0)]
+    assert [d.data for d in ch.advance(10.0)[1]] == [learned(0)]
     invariant(ch)
 
 

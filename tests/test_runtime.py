@@ -24,9 +24,32 @@ def bw(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def children_of(pid):
-    out = subprocess.run(["ps", "-eo", "pid,ppid,args"], capture_output=True, text=True).stdout
-    return [l for l in out.splitlines() if "launch.cli" in l and ("world" in l or "robot" in l)]
+def run_pids(stderr: str) -> dict[str, int]:
+    """The child pids the launcher reports: 'processes: world=PID robot0=PID ...'."""
+    line = next(l for l in stderr.splitlines() if l.startswith("processes:"))
+    return {k: int(v) for k, v in (kv.split("=") for kv in line.split("(")[0].split()[1:])}
+
+
+def alive(pid: int) -> bool:
+    """A process exists and is not a zombie (a reaped child is gone; an orphan is not)."""
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+def named_children() -> list[str]:
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    return [l for l in out.splitlines() if "bwexplore world" in l or "bwexplore robot" in l]
+
+
+def wait_for(cond, timeout: float, what: str) -> None:
+    t_end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.05)
 
 
 def test_router_client_delivery_and_liveliness():
@@ -49,18 +72,20 @@ def test_router_client_delivery_and_liveliness():
     assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive
 
 
-@pytest.mark.parametrize("planner", ["greedy", "frontier", "learned"])
-def test_distributed_equals_in_process(tmp_path, planner):
+@pytest.mark.parametrize("planner,steps", [("greedy", 40), ("frontier", 40), ("mtsp", 12), ("learned", 40)])
+def test_distributed_equals_in_process(tmp_path, planner, steps):
     out = tmp_path / "d.json"
-    r = bw("run", "--robots", "3", "--planner", planner, "--generate", "4", "--seed", "2", "--max-steps", "40",
+    r = bw("run", "--robots", "3", "--planner", planner, "--generate", "4", "--seed", "2", "--max-steps", str(steps),
            "--loss", "0.1", "--latency", "50", "--summary-json", str(out))
     assert r.returncode == 0, r.stderr + r.stdout
     d = json.loads(out.read_text())
-    cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=40), link=LinkConfig(loss=0.1, latency_s=0.05))
+    cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=steps), link=LinkConfig(loss=0.1, latency_s=0.05))
     s = Episode(generate_dungeon(4), lambda i: make_planner(planner), cfg).run()
     assert d["trajectories"] == s["trajectories"]
     assert d["upload_bytes"] == s["upload_bytes"] and d["download_bytes"] == s["download_bytes"]
-    assert d["messages"] == s["messages"]
+    assert d["messages"] == s["messages"] and d["messages_per_robot"] == s["messages_per_robot"]
+    assert d["explored_rate"] == s["explored_rate"] and d["success"] == s["success"]
+    assert sum(d["messages"]["dropped"].values()) > 0  # the lossy link really dropped (and both drivers agree)
 
 
 def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
@@ -72,7 +97,7 @@ def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
     assert s["messages"]["dropped"]["loss"] > 0
     traj = s["trajectories"][2]
     assert len(set(traj[6:])) <= 1  # the dead robot never moves again
-    assert not children_of(os.getpid())
+    assert not [pid for pid in run_pids(r.stderr).values() if alive(pid)]
 
 
 def test_stalled_robot_holds_then_resumes(tmp_path):
@@ -111,7 +136,7 @@ def rogue_run(tmp_path, secure: bool):
 def test_rogue_session_is_refused_by_a_secure_run(tmp_path):
     p, port, out = rogue_run(tmp_path, secure=True)
     try:
-        time.sleep(1.5)
+        wait_for(lambda: Z.port_in_use(port), 60, "the world's router to listen")  # refused, not absent
         with pytest.raises(zenoh.ZError):
             with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"]), retry_s=3):
                 pass
@@ -145,13 +170,26 @@ def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
 
 
 def test_ctrl_c_leaves_no_orphans():
-    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    time.sleep(4)
+    """The launcher reports its children's pids; after Ctrl-C in mid-run every one of them is gone.
+    (Checked to fail: with ProcessGroup.stop() made a no-op, the four children outlive the launcher.)"""
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1",
+                          "--max-steps", "500", "--threshold", "1.0"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = ""
+    while not line.startswith("processes:"):
+        line = p.stderr.readline()
+        assert line or p.poll() is None, "launcher exited before starting its children"
+    pids = run_pids(line)
+    logs = line.split("(logs in ")[1].rstrip(")\n")
+    assert len(pids) == 4 and all(alive(pid) for pid in pids.values())
+    names = named_children()
+    assert any(f"{pids['world']} bwexplore world" in l.strip() for l in names), names
+    assert any(f"{pids['robot2']} bwexplore robot 2" in l.strip() for l in names), names
+    wait_for(lambda: "robots up" in open(os.path.join(logs, "world.log")).read(), 60, "the run to start")
     p.send_signal(signal.SIGINT)
     p.communicate(timeout=30)
-    time.sleep(0.5)
-    assert not [l for l in children_of(p.pid) if f" {p.pid} " in l or "launch.cli world" in l or "launch.cli robot" in l]
+    assert p.returncode == 130
+    assert not [k for k, pid in pids.items() if alive(pid)]
 
 
 def test_bandwidth_cap_holds_back_maps_but_not_small_messages(tmp_path):

@@ -9,6 +9,7 @@ within 2*sqrt(2) spacings (11.3 m at 4 m), which is exactly the paper's "k = 25 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba as nb
 import numpy as np
@@ -23,6 +24,20 @@ def stencil_offsets() -> np.ndarray:
     offs = [(i, j) for i in range(-2, 3) for j in range(-2, 3) if (i, j) != (0, 0)]
     offs.sort(key=lambda o: (o[0] ** 2 + o[1] ** 2, o[0], o[1]))
     return np.array(offs, np.int32)
+
+
+@dataclass(frozen=True)
+class LatticeSpec:
+    """How a map becomes a graph: node spacing and the utility radius. The world owns it and sends it
+    to every robot with its first scan, so robots have no second copy of these numbers."""
+
+    spacing_m: float = 4.0
+    utility_radius_m: float = 16.0  # 0.8 x the sensor range
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True)
@@ -53,19 +68,32 @@ class Lattice:
     def n_nodes(self) -> int:
         return self.n_rows * self.n_cols
 
+    # The arrays below are computed once per lattice and shared read-only.
     def node_cells(self) -> np.ndarray:
         """(n_nodes, 2) int32 cell (row, col) of every lattice node."""
-        s, o = self.spacing_cells, self.offset_cells
-        rr, cc = np.meshgrid(o + s * np.arange(self.n_rows), o + s * np.arange(self.n_cols), indexing="ij")
-        return np.stack([rr.ravel(), cc.ravel()], 1).astype(np.int32)
+        return self._node_cells
 
     def node_xy(self) -> np.ndarray:
         """(n_nodes, 2) float positions in metres (x = column, y = row), at cell centres."""
-        cells = self.node_cells()
-        return np.stack([(cells[:, 1] + 0.5), (cells[:, 0] + 0.5)], 1) * self.cell_size
+        return self._node_xy
 
     def neighbour_table(self) -> np.ndarray:
         """(n_nodes, 24) node id of each stencil neighbour, -1 outside the lattice."""
+        return self._neighbours
+
+    @cached_property
+    def _node_cells(self) -> np.ndarray:
+        s, o = self.spacing_cells, self.offset_cells
+        rr, cc = np.meshgrid(o + s * np.arange(self.n_rows), o + s * np.arange(self.n_cols), indexing="ij")
+        return _frozen(np.stack([rr.ravel(), cc.ravel()], 1).astype(np.int32))
+
+    @cached_property
+    def _node_xy(self) -> np.ndarray:
+        cells = self._node_cells
+        return _frozen(np.stack([(cells[:, 1] + 0.5), (cells[:, 0] + 0.5)], 1) * self.cell_size)
+
+    @cached_property
+    def _neighbours(self) -> np.ndarray:
         ids = np.arange(self.n_nodes).reshape(self.n_rows, self.n_cols)
         out = np.full((self.n_nodes, N_STENCIL), -1, np.int32)
         ri, ci = np.divmod(np.arange(self.n_nodes), self.n_cols)
@@ -73,7 +101,7 @@ class Lattice:
             r2, c2 = ri + dr, ci + dc
             ok = (r2 >= 0) & (r2 < self.n_rows) & (c2 >= 0) & (c2 < self.n_cols)
             out[ok, k] = ids[r2[ok], c2[ok]]
-        return out
+        return _frozen(out)
 
     def nearest_node(self, cell: tuple[int, int]) -> int:
         s, o = self.spacing_cells, self.offset_cells

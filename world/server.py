@@ -23,25 +23,27 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import msgpack
 import numpy as np
 import zenoh
 
 from comms import zenoh_io as Z
-from comms.link import Channel, LinkConfig
+from comms.link import LinkConfig
 from comms.security import secure_router
 from comms.schema import MessageError, decode_action, decode_message, encode_inbox, encode_scan
+from world.core import WorldStep, summarize
 from world.maps import GridMap
 from world.world import World, WorldConfig
 
 _ROBOT_KEY = re.compile(r"/robot/(\d+)/")
 
 
-@dataclass
+@dataclass(frozen=True)
 class ServerConfig:
-    listen: list[str]
-    connect: list[str] | None = None
+    listen: tuple[str, ...]
+    connect: tuple[str, ...] | None = None
     deadline_s: float = 10.0  # wall seconds a robot has for its message and for its action
     startup_timeout_s: float = 60.0
     decision_window_s: float = 1.0  # simulated seconds between publishing and deciding
@@ -56,158 +58,164 @@ def _robot_of(key: str) -> int:
     return int(m.group(1)) if m else -1
 
 
-def serve(gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int, scfg: ServerConfig,
-          summary_path: Path | None = None, log=print) -> dict:
-    world = World(gmap, n, wcfg, seed)
-    channel = Channel(n, link, seed=seed + 7919)
-    planning = [0.0] * n
-    viz = None
-    if scfg.recorder is not None:
-        from world.viz import Recorder, WorldViz
+class WorldServer:
+    """The world's side of a distributed run: wait for robots, then per step send scans, collect
+    messages, deliver through the channel, collect actions, move (``world.core`` does the world's
+    phases, exactly as for the in-process episode); finish with the one summary."""
 
-        rec = Recorder(scfg.recorder, n)
-        rec.close_on_signals()
-        viz = WorldViz(rec, gmap.cell_size, n)
-        viz.static(gmap.occupied, scfg.settings or {})
-    events: queue.Queue = queue.Queue()
-    conf = Z.make_config("router", listen=scfg.listen, connect=scfg.connect, lease_ms=scfg.lease_ms)
-    if scfg.users_file is not None:
-        secure_router(conf, n, scfg.users_file)
-    with Z.open_session(conf) as s:
-        outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox")
-        actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action")
+    def __init__(self, gmap: GridMap, n: int, wcfg: WorldConfig, link: LinkConfig, seed: int, scfg: ServerConfig,
+                 log: Callable[[str], None] = print):
+        self.gmap, self.n, self.scfg, self.log = gmap, n, scfg, log
+        self.core = WorldStep(gmap, n, wcfg, link, seed, scfg.decision_window_s)
+        self.world, self.channel = self.core.world, self.core.channel
+        self.spec = wcfg.lattice_spec
+        self.planning = [0.0] * n
+        self.lost: list[int] = []
+        self.events: queue.Queue = queue.Queue()
+        self.link_events: list[dict] = []
+        self.viz = None
+        if scfg.recorder is not None:
+            from world.viz import Recorder, WorldViz
 
-        def on_alive(sample) -> None:
-            events.put((_robot_of(str(sample.key_expr) + "/"), sample.kind == zenoh.SampleKind.PUT))
+            rec = Recorder(scfg.recorder, n)
+            rec.close_on_signals()
+            self.viz = WorldViz(rec, gmap.cell_size, n)
+            self.viz.static(gmap.occupied, scfg.settings or {})
 
-        live_sub = s.liveliness().declare_subscriber(f"{Z.PREFIX}/alive/robot/*", on_alive, history=True)
+    # ------------------------------------------------------------------ run
+    def serve(self, summary_path: Path | None = None) -> dict:
+        conf = Z.make_config("router", listen=list(self.scfg.listen),
+                             connect=list(self.scfg.connect) if self.scfg.connect else None, lease_ms=self.scfg.lease_ms)
+        if self.scfg.users_file is not None:
+            secure_router(conf, self.n, self.scfg.users_file)
+        with Z.open_session(conf) as s:
+            self.session = s
+            outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox")
+            actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action")
+            live_sub = s.liveliness().declare_subscriber(f"{Z.PREFIX}/alive/robot/*", self._on_alive, history=True)
+            self.wait_for_robots()
+            wall0 = time.perf_counter()
+            s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
+            self.send_scans(self.core.scans())
+            self.log_step()
+            while not self.world.done:
+                self.step(outbox, actions)
+            self.send_done()
+            wall = time.perf_counter() - wall0
+            self.log(f"world: {self.world.step_count} steps in {wall:.2f} s "
+                     f"({wall / max(self.world.step_count, 1) * 1e3:.1f} ms/step)")
+            live_sub.undeclare()
+        if self.viz is not None:
+            self.viz.rec.close()
+        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3))
+        if summary_path is not None:
+            summary_path.write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def step(self, outbox: "Z.Inbox", actions: "Z.Inbox") -> None:
+        w, s = self.world, self.session
+        step = w.step_count
+        msgs = self.collect(outbox, self._parse_outbox)
+        delivered = self.core.deliver(msgs)
+        for i in self.core.alive_robots():
+            s.put(Z.key_inbox(i), encode_inbox(step, [d.data for d in delivered.get(i, [])]))
+        acts = self.collect(actions, self._parse_action)
+        rec, scans = self.core.move([acts.get(i) for i in range(self.n)])
+        self.link_events = rec.channel_events
+        s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count]))
+        if not w.done:
+            self.send_scans(scans)
+        self.log_step()
+
+    # ------------------------------------------------------------------ robots
+    def _on_alive(self, sample) -> None:
+        self.events.put((_robot_of(str(sample.key_expr) + "/"), sample.kind == zenoh.SampleKind.PUT))
+
+    def wait_for_robots(self) -> None:
         up: set[int] = set()
-        lost: list[int] = []
-        t_end = time.monotonic() + scfg.startup_timeout_s
-        while len(up) < n:
+        t_end = time.monotonic() + self.scfg.startup_timeout_s
+        while len(up) < self.n:
             try:
-                i, alive = events.get(timeout=max(0.0, t_end - time.monotonic()))
+                i, alive = self.events.get(timeout=max(0.0, t_end - time.monotonic()))
             except queue.Empty:
-                raise TimeoutError(f"only robots {sorted(up)} of {n} came up within {scfg.startup_timeout_s} s") from None
-            if alive and 0 <= i < n:
+                raise TimeoutError(f"only robots {sorted(up)} of {self.n} came up within "
+                                   f"{self.scfg.startup_timeout_s} s") from None
+            if alive and 0 <= i < self.n:
                 up.add(i)
-        log(f"world: {n} robots up")
+        self.log(f"world: {self.n} robots up")
 
-        def check_liveliness() -> None:
-            while True:
-                try:
-                    i, alive = events.get_nowait()
-                except queue.Empty:
-                    return
-                if not alive and 0 <= i < n and world.alive[i]:
-                    world.kill(i)
-                    channel.set_alive(i, False)
-                    lost.append(i)
-                    log(f"world: robot {i} lost at step {world.step_count}")
-
-        def send_scans(done: bool = False) -> None:
-            for i in range(n):
-                if world.alive[i]:
-                    sc = world.sense(i) if not done else None
-                    if sc is None:
-                        s.put(Z.key_scan(i), encode_scan(i, world.step_count, world.nodes[i], (0, 0), (0, 0),
-                                                         np.zeros((0, 0), np.int8), gmap.shape,
-                                                         gmap.cell_size, done=True))
-                    else:
-                        s.put(Z.key_scan(i), encode_scan(i, world.step_count, world.nodes[i], sc.origin, sc.cell,
-                                                         sc.window, gmap.shape, gmap.cell_size))
-
-        def collect(box: Z.Inbox, parse) -> dict[int, object]:
-            got: dict[int, object] = {}
-            deadline = time.monotonic() + scfg.deadline_s
-            while True:
-                check_liveliness()
-                want = {i for i in range(n) if world.alive[i]}
-                if want <= set(got):
-                    return got
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return got
-                item = box.get(timeout=min(left, 0.05))
-                if item is None:
-                    continue
-                key, data = item
-                i = _robot_of(key)
-                if i in want and i not in got:
-                    val = parse(i, data)
-                    if val is not None:
-                        got[i] = val
-
-        def parse_outbox(i: int, data: bytes):
-            """The first valid message of this step from robot i's outbox. Garbage or forgeries
-            go to the channel at once, which drops and counts them as malformed; a message of an
-            earlier step (a stalled robot catching up) is stale and ignored."""
+    def check_liveliness(self) -> None:
+        while True:
             try:
-                msg = decode_message(data)
-            except MessageError:
-                msg = None
-            if msg is None or msg.sender != i:
-                channel.send(i, data, world.clock_s)
-                return None
-            return data if msg.step == world.step_count else None
+                i, alive = self.events.get_nowait()
+            except queue.Empty:
+                return
+            if not alive and 0 <= i < self.n and self.world.alive[i]:
+                self.core.lose(i)
+                self.lost.append(i)
+                self.log(f"world: robot {i} lost at step {self.world.step_count}")
 
-        def parse_action(i: int, data: bytes):
-            try:
-                r, step, node, plan = decode_action(data)
-            except MessageError:
-                return None
-            if r != i or step != world.step_count:
-                return None  # stale (a stalled robot's late answer) or forged
-            planning[i] = plan
-            return node
+    def send_scans(self, scans: dict) -> None:
+        w, g = self.world, self.gmap
+        for i, sc in scans.items():
+            if w.alive[i]:
+                self.session.put(Z.key_scan(i), encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window,
+                                                            g.shape, g.cell_size, spacing_m=self.spec.spacing_m,
+                                                            utility_radius_m=self.spec.utility_radius_m))
 
-        s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
-        send_scans()
-        link_events: list[dict] = []
+    def send_done(self) -> None:
+        w, g = self.world, self.gmap
+        for i in self.core.alive_robots():
+            self.session.put(Z.key_scan(i), encode_scan(i, w.step_count, w.nodes[i], (0, 0), (0, 0),
+                                                        np.zeros((0, 0), np.int8), g.shape, g.cell_size, done=True))
+        self.session.put(Z.KEY_CONTROL, msgpack.packb(["done", w.step_count]))
 
-        def log_step() -> None:
-            if viz is not None:
-                viz.step(world.step_count, world.clock_s, world.node_xy[world.nodes], world.alive, world.explored,
-                         world.explored_rate, link_events, channel.counters)
+    def collect(self, box: "Z.Inbox", parse) -> dict[int, object]:
+        got: dict[int, object] = {}
+        deadline = time.monotonic() + self.scfg.deadline_s
+        while True:
+            self.check_liveliness()
+            want = set(self.core.alive_robots())
+            if want <= set(got):
+                return got
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return got
+            item = box.get(timeout=min(left, 0.05))
+            if item is None:
+                continue
+            key, data = item
+            i = _robot_of(key)
+            if i in want and i not in got:
+                val = parse(i, data)
+                if val is not None:
+                    got[i] = val
 
-        log_step()
-        wall0 = time.perf_counter()
-        while not world.done:
-            step = world.step_count
-            msgs = collect(outbox, parse_outbox)
-            t = world.clock_s
-            channel.set_positions({i: tuple(world.node_xy[world.nodes[i]]) for i in range(n) if world.alive[i]})
-            for i in sorted(msgs):
-                channel.send(i, msgs[i], t)
-            delivered = channel.advance(t + scfg.decision_window_s)
-            for i in range(n):
-                if world.alive[i]:
-                    s.put(Z.key_inbox(i), encode_inbox(step, delivered.get(i, [])))
-            acts = collect(actions, parse_action)
-            targets = [acts.get(i) for i in range(n)]
-            world.move(targets)
-            link_events = channel.drain_events()
-            s.put(Z.KEY_CONTROL, msgpack.packb(["step", world.step_count]))
-            if not world.done:
-                send_scans()
-            log_step()
-        send_scans(done=True)
-        s.put(Z.KEY_CONTROL, msgpack.packb(["done", world.step_count]))
-        wall = time.perf_counter() - wall0
-        log(f"world: {world.step_count} steps in {wall:.2f} s ({wall / max(world.step_count, 1) * 1e3:.1f} ms/step)")
-        live_sub.undeclare()
-    if viz is not None:
-        viz.rec.close()
-    summary = world.metrics()
-    c = channel.counters
-    summary.update(
-        robots=n, threshold=wcfg.threshold, planning_time_s_per_robot=[round(p, 6) for p in planning],
-        upload_bytes=[k.upload_bytes for k in c], download_bytes=[k.download_bytes for k in c],
-        messages=channel.summary(), messages_per_robot=[k.to_dict() for k in c],
-        drops_per_robot=[sum(k.dropped.values()) for k in c], lost_robots=sorted(lost),
-        channel=link.describe(), trajectories=[list(map(int, t)) for t in world.trajectories],
-        step_loop_s=round(wall, 3),
-    )
-    if summary_path is not None:
-        summary_path.write_text(json.dumps(summary, indent=2))
-    return summary
+    def _parse_outbox(self, i: int, data: bytes):
+        """The first valid message of this step from robot i's outbox, as (bytes, decoded). Garbage
+        or forgeries go to the channel at once, which drops and counts them as malformed; a
+        message of an earlier step (a stalled robot catching up) is stale and ignored."""
+        try:
+            msg = decode_message(data)
+        except MessageError:
+            msg = None
+        if msg is None or msg.sender != i:
+            self.channel.send(i, data, self.world.clock_s)
+            return None
+        return (data, msg) if msg.step == self.world.step_count else None
+
+    def _parse_action(self, i: int, data: bytes):
+        try:
+            r, step, node, plan = decode_action(data)
+        except MessageError:
+            return None
+        if r != i or step != self.world.step_count:
+            return None  # stale (a stalled robot's late answer) or forged
+        self.planning[i] = plan
+        return node
+
+    def log_step(self) -> None:
+        if self.viz is not None:
+            w = self.world
+            self.viz.step(w.step_count, w.clock_s, w.node_xy[w.nodes], w.alive, w.explored, w.explored_rate,
+                          self.link_events, self.channel.counters)

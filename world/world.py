@@ -12,13 +12,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from world.geometry import segment_free
-from world.lattice import Lattice
+from world.lattice import Lattice, LatticeSpec
 from world.maps import GridMap, MapError
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
 
 
-@dataclass
+@dataclass(frozen=True)
 class WorldConfig:
     sensor_range_m: float = 20.0
     node_spacing_m: float = 4.0
@@ -26,6 +26,10 @@ class WorldConfig:
     speed_mps: float = 1.0  # travel speed for the simulated clock
     threshold: float = 0.95
     max_steps: int = 128
+
+    @property
+    def lattice_spec(self) -> LatticeSpec:
+        return LatticeSpec(self.node_spacing_m, self.utility_radius_m)
 
 
 @dataclass

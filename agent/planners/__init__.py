@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Callable
 
 from agent.planners.base import Planner
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"  # the shipped policy
 
 
 def _greedy(**_: object) -> Planner:
@@ -70,10 +73,7 @@ def check_planner(name: str, checkpoint: str | None = None) -> None:
     if name not in REGISTRY:
         raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
     if name in LEARNED:
-        from pathlib import Path
-
-        default = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"
-        path = Path(checkpoint) if checkpoint else default
+        path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():
             raise CheckpointError(f"{path}: no policy checkpoint for planner {name!r} "
                                   "(train one with `bwexplore train --ship agent/checkpoints/learned.pt` or pass --checkpoint)")

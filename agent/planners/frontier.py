@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from comms.schema import KIND_GOAL, RobotMessage
+from comms.schema import KIND_GOAL, Payload
 
 
 class FrontierPlanner:
     name = "frontier"
     shares_map = False
+    composes_from_observation = False
 
     def __init__(self, penalty_radius_m: float = 16.0, penalty_m: float = 30.0):
         self.penalty_radius_m = penalty_radius_m
@@ -26,26 +27,23 @@ class FrontierPlanner:
         self.goal = -1  # lattice node id of the current goal
         self.others_goals: dict[int, int] = {}
 
-    def compose(self, obs, agent) -> RobotMessage:
-        m = agent.base_message()
-        m.kind = KIND_GOAL
-        m.payload = np.array([self.goal], "<i4").tobytes()
-        return m
+    def compose(self, obs, view) -> Payload:
+        return Payload.goal(self.goal)
 
-    def decide(self, obs, inbox, agent) -> int:
+    def decide(self, obs, inbox, view) -> int:
         for m in inbox:
             if m.kind == KIND_GOAL:
                 self.others_goals[m.sender] = m.goal()
         here = int(obs.node_ids[obs.current])
         reachable = (obs.utility > 0) & np.isfinite(obs.dist_m) & (obs.dist_m > 0) & (obs.node_ids >= 0)
         # never target a node another robot stands on (it may be a dead robot that never leaves)
-        reachable &= ~np.isin(obs.node_ids, [n for r, n in agent.others.items() if r != self.robot])
+        reachable &= ~np.isin(obs.node_ids, view.other_nodes())
         cand = np.flatnonzero(reachable)
         if len(cand) == 0:
             self.goal = -1
             return here
-        xy = agent.node_xy
-        avoid = [xy[n] for r, n in agent.others.items() if r != self.robot]
+        xy = view.node_xy
+        avoid = [xy[n] for n in view.other_nodes()]
         avoid += [xy[g] for r, g in self.others_goals.items() if r != self.robot and 0 <= g < len(xy)]
         cost = obs.dist_m[cand].copy()
         if avoid:

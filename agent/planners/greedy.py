@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from comms.schema import RobotMessage
+from comms.schema import Payload
 
 
 class GreedyPlanner:
@@ -13,17 +13,18 @@ class GreedyPlanner:
 
     name = "greedy"
     shares_map = False
+    composes_from_observation = False
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None:
         self.robot = robot
 
-    def compose(self, obs, agent) -> RobotMessage:
-        return agent.base_message()
+    def compose(self, obs, view) -> Payload:
+        return Payload()  # position only (the header)
 
-    def decide(self, obs, inbox, agent) -> int:
+    def decide(self, obs, inbox, view) -> int:
         reachable = (obs.utility > 0) & np.isfinite(obs.dist_m) & (obs.dist_m > 0)
         # never target a node another robot stands on (it may be a dead robot that never leaves)
-        reachable &= ~np.isin(obs.node_ids, [n for r, n in agent.others.items() if r != self.robot])
+        reachable &= ~np.isin(obs.node_ids, view.other_nodes())
         cand = np.flatnonzero(reachable)
         if len(cand) == 0:
             return int(obs.node_ids[obs.current])

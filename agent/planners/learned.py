@@ -12,11 +12,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent.planners import CheckpointError
 from agent.networks import MESSAGE_DIM, PolicyNet, collate, obs_item
-from comms.schema import VECTOR_KINDS, RobotMessage
-
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"
+from agent.planners import DEFAULT_CHECKPOINT, CheckpointError
+from comms.schema import VECTOR_KINDS, Payload
 
 
 def load_policy(path: str | Path | None = None) -> PolicyNet:
@@ -51,6 +49,7 @@ def shared_policy(path: str | Path | None = None) -> PolicyNet:
 class LearnedPlanner:
     name = "learned"
     shares_map = False
+    composes_from_observation = True
 
     def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
                  share_map: bool = False):
@@ -64,26 +63,27 @@ class LearnedPlanner:
         self.robot = robot
         self.rng = np.random.default_rng(seed)
         self._cache = None
+        self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def _encode(self, obs):
         g = collate([obs_item(obs)])
         h, mu = self.net.encode(g)
         self._cache = (obs, g, h, mu)
+        self.encoder_passes += 1
         return mu
 
-    def compose(self, obs, agent) -> RobotMessage:
+    def compose(self, obs, view) -> Payload:
+        """The message is the current node's 64-float state vector of this step's observation."""
         mu = self._encode(obs)[0].numpy()
-        base = agent.base_message()
         if self.shares_map:
-            return RobotMessage.with_map_and_vector(base.sender, base.step, base.x, base.y, base.node,
-                                                    agent.belief.grid, mu)
-        return RobotMessage.learned(base.sender, base.step, base.x, base.y, base.node, mu)
+            return Payload.map_and_vector(view.belief, mu)
+        return Payload.vector(mu)
 
-    @torch.no_grad()
-    def decide(self, obs, inbox, agent) -> int:
+    @torch.inference_mode()
+    def decide(self, obs, inbox, view) -> int:
         if self._cache is None or self._cache[0] is not obs:
-            self._encode(obs)  # the observation changed after compose (a merged map)
+            self._encode(obs)  # decide without compose (e.g. a caller that drives decide alone)
         _, g, h, mu = self._cache
         vecs = [m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot]
         rec = torch.from_numpy(np.array(vecs, np.float32).reshape(1, len(vecs), MESSAGE_DIM))

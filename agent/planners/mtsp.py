@@ -15,16 +15,13 @@ metaheuristic), so robots holding the same shared data compute the same assignme
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
-from comms.schema import KIND_MAP_Z, RobotMessage
+from comms.schema import Payload
 from world.geometry import segment_free
 
 ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
@@ -156,6 +153,7 @@ def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], max_viewpoin
 class MTSPPlanner:
     name = "mtsp"
     shares_map = True
+    composes_from_observation = False
 
     def __init__(self, compress: bool = False, max_viewpoints: int = 40, time_limit_s: float = 1.0):
         self.compress = compress
@@ -164,25 +162,15 @@ class MTSPPlanner:
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None:
         self.robot = robot
-        self.compressed_upload_bytes = 0  # what the same messages would cost zlib-compressed
         self.last_routes: list[list[int]] = []
         self.last_viewpoints: list[int] = []
 
-    def compose(self, obs, agent) -> RobotMessage:
-        b = agent.belief.grid
-        base = agent.base_message()
-        msg = RobotMessage.with_map(base.sender, base.step, base.x, base.y, base.node, b, compress=self.compress)
-        if self.compress:
-            self.compressed_upload_bytes += len(msg.encode())
-        else:
-            z = RobotMessage(base.sender, base.step, base.x, base.y, base.node, KIND_MAP_Z,
-                             zlib.compress(b.tobytes(), 6), b.shape)
-            self.compressed_upload_bytes += len(z.encode())
-        return msg
+    def compose(self, obs, view) -> Payload:
+        return Payload.map(view.belief, compress=self.compress)
 
-    def decide(self, obs, inbox, agent) -> int:
-        team = {self.robot: int(obs.node_ids[obs.current])} | {r: n for r, n in agent.others.items() if r != self.robot}
-        plan = plan_team(obs, agent.belief.grid, agent.graph, team, self.max_viewpoints, self.time_limit_s)
+    def decide(self, obs, inbox, view) -> int:
+        team = {self.robot: int(obs.node_ids[obs.current])} | {r: n for r, n in view.others.items() if r != self.robot}
+        plan = plan_team(obs, view.belief, view.graph, team, self.max_viewpoints, self.time_limit_s)
         self.last_routes, self.last_viewpoints = plan.routes, plan.viewpoints
         target = plan.first.get(self.robot)
         if target is None:
@@ -191,11 +179,4 @@ class MTSPPlanner:
 
     @staticmethod
     def _pairwise(obs, places: np.ndarray) -> np.ndarray:
-        n_real = int((obs.node_ids >= 0).sum())
-        rows = np.repeat(np.arange(n_real), obs.neighbours.shape[1])
-        cols = obs.neighbours[:n_real].ravel()
-        ok = (cols >= 0) & (cols != rows)
-        w = np.linalg.norm(obs.xy[rows[ok]] - obs.xy[cols[ok]], axis=1)
-        mat = csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
-        d = dijkstra(mat, directed=False, indices=places)
-        return d[:, places]
+        return obs.distances_from(places)[:, places]

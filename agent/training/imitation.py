@@ -60,49 +60,60 @@ def _map_for(cfg: ImitationConfig, k: int):
     return generate_dungeon(k)
 
 
+class _ExpertDriven:
+    """The planner of a robot the expert drives (behaviour-cloning rollouts): a position message,
+    composed like the learned planner's, so stored observations are the ones deployment builds."""
+
+    name = "expert-driven"
+    shares_map = False
+    composes_from_observation = True
+
+    def reset(self, robot: int, n_robots: int, seed: int) -> None:
+        pass
+
+    def compose(self, obs, view):
+        from comms.schema import Payload
+
+        return Payload()
+
+    def decide(self, obs, inbox, view) -> int:
+        raise RuntimeError("an expert-driven robot decides only through the expert")
+
+
 def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: int, beta: float,
             label: bool = True) -> tuple[list[dict], dict]:
     """One episode. With probability beta per step the expert's action is executed, else the
     student's (a sampled action). Returns (team-step samples, episode summary)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.expert import TeamExpert
-    from agent.planners.greedy import GreedyPlanner
     from agent.planners.learned import LearnedPlanner
     from world.world import WorldConfig
 
     gmap = _map_for(cfg, map_index)
     rng = np.random.default_rng(seed)
-    # without a student the robots' planners only compose position messages; the expert drives
-    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: GreedyPlanner())
+    # without a student the expert drives; the robots' planners only compose position messages,
+    # but from the observation a learned robot would see (built before receiving)
+    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: _ExpertDriven())
     ep = Episode(gmap, factory, EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     expert = TeamExpert(ep.world.lattice) if label else None
     samples: list[dict] = []
-    while not ep.done:
-        inboxes = ep.exchange()
-        w = ep.world
-        alive = sorted(inboxes)
-        obs, latest = {}, {}
-        for i in alive:
-            latest[i] = ep.robots[i].receive(inboxes[i])
-            obs[i] = ep.robots[i].observe()
-        targets: list[int | None] = [None] * cfg.robots
-        if expert is not None:
-            expert.absorb([ep.robots[i].belief.grid for i in alive])
-            labels = expert.labels({i: w.nodes[i] for i in alive}, obs)
-            samples.append({"feats": [obs[i].features for i in alive],
-                            "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
-                            "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive]})
-            drive_expert = net is None or rng.random() < beta
-        else:
-            drive_expert = False
-        for i in alive:
-            r = ep.robots[i]
-            if drive_expert:
-                targets[i] = int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]])
-            else:  # the student; its compose (the message) already ran in exchange()
-                targets[i] = int(r.planner.decide(obs[i], latest[i], r))
-        ep.advance(targets)
-    s = ep.summary()
+
+    def choose(ep, obs, latest) -> dict[int, int]:
+        """Record the step (the observations the messages were computed from, the expert's labels)
+        and let the expert drive with probability beta; otherwise the student decides."""
+        if expert is None:
+            return {}
+        alive = sorted(obs)
+        expert.absorb([ep.robots[i].belief.grid for i in alive])
+        labels = expert.labels({i: ep.world.nodes[i] for i in alive}, obs)
+        samples.append({"feats": [obs[i].features for i in alive],
+                        "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
+                        "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive]})
+        if net is not None and rng.random() >= beta:
+            return {}
+        return {i: int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]]) for i in alive}
+
+    s = ep.run(choose=choose)
     return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index,
                      "explored": s["explored_rate"]}
 

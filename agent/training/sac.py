@@ -86,46 +86,45 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
     """One episode with the sampling policy; returns team transitions and a summary."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners.learned import LearnedPlanner
-    from agent.reward import RewardConfig, step_rewards
+    from agent.reward import RewardConfig, TeamReward
     from agent.training.imitation import ImitationConfig, _map_for
     from world.world import WorldConfig
 
     gmap = _map_for(ImitationConfig(maps=cfg.maps), map_index)
     ep = Episode(gmap, lambda i: LearnedPlanner(net, sample=True),
                  EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
-    w, rcfg = ep.world, RewardConfig()
-    prev_moves = np.zeros((cfg.robots, 2))
+    w = ep.world
+    reward = TeamReward(RewardConfig(), cfg.robots)
     tg = truth_graph(w)
     out: list[dict] = []
     pending: dict | None = None
-    while not ep.done:
-        inboxes = ep.exchange()
-        alive = sorted(inboxes)
-        s_items, t_items, actions, targets = [], [], [], [None] * cfg.robots
-        util = w.truth.utility(w.explored)  # once per step, for the critic's graph and for r_o
+    step: dict = {}
+
+    def choose(ep, obs, latest) -> dict[int, int]:
+        """The student decides (sampling); the step's student and critic views are recorded."""
+        nonlocal pending
+        util = reward.before_move(w)  # once per step, for the critic's graph and for r_o
         tg.utility = util / TRUTH_UTILITY_DIVISOR
-        for i in alive:
-            r = ep.robots[i]
-            latest = r.receive(inboxes[i])
-            obs = r.observe()
-            node = int(r.planner.decide(obs, latest, r))
-            acts = obs.action_nodes()
-            slot = int(np.flatnonzero(obs.node_ids[acts] == node)[0])
-            s_items.append((obs.features, obs.neighbours.astype(np.int16), obs.current))
-            t_items.append(truth_item(tg, w, i, obs.node_ids[acts]))
-            actions.append(slot)
+        s_items, t_items, actions, targets = [], [], [], {}
+        for i in sorted(obs):
+            r, o = ep.robots[i], obs[i]
+            node = r.decide(latest[i])
+            acts = o.action_nodes()
+            s_items.append((o.features, o.neighbours.astype(np.int16), o.current))
+            t_items.append(truth_item(tg, w, i, o.node_ids[acts]))
+            actions.append(int(np.flatnonzero(o.node_ids[acts] == node)[0]))
             targets[i] = node
         if pending is not None:  # the previous transition's next state is this state
             pending["next_student"], pending["next_truth"] = s_items, t_items
             out.append(pending)
-        before = int(w.explored.sum())
-        start = w.node_xy[w.nodes].copy()
-        ep.advance(targets)
-        moves = w.node_xy[w.nodes] - start
-        rew = step_rewards(rcfg, util[np.array(w.nodes)], prev_moves, moves, int(w.explored.sum()) - before, w.success)
-        prev_moves = moves
-        pending = {"student": s_items, "truth": t_items, "action": actions, "reward": [float(rew[i]) for i in alive],
-                   "done": bool(w.done)}
+        step.update(student=s_items, truth=t_items, action=actions, alive=sorted(obs))
+        return targets
+
+    while not ep.done:
+        rec = ep.step(choose)
+        rew = reward.after_move(w, rec)
+        pending = {"student": step["student"], "truth": step["truth"], "action": step["action"],
+                   "reward": [float(rew[i]) for i in step["alive"]], "done": bool(w.done)}
     if pending is not None:
         pending["next_student"], pending["next_truth"] = pending["student"], pending["truth"]
         out.append(pending)

@@ -1,13 +1,17 @@
 """The paper-table benchmark: every (map, planner, N) episode, in parallel, resumable.
 
-Each finished episode is one JSON file under ``OUT/episodes/``; a rerun skips those that exist,
-so an interrupted benchmark continues where it stopped. Aggregates: ``episodes.csv``,
-``table.md`` (the paper's layout, its numbers beside ours), ``distance.png``, ``bytes.png``.
+Each finished episode is one JSON file under ``OUT/episodes/``, named and keyed by every setting
+that made it (map, planner, N, episode seed, threshold, max steps, the whole link model, and the
+checkpoint's content hash for the learned planners); a rerun reuses an episode only when all of
+them match, so an interrupted benchmark continues where it stopped and a changed setting never
+mixes old numbers in. Aggregates: ``episodes.csv``, ``table.md`` (the paper's layout, its numbers
+beside ours, its header written from the episodes' own settings), ``distance.png``, ``bytes.png``.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import time
@@ -17,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from comms.link import LinkConfig
 
 # DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
 PAPER = {
@@ -36,7 +42,7 @@ class BenchError(ValueError):
     """A benchmark argument that cannot be used."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class BenchSpec:
     maps: list[str]  # file paths, or "generated:SEED"
     planners: list[str]
@@ -44,7 +50,7 @@ class BenchSpec:
     threshold: float = 0.95
     max_steps: int = 128
     seed: int = 0
-    link: dict = field(default_factory=dict)  # LinkConfig fields
+    link: LinkConfig = field(default_factory=LinkConfig)
     paper_maps: bool = False
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
 
@@ -52,32 +58,58 @@ class BenchSpec:
         return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
 
 
-def episode_key(map_name: str, planner: str, n: int) -> str:
-    stem = map_name.replace("generated:", "gen") if map_name.startswith("generated:") else Path(map_name).stem
-    return f"{stem}__{planner}__N{n}"
+def checkpoint_hash(path: str | None) -> str:
+    """Content hash of a policy checkpoint (the shipped one when None): a retrained file is a new setting."""
+    from agent.planners import DEFAULT_CHECKPOINT
+
+    return hashlib.sha256(Path(path or DEFAULT_CHECKPOINT).read_bytes()).hexdigest()[:16]
+
+
+def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: int, ck_hash: str | None) -> dict:
+    """Every setting that decides an episode's numbers (its identity for resuming)."""
+    from agent.planners import LEARNED
+
+    return {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
+            "max_steps": spec.max_steps, "link": spec.link.describe(),
+            "checkpoint_sha256": ck_hash if planner in LEARNED else None}
+
+
+def episode_key(settings: dict) -> str:
+    m = settings["map"]
+    stem = m.replace("generated:", "gen") if m.startswith("generated:") else Path(m).stem
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
+    return f"{stem}__{settings['planner']}__N{settings['robots']}__{digest}"
 
 
 def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dict:
     """One episode; the record holds the worst robot's numbers (the paper's convention)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
-    from comms.link import LinkConfig
+    from comms.schema import MAP_KINDS, Payload, RobotMessage
     from world.maps import generate_dungeon, load_map
     from world.world import WorldConfig
 
     gmap = generate_dungeon(int(map_name.split(":")[1])) if map_name.startswith("generated:") else load_map(map_name)
     seed = spec.seed + k
     cfg = EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps),
-                        link=LinkConfig(**spec.link))
+                        link=spec.link)
+    zup = np.zeros(n, np.int64)  # what the map messages would cost zlib-compressed (reported only here)
+
+    def count_compressed(ep, rec) -> None:
+        for r in ep.robots:
+            m = r.sent
+            if m is not None and m.kind in MAP_KINDS and m.step == rec.step - 1:
+                z = Payload.map(m.belief(), compress=True)
+                zup[r.robot] += len(RobotMessage.of(m.sender, m.step, m.x, m.y, m.node, z).encode())
+
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint), cfg)
+    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint), cfg, on_step=count_compressed)
+    shares_map = ep.robots[0].planner.shares_map
     s = ep.run()
     wall = time.perf_counter() - t0
     worst = int(np.argmax(s["distance_per_robot_m"]))
     uv, dv = s["upload_bytes"], s["download_bytes"]
-    # compressed-map equivalents: the planner counts its zlib size; a receiver downloads the others'
-    zup = [getattr(r.planner, "compressed_upload_bytes", None) for r in ep.robots]
-    if all(z is not None for z in zup):
+    if shares_map:  # a receiver downloads the others' messages: scale by their compression ratio
         ratio = [zup[i] / uv[i] if uv[i] else 0.0 for i in range(n)]
         zdown = [int(round(dv[i] * np.mean([ratio[j] for j in range(n) if j != i] or [1.0]))) for i in range(n)]
     else:
@@ -93,8 +125,8 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
 
 
 def _worker(args: tuple) -> tuple[str, dict]:
-    spec, k, m, p, n, path = args
-    rec = run_one(spec, k, m, p, n)
+    spec, k, m, p, n, path, settings = args
+    rec = run_one(spec, k, m, p, n) | {"settings": settings}
     tmp = Path(str(path) + ".tmp")
     tmp.write_text(json.dumps(rec))
     os.replace(tmp, path)  # atomic: a killed run never leaves a half-written record
@@ -105,15 +137,21 @@ def run_bench(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = Tru
     ep_dir = out / "episodes"
     ep_dir.mkdir(parents=True, exist_ok=True)
     todo, records = [], []
+    from agent.planners import LEARNED
+
+    ck_hash = checkpoint_hash(spec.checkpoint) if any(p in LEARNED for p in spec.planners) else None
     for k, m, p, n in spec.tasks():
-        path = ep_dir / f"{episode_key(m, p, n)}.json"
+        settings = episode_settings(spec, k, m, p, n, ck_hash)
+        path = ep_dir / f"{episode_key(settings)}.json"
         if path.exists():
             try:
-                records.append(json.loads(path.read_text()))
-                continue
+                rec = json.loads(path.read_text())
+                if rec.get("settings") == settings:
+                    records.append(rec)
+                    continue
             except json.JSONDecodeError:
-                pass  # damaged record: run it again
-        todo.append((spec, k, m, p, n, path))
+                pass  # damaged record (or settings that do not match): run it again
+        todo.append((spec, k, m, p, n, path, settings))
     bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo)
     if workers <= 1:
         for t in todo:
@@ -150,10 +188,22 @@ def _groups(records: list[dict], spec: BenchSpec):
                 yield p, n, rs
 
 
+def _describe_link(link: dict) -> str:
+    on = {k: v for k, v in link.items() if v not in (None, 0, 0.0)}
+    return ", ".join(f"{k}={v}" for k, v in on.items()) or "ideal"
+
+
 def table_markdown(records: list[dict], spec: BenchSpec) -> str:
     mb = 1e6
+    # the header says what the episodes were run with (from their own settings)
+    sets = [r["settings"] for r in records if "settings" in r]
+    theta = sorted({st["threshold"] for st in sets}) or [spec.threshold]
+    steps = sorted({st["max_steps"] for st in sets}) or [spec.max_steps]
+    links = sorted({_describe_link(st["link"]) for st in sets}) or [_describe_link(spec.link.describe())]
+    n_maps = len({r["map"] for r in records})
     lines = [
-        f"theta = {spec.threshold}, max {spec.max_steps} steps, {len(spec.maps)} maps; D = worst robot's travel "
+        f"theta = {' / '.join(map(str, theta))}, max {' / '.join(map(str, steps))} steps, link: {'; '.join(links)}, "
+        f"{n_maps} maps; D = worst robot's travel "
         "distance; UV/DV = that robot's upload/download in MB (raw msgpack bytes; z = map payloads zlib-compressed); "
         "T = planning time per robot per step.",
         "",
