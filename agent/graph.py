@@ -13,8 +13,6 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from agent.belief import BBox
 from agent.frontier import frontier_mask, update_frontier
@@ -59,14 +57,77 @@ class GraphStructure:
     index: np.ndarray  # (n_lattice,) lattice id -> compact index, -1 outside
     neighbours: np.ndarray  # (n_real, K) compact, self first, -1 padded
     current: int
-    csr: csr_matrix  # edge lengths (m) between compact nodes
+    xy: np.ndarray  # (n_real, 2) metres
     dist_m: np.ndarray  # (n_real,) from the current node
     pred: np.ndarray  # (n_real,)
 
 
-def shortest_paths(csr: csr_matrix, sources, predecessors: bool = False):
-    """The one shortest-path helper (metres over graph edges): every planner and the expert use it."""
-    return dijkstra(csr, directed=False, indices=sources, return_predecessors=predecessors)
+@nb.njit(cache=True, nogil=True)
+def _dijkstra(neigh, xy, source):
+    """Single-source shortest paths over a compact neighbour table (self first, -1 padded), edge
+    length = Euclidean distance; a binary heap with lazy deletion. Ties keep the first-found
+    predecessor (neighbour order = nearest first), so results are deterministic."""
+    n, k = neigh.shape
+    dist = np.full(n, np.inf)
+    pred = np.full(n, -9999, np.int64)
+    done = np.zeros(n, np.bool_)
+    cap = n * k + 1
+    hd = np.empty(cap)
+    hn = np.empty(cap, np.int64)
+    size = 0
+    dist[source] = 0.0
+    hd[0], hn[0] = 0.0, source
+    size = 1
+    while size > 0:
+        d, u = hd[0], hn[0]
+        size -= 1
+        if size > 0:  # move the last item to the root and sift it down
+            ld, ln = hd[size], hn[size]
+            i = 0
+            while True:
+                c = 2 * i + 1
+                if c >= size:
+                    break
+                if c + 1 < size and hd[c + 1] < hd[c]:
+                    c += 1
+                if hd[c] < ld:
+                    hd[i], hn[i] = hd[c], hn[c]
+                    i = c
+                else:
+                    break
+            hd[i], hn[i] = ld, ln
+        if done[u]:
+            continue
+        done[u] = True
+        for j in range(1, k):
+            v = neigh[u, j]
+            if v < 0:
+                continue
+            dx = xy[v, 0] - xy[u, 0]
+            dy = xy[v, 1] - xy[u, 1]
+            nd = d + np.sqrt(dx * dx + dy * dy)
+            if nd < dist[v]:
+                dist[v] = nd
+                pred[v] = u
+                i = size  # push, sift up
+                size += 1
+                while i > 0:
+                    p = (i - 1) // 2
+                    if hd[p] > nd:
+                        hd[i], hn[i] = hd[p], hn[p]
+                        i = p
+                    else:
+                        break
+                hd[i], hn[i] = nd, v
+    return dist, pred
+
+
+def shortest_paths(neigh: np.ndarray, xy: np.ndarray, sources) -> tuple[np.ndarray, np.ndarray]:
+    """The one shortest-path helper (metres over graph edges), used by the observation, the mTSP
+    planner and the expert: (dist, pred), each (len(sources), n) for a list of sources."""
+    srcs = np.atleast_1d(np.asarray(sources, np.int64))
+    out = [_dijkstra(neigh, xy, int(s)) for s in srcs]
+    return np.stack([d for d, _ in out]), np.stack([p for _, p in out])
 
 
 @dataclass
@@ -105,8 +166,8 @@ class Observation:
 
     def distances_from(self, sources) -> np.ndarray:
         """Graph distances (m) from each compact source node to every real node: (len(sources), n_real)."""
-        csr = self.structure.csr if self.structure is not None else _csr(self.neighbours[: self.n_real], self.xy)
-        return np.atleast_2d(shortest_paths(csr, sources))
+        n_real = self.n_real
+        return shortest_paths(self.neighbours[:n_real], self.xy[:n_real], sources)[0]
 
     def path_to(self, j: int) -> list[int]:
         """Compact node path current -> j (empty when unreachable)."""
@@ -126,15 +187,6 @@ class Observation:
         near = set(self.action_nodes().tolist())
         nxt = next(p for p in reversed(path) if p in near)
         return int(self.node_ids[nxt])
-
-
-def _csr(neigh_real: np.ndarray, xy: np.ndarray) -> csr_matrix:
-    n_real = len(neigh_real)
-    rows = np.repeat(np.arange(n_real), neigh_real.shape[1])
-    cols = neigh_real.ravel()
-    ok = (cols >= 0) & (cols != rows)
-    w = np.linalg.norm(xy[rows[ok]] - xy[cols[ok]], axis=1)
-    return csr_matrix((w, (rows[ok], cols[ok])), shape=(n_real, n_real))
 
 
 class InformativeGraph:
@@ -226,9 +278,9 @@ class InformativeGraph:
         order = np.argsort(targets < 0, axis=1, kind="stable")  # stable left-pack of valid entries per row
         neigh[:, 1:] = np.take_along_axis(targets, order, 1)
         cur = int(index[current_node])
-        csr = _csr(neigh, self.node_xy[ids])
-        dist, pred = shortest_paths(csr, cur, predecessors=True)
-        self._structure = GraphStructure(ids, index, neigh, cur, csr, dist, pred)
+        xy = np.ascontiguousarray(self.node_xy[ids])
+        dist, pred = _dijkstra(neigh, xy, cur)
+        self._structure = GraphStructure(ids, index, neigh, cur, xy, dist, pred)
         self._structure_key = key
         return self._structure
 

@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 
+from agent.planners import make_planner
 from agent.episode import Episode, EpisodeConfig
 from agent.planners.greedy import GreedyPlanner
 from world.world import WorldConfig
@@ -74,6 +75,23 @@ def test_sim_cli_bad_values_one_line(args, needle):
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", *args], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_parallel_env_seed():
+    pytest.importorskip("pettingzoo")
+    from pettingzoo.test import parallel_seed_test
+
+    from agent.env import ExplorationEnv
+
+    parallel_seed_test(lambda: ExplorationEnv(3, config=EpisodeConfig(world=WorldConfig(max_steps=12))), num_cycles=12)
+
+
+@pytest.mark.parametrize("planner", ["greedy", "frontier", "mtsp"])
+def test_one_observation_per_robot_per_step(dungeon, planner):
+    ep = Episode(dungeon, lambda i: make_planner(planner), EpisodeConfig(n_robots=3, seed=1, world=WorldConfig(max_steps=6)))
+    ep.run()
+    assert [r.observation_builds for r in ep.robots] == [ep.world.step_count] * 3
+    assert [r.decisions for r in ep.robots] == [ep.world.step_count] * 3
 
 
 def test_parallel_env_api():

@@ -137,5 +137,12 @@ def test_observation_structure(explored):
             assert len(valid) == 1  # temporary nodes have no edges
     assert np.isfinite(obs.dist_m[real]).all()  # every real node is connected to the robot
     guide = obs.features[:, 3]
-    if (obs.utility > 0).any():
-        assert guide[obs.current] == 1 and guide.sum() >= 2
+    assert (obs.utility > 0).any()  # the fixture's partial belief has frontiers: the guidepost must show
+    assert guide[obs.current] == 1 and guide.sum() >= 2
+    # the guidepost marks whole shortest paths: every marked node's predecessor is marked too
+    for j in np.flatnonzero(guide):
+        if j != obs.current:
+            assert guide[obs.pred[j]] == 1
+    # the cached graph part is reused for a new overlay and gives the same observation
+    again = g.observe(0, 3, node, {1: far_node, 0: node})
+    assert again.structure is obs.structure and np.array_equal(again.features, obs.features)

@@ -165,3 +165,29 @@ def test_tiny_ray_rollout():
         assert info["steps"] == len(samples) <= 6 and len(samples[0]["label"]) == 2
     finally:
         ray.shutdown()
+
+
+def test_deployed_messages_equal_the_ones_training_recomputes(dungeon):
+    """The message a robot sends is computed from the very observation it decides on and that
+    imitation stores, so the learner's recomputed messages (team_logp) are the deployed ones; and
+    the encoder runs once per robot per step."""
+    torch.manual_seed(0)
+    net = PolicyNet(SMALL).eval()
+    ep = Episode(dungeon, lambda i: LearnedPlanner(net), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=6)))
+    steps = []
+
+    def choose(ep, obs, latest):
+        # what imitation.rollout stores per team step, and what each robot put on the air
+        steps.append(([(obs[i].features, obs[i].neighbours.astype(np.int16), obs[i].current) for i in sorted(obs)],
+                      [decode_message(ep.robots[i].sent.encode()).vector() for i in sorted(obs)]))
+        return {}
+
+    ep.run(choose=choose)
+    assert len(steps) == ep.world.step_count > 0
+    for stored, sent in steps:
+        g = collate([(f, nb.astype(np.int64), c) for f, nb, c in stored])  # as team_logp batches them
+        with torch.no_grad():
+            _, mu = net.encode(g)
+        assert np.allclose(mu.numpy(), np.stack(sent), atol=1e-5)
+    assert [r.planner.encoder_passes for r in ep.robots] == [ep.world.step_count] * 3
+    assert [r.observation_builds for r in ep.robots] == [ep.world.step_count] * 3

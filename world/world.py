@@ -69,7 +69,8 @@ class World:
         self.distance_m = np.zeros(self.n_robots)
         self.trajectories: list[list[int]] = [[n] for n in self.nodes]
         self.alive = np.ones(self.n_robots, bool)
-        self.explored = np.zeros(self.gmap.shape, bool)
+        self.explored = np.zeros(self.gmap.shape, bool)  # cells some scan saw free (so truly free)
+        self._explored_count = 0  # explored.sum(), kept up to date by sense()
         self.step_count = 0
         self.clock_s = 0.0
 
@@ -110,12 +111,16 @@ class World:
     def sense(self, i: int) -> Scan:
         scan = self.sensor.scan(self.gmap.occupied, self.cell_of(i))
         sub, sl = scan.clipped(self.gmap.shape)
-        self.explored[sl] |= sub == 0
+        region = self.explored[sl]
+        new = (sub == 0) & ~region
+        self._explored_count += int(np.count_nonzero(new))
+        region |= new
         return scan
 
     @property
     def explored_rate(self) -> float:
-        return float((self.explored & ~self.gmap.occupied).sum()) / self.gmap.free_count
+        # a scan reports a cell free only where the true map is free, so explored cells are free ones
+        return self._explored_count / self.gmap.free_count
 
     @property
     def success(self) -> bool:

@@ -133,6 +133,42 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
                  "return": float(sum(np.mean(t["reward"]) for t in out))}
 
 
+class ReplayShards:
+    """The replay buffer on disk as one shard per round (``shard_K_LEN.pt``): a round appends its
+    own transitions, and shards wholly outside the buffer's window are deleted, so resuming reads
+    the window back and no round rewrites the whole buffer."""
+
+    def __init__(self, folder: Path, capacity: int):
+        self.folder, self.capacity = folder, capacity
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def _files(self) -> list[tuple[int, int, Path]]:
+        out = []
+        for f in self.folder.glob("shard_*_*.pt"):
+            _, k, n = f.stem.split("_")
+            out.append((int(k), int(n), f))
+        return sorted(out)
+
+    def load(self) -> list[dict]:
+        data: list[dict] = []
+        for _, _, f in self._files():
+            data += torch.load(f, weights_only=False)
+        return data[-self.capacity:]
+
+    def append(self, transitions: list[dict]) -> None:
+        files = self._files()
+        k = files[-1][0] + 1 if files else 0
+        final = self.folder / f"shard_{k:06d}_{len(transitions)}.pt"
+        tmp = final.with_suffix(".tmp")
+        torch.save(transitions, tmp)
+        tmp.replace(final)
+        kept = 0
+        for _, n, f in reversed(self._files()):  # newest first: keep shards until the window is covered
+            if kept >= self.capacity:
+                f.unlink()
+            kept += n
+
+
 class SACWorker:
     def __init__(self, cfg_dict: dict):
         torch.set_num_threads(1)
@@ -259,8 +295,9 @@ def train_sac(cfg: SACConfig) -> None:
         blob = torch.load(ck, map_location="cpu", weights_only=False)
         learner.load(blob)
         done_updates = blob["updates"]
-        replay = torch.load(out / "replay.pt", weights_only=False) if (out / "replay.pt").exists() else []
-        print(f"resumed after {done_updates} updates, replay {len(replay)}")
+        print(f"resumed after {done_updates} updates")
+    shards = ReplayShards(out / "replay", cfg.replay)
+    replay = shards.load()
     if cfg.workers > 0:
         import ray
 
@@ -286,9 +323,8 @@ def train_sac(cfg: SACConfig) -> None:
             workers[0].set_weights(state)
             res = workers[0].collect(jobs)
         env_steps = sum(e["steps"] for _, e in res) * cfg.robots
-        for trans, _ in res:
-            replay += trans
-        replay = replay[-cfg.replay:]
+        new_trans = [t for trans, _ in res for t in trans]
+        replay = (replay + new_trans)[-cfg.replay:]
         t_roll = time.time() - t0
         stats = []
         t1 = time.time()
@@ -313,11 +349,11 @@ def train_sac(cfg: SACConfig) -> None:
                 wcsv.writeheader()
             wcsv.writerow(row)
         tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
+        shards.append(new_trans)  # only this round's transitions are written (the buffer is never rewritten)
         blob = learner.state() | {"updates": done_updates, "config": asdict(cfg)}
         torch.save(blob, out / "ckpt.pt.tmp")
         (out / "ckpt.pt.tmp").replace(ck)
         torch.save({"policy": learner.actor.state_dict(), "net_config": cfg.net,
                     "trained": {"method": "SAC fine-tune", "updates": done_updates}}, out / "policy.pt")
-        torch.save(replay, out / "replay.pt")
         round_ += 1
     bar.close()
