@@ -357,7 +357,7 @@ def run(
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
 
-    check_planner(s.team.planner, s.team.checkpoint)
+    check_planner(s.team.planner, s.team.checkpoint, load=True)
     s.map.load()  # fail here, with a clear error, not inside a child
     faults = _faults(kill, stall, s.team.robots)
     if port is None:

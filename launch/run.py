@@ -55,6 +55,9 @@ class ForkedChild:
                 os.dup2(fd, 2)
                 null = os.open(os.devnull, os.O_RDONLY)
                 os.dup2(null, 0)
+                # the streams Python writes to are the log file, whatever the parent had put there
+                sys.stdout = open(1, "w", buffering=1, closefd=False)
+                sys.stderr = open(2, "w", buffering=1, closefd=False)
                 signal.signal(signal.SIGINT, signal.default_int_handler)
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 os.environ.update(env)
@@ -178,12 +181,16 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         while world.poll() is None:
             if time.monotonic() > t_end:
                 raise TimeoutError(f"run did not finish within {timeout_s} s (logs in {tmp})")
+            for i, p in enumerate(robots):  # a robot that crashed fails the run (a killed one is only lost)
+                if p.poll() not in (None, 0) and not (watcher and ("kill", i) in watcher.done):
+                    raise RuntimeError(f"robot {i} crashed (exit {p.returncode}): {_last_line(tmp / f'robot{i}.log')} "
+                                       f"(logs in {tmp})")
             time.sleep(0.05)
         if watcher:
             watcher.close()
         if world.returncode != 0 or not summary_path.exists():
-            tail = (tmp / "world.log").read_text(errors="replace").strip().splitlines()[-1:]
-            raise RuntimeError(f"world server failed (exit {world.returncode}): {' | '.join(tail)} (logs in {tmp})")
+            raise RuntimeError(f"world server failed (exit {world.returncode}): {_last_line(tmp / 'world.log')} "
+                               f"(logs in {tmp})")
         for p in robots:  # robots leave on the world's 'done'; give them a moment
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
@@ -201,6 +208,11 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             raise RuntimeError(f"{record}: merged recording does not verify: {msg[-300:]}")
         summary["recording"] = str(record)
     return summary
+
+
+def _last_line(log: Path) -> str:
+    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+    return lines[-1] if lines else "(no output)"
 
 
 def _interrupt(signum, frame) -> None:

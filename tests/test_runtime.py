@@ -203,3 +203,20 @@ def test_bandwidth_cap_holds_back_maps_but_not_small_messages(tmp_path):
     m, f = res["mtsp"], res["frontier"]
     assert m["delivered"] < 0.5 * m["sent"] and m["dropped"]["queue"] + m["in_flight"] > 0  # 62.5 kB maps: 52 s each
     assert f["delivered"] == f["sent"] and f["in_flight"] == 0
+
+
+def test_a_crashing_robot_fails_the_run_with_its_error(tmp_path):
+    """A robot process that dies of an error fails the run at once, naming the robot and the cause
+    (here a corrupt checkpoint reaching the robots: `run` itself refuses it before starting)."""
+    from launch.run import Faults, launch
+    from launch.settings import RunSettings, TeamSettings
+
+    bad = tmp_path / "garbage.pt"
+    bad.write_bytes(os.urandom(512))
+    s = RunSettings(team=TeamSettings(robots=2, planner="learned", checkpoint=str(bad)), world=WorldConfig(max_steps=3))
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"robot \d crashed \(exit 1\).*not a bwexplore policy checkpoint"):
+        launch(s, Z.free_port(), Faults(), timeout_s=120, workdir=tmp_path / "run")
+    assert time.monotonic() - t0 < 30  # not after the world's 60 s start-up timeout
+    r = bw("run", "--robots", "2", "--generate", "1", "--checkpoint", str(bad), timeout=60)
+    assert r.returncode == 2 and "not a bwexplore policy checkpoint" in r.stderr and "Traceback" not in r.stderr

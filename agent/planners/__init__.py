@@ -68,8 +68,9 @@ def make_planner(name: str, checkpoint: str | None = None, **options: object) ->
     return REGISTRY[name](**options)
 
 
-def check_planner(name: str, checkpoint: str | None = None) -> None:
-    """Fail early, with a clear message, on an unknown name or a missing policy checkpoint."""
+def check_planner(name: str, checkpoint: str | None = None, load: bool = False) -> None:
+    """Fail early, with a clear message, on an unknown name or a missing policy checkpoint; with
+    ``load``, also load the policy (a corrupt file fails here, not inside N robot processes)."""
     if name not in REGISTRY:
         raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
     if name in LEARNED:
@@ -77,3 +78,7 @@ def check_planner(name: str, checkpoint: str | None = None) -> None:
         if not path.exists():
             raise CheckpointError(f"{path}: no policy checkpoint for planner {name!r} "
                                   "(train one with `bwexplore train --ship agent/checkpoints/learned.pt` or pass --checkpoint)")
+        if load:
+            from agent.planners.learned import load_policy
+
+            load_policy(path)
