@@ -31,6 +31,7 @@ class RobotProcessConfig:
     checkpoint: str | None = None
     idle_timeout_s: float = 120.0
     recorder: object | None = None  # world.viz.RecorderConfig
+    message_ablation: str | None = None
 
 
 def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
@@ -38,7 +39,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
     q: queue.Queue = queue.Queue()
     conf = client_auth(Z.make_config("client", connect=list(cfg.connect)))  # credentials from the environment
     robot, n = cfg.robot, cfg.n_robots
-    planner = make_planner(cfg.planner, cfg.checkpoint)  # a bad checkpoint fails here, before joining
+    planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation)  # a bad checkpoint fails here, before joining
     agent: RobotAgent | None = None
     rec = None
     if cfg.recorder is not None:

@@ -33,6 +33,7 @@ PAPER = {
     ("learned", 4): {"D": (205.7, 64.6), "UV": 5.7, "DV": 17.2},
     ("learned", 8): {"D": (168.9, 84.5), "UV": 4.5, "DV": 32.0},
 }
+LEARNED_NAMES = ("learned", "learned-global")  # (agent.planners.LEARNED, without importing torch-side code)
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
               "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s"]
@@ -53,6 +54,7 @@ class BenchSpec:
     link: LinkConfig = field(default_factory=LinkConfig)
     paper_maps: bool = False
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
+    message_ablation: str | None = None  # learned planners: 'zero' / 'shuffle' the received vectors
 
     def tasks(self) -> list[tuple[int, str, str, int]]:
         return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
@@ -71,7 +73,8 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
 
     return {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
             "max_steps": spec.max_steps, "link": spec.link.describe(),
-            "checkpoint_sha256": ck_hash if planner in LEARNED else None}
+            "checkpoint_sha256": ck_hash if planner in LEARNED else None,
+            "message_ablation": spec.message_ablation if planner in LEARNED else None}
 
 
 def episode_key(settings: dict) -> str:
@@ -84,7 +87,7 @@ def episode_key(settings: dict) -> str:
 def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dict:
     """One episode; the record holds the worst robot's numbers (the paper's convention)."""
     from agent.episode import Episode, EpisodeConfig
-    from agent.planners import make_planner
+    from agent.planners import LEARNED, make_planner
     from comms.schema import MAP_KINDS, Payload, RobotMessage
     from world.maps import generate_dungeon, load_map
     from world.world import WorldConfig
@@ -103,7 +106,8 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
                 zup[r.robot] += len(RobotMessage.of(m.sender, m.step, m.x, m.y, m.node, z).encode())
 
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint), cfg, on_step=count_compressed)
+    ablation = spec.message_ablation if planner in LEARNED else None
+    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint, ablation), cfg, on_step=count_compressed)
     shares_map = ep.robots[0].planner.shares_map
     s = ep.run()
     wall = time.perf_counter() - t0
@@ -219,7 +223,8 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         pb = f"{paper['UV']} / {paper['DV']}" if paper else "-"
         T = np.mean([r["T_ms"] for r in rs])
         succ = np.mean([r["success"] for r in rs]) * 100
-        lines.append(f"| {p} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
+        name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED_NAMES else p
+        lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
                      f"{m('UV_z_bytes')} | {m('DV_z_bytes')} | {T:.2f} | {pd} | {pb} |")
     if not spec.paper_maps:
         lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]

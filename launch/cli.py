@@ -113,6 +113,7 @@ def sim(
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
+    message_ablation: Optional[str] = O.MessageAblationOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     s = settings_from(locals())
@@ -123,7 +124,8 @@ def sim(
     gmap = s.map.load()
     rcfg = O.recorder_config(record, viewer)
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint),
+    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails before the run
+    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation),
                  EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
     recorder = None
     if rcfg is not None:
@@ -185,6 +187,7 @@ def bench(
     queue: Optional[int] = O.QueueOpt,
     scenario: Optional[str] = O.ScenarioOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
+    message_ablation: Optional[str] = O.MessageAblationOpt,
 ) -> None:
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume
     (an episode is reused only when every setting that made it matches)."""
@@ -213,8 +216,10 @@ def bench(
         raise UsageError(str(exc)) from None
     if not names:
         raise UsageError("--generate must be >= 1")
+    if message_ablation not in (None, "zero", "shuffle"):
+        raise UsageError(f"--message-ablation must be zero or shuffle, got {message_ablation!r}")
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
-                     checkpoint=str(checkpoint) if checkpoint else None)
+                     checkpoint=str(checkpoint) if checkpoint else None, message_ablation=message_ablation)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)
     print((out / "table.md").read_text())
@@ -297,6 +302,7 @@ def robot(
     viewer: Optional[str] = O.ViewerOpt,
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
     checkpoint: Optional[Path] = O.CheckpointOpt,
+    message_ablation: Optional[str] = O.MessageAblationOpt,
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
     shape and the lattice spec come from the world with the first scan."""
@@ -308,7 +314,8 @@ def robot(
         raise UsageError(f"--id must be in 0..{robots - 1}, got {id}")
     run_robot(RobotProcessConfig(id, robots, planner, seed, tuple(connect.split(",")),
                                  str(checkpoint) if checkpoint else None,
-                                 recorder=O.recorder_config(record, viewer, recording_id)))
+                                 recorder=O.recorder_config(record, viewer, recording_id),
+                                 message_ablation=message_ablation))
 
 
 @app.command()
@@ -346,6 +353,7 @@ def run(
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
+    message_ablation: Optional[str] = O.MessageAblationOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """Launch the world server and N robot processes over Zenoh on this machine; print the summary.
@@ -353,12 +361,13 @@ def run(
     By default every process gets its own credentials and the world's router lets robot i publish
     only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
     s = settings_from(locals())
-    from agent.planners import check_planner
+    from agent.planners import check_planner, make_planner
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
 
     check_planner(s.team.planner, s.team.checkpoint, load=True)
-    s.map.load()  # fail here, with a clear error, not inside a child
+    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails here
+    gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
     faults = _faults(kill, stall, s.team.robots)
     if port is None:
         port = free_port()
@@ -369,7 +378,7 @@ def run(
     O.recorder_config(record, viewer)  # validate before anything starts
     t0 = time.perf_counter()
     try:
-        summary = launch(s, port, faults, timeout, secure=not insecure)
+        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap)
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")
         raise typer.Exit(130) from None
@@ -478,6 +487,29 @@ def render(
     except (StopIteration, KeyError, ValueError) as exc:
         raise UsageError(f"{file}: not a bwexplore recording with a world view ({exc})") from None
     console.print(f"wrote {n} frames to {out}")
+
+
+@app.command()
+@user_errors
+def export(
+    file: Path = typer.Argument(..., help="A recording written with --record (sim, or the merged file of run)."),
+    mcap: Path = typer.Option(..., "--mcap", help="MCAP file to write (ROS 2 messages, CDR; open in Foxglove or `ros2 bag play`)."),
+    compression: str = typer.Option("zstd", "--compression", help="Chunk compression: zstd (smallest), lz4 or none."),
+) -> None:
+    """Export a recording to MCAP with standard ROS 2 messages: /world/map and /robot_I/belief
+    (nav_msgs/OccupancyGrid), /robot_I/pose (PoseStamped), /robot_I/path (nav_msgs/Path),
+    /robot_I/graph and /channel/links (visualization_msgs/MarkerArray), /channel/stats."""
+    from launch.ros2_export import COMPRESSIONS, export_mcap
+
+    if compression not in COMPRESSIONS:
+        raise UsageError(f"--compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+    if mcap.suffix != ".mcap":
+        raise UsageError(f"--mcap {mcap}: the file must end in .mcap")
+    if not mcap.parent.exists():
+        raise UsageError(f"--mcap {mcap}: folder {mcap.parent} does not exist")
+    st = export_mcap(file, mcap, compression=compression)
+    console.print(f"wrote {mcap}: {st['messages']} messages on {len(st['topics'])} topics, {st['steps']} steps, "
+                  f"{st['bytes']:,} B ({st['bytes_per_step']:,.0f} B/step; the recording: {st['rrd_bytes_per_step']:,.0f} B/step)")
 
 
 @maps_app.command("generate")

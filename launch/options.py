@@ -50,10 +50,10 @@ VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
 def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id: str = "bwexplore"):
+    if record is None and viewer is None:
+        return None  # (rerun is imported only when something is recorded)
     from world.viz import RecorderConfig
 
-    if record is None and viewer is None:
-        return None
     if record is not None and record.suffix != ".rrd":
         raise UsageError(f"--record {record}: the file must end in .rrd")
     if viewer is not None and viewer != "spawn" and not viewer.startswith(VIEWER_SCHEMES):
@@ -67,6 +67,15 @@ def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id:
 
 
 ScenarioOpt = typer.Option(None, "--scenario", help="A TOML file of run settings, or a preset name (see `bwexplore scenarios`); flags given on the command line override it.")
+MessageAblationOpt = typer.Option(None, "--message-ablation", help="Learned planners only: 'zero' hears every team mate's "
+                                  "64-float vector as zeros, 'shuffle' as another sender's (positions are kept): "
+                                  "the test of whether the messages carry what the policy uses.")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 
-USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)
+def _recording_error():
+    from launch.ros2_export import RecordingError  # (the exporter imports mcap lazily)
+
+    return RecordingError
+
+
+USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, _recording_error())

@@ -119,18 +119,20 @@ class ProcessGroup:
 
 
 def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
-                recorder, summary_path: Path | None) -> dict:
-    """The world server process's main: the settings tree in, the summary out."""
+                recorder, summary_path: Path | None, gmap=None) -> dict:
+    """The world server process's main: the settings tree in (and the map, when the launcher has
+    already loaded it), the summary out."""
     from world.server import ServerConfig, WorldServer
 
     scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
                         users_file=users, recorder=recorder, settings={"command": "run", **s.describe()})
-    return WorldServer(s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg).serve(summary_path)
+    return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg).serve(summary_path)
 
 
 def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
-           log=print, secure: bool = True) -> dict:
-    """Run world + robots; returns the world's summary dict."""
+           log=print, secure: bool = True, gmap=None) -> dict:
+    """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
+    loaded it already (the forked world inherits it instead of loading it again)."""
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
     from agent.node import RobotProcessConfig, run_robot
     from launch.options import recorder_config
@@ -167,11 +169,12 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     old_term = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        world = group.start(lambda: serve_world(s, [endpoint], None, users_file, rec_cfg(0), summary_path),
+        world = group.start(lambda: serve_world(s, [endpoint], None, users_file, rec_cfg(0), summary_path, gmap),
                             "bwexplore world", tmp / "world.log")
         robots = [group.start(
             lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
-                                                     recorder=rec_cfg(i + 1))),
+                                                     recorder=rec_cfg(i + 1),
+                                                     message_ablation=s.team.message_ablation)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
               + f" (logs in {tmp})", file=sys.stderr, flush=True)

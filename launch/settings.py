@@ -45,6 +45,7 @@ class TeamSettings:
     robots: int = 4
     planner: str = "greedy"
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
+    message_ablation: str | None = None  # learned planners: 'zero' or 'shuffle' the received vectors
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,7 @@ class RunSettings:
     def describe(self) -> dict:
         """Flat, JSON-friendly view (recordings' settings document, run headers)."""
         return {"map": self.map.name, "planner": self.team.planner, "robots": self.team.robots, "seed": self.seed,
+                "message_ablation": self.team.message_ablation,
                 "threshold": self.world.threshold, "max_steps": self.world.max_steps, **self.link.describe()}
 
 
@@ -180,9 +182,12 @@ def settings_from(p: dict) -> RunSettings:
     if not deadline > 0:
         raise UsageError(f"--deadline must be > 0 seconds, got {deadline}")
     ck = p.get("checkpoint")
+    ablation = p.get("message_ablation")
+    if ablation not in (None, "zero", "shuffle"):
+        raise UsageError(f"--message-ablation must be zero or shuffle, got {ablation!r}")
     return RunSettings(
         map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size")),
-        team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None),
+        team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation),
         world=WorldConfig(threshold=threshold, max_steps=max_steps),
         link=link_from(p),
         seed=p.get("seed", 0),

@@ -191,3 +191,19 @@ def test_deployed_messages_equal_the_ones_training_recomputes(dungeon):
         assert np.allclose(mu.numpy(), np.stack(sent), atol=1e-5)
     assert [r.planner.encoder_passes for r in ep.robots] == [ep.world.step_count] * 3
     assert [r.observation_builds for r in ep.robots] == [ep.world.step_count] * 3
+
+
+def test_message_ablation_zeroes_or_swaps_what_the_receiver_hears():
+    torch.manual_seed(0)
+    net = PolicyNet(SMALL).eval()
+    vecs = np.arange(3 * 64, dtype=np.float32).reshape(3, 64)
+    zero, shuffle, plain = (LearnedPlanner(net, message_ablation=a) for a in ("zero", "shuffle", None))
+    for p in (zero, shuffle, plain):
+        p.reset(0, 4, seed=1)
+    assert not zero._ablate(vecs).any()
+    sh = shuffle._ablate(vecs)
+    assert all(not np.array_equal(sh[k], vecs[k]) for k in range(3))  # every sender's vector moved
+    assert sorted(map(tuple, sh)) == sorted(map(tuple, vecs))  # ... to another sender
+    assert np.array_equal(plain._ablate(vecs), vecs)
+    with pytest.raises(ValueError):
+        LearnedPlanner(net, message_ablation="half")

@@ -10,19 +10,15 @@ the original code's fixed 360 nodes, and the greedy inference time of one decisi
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from agent.episode import Episode, EpisodeConfig  # noqa: E402
-from agent.networks import PolicyNet, collate, obs_item, team_messages  # noqa: E402
-from agent.planners import make_planner  # noqa: E402
-from world.maps import generate_dungeon  # noqa: E402
+from agent.episode import Episode, EpisodeConfig
+from agent.networks import PolicyNet, collate, obs_item, team_messages
+from agent.planners import make_planner
+from world.maps import generate_dungeon
 
 
 def graphs(n_steps: int = 40) -> list:

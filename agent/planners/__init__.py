@@ -59,12 +59,18 @@ class CheckpointError(ValueError):
 LEARNED = ("learned", "learned-global")
 
 
-def make_planner(name: str, checkpoint: str | None = None, **options: object) -> Planner:
-    """A planner by name; ``checkpoint`` selects the policy of the learned planners (default: shipped)."""
+def make_planner(name: str, checkpoint: str | None = None, message_ablation: str | None = None,
+                 **options: object) -> Planner:
+    """A planner by name; ``checkpoint`` selects the policy of the learned planners (default: shipped),
+    ``message_ablation`` ('zero' or 'shuffle') what they hear of their team mates' vectors."""
     if name not in REGISTRY:
         raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
     if name in LEARNED and checkpoint is not None:
         options["checkpoint"] = checkpoint
+    if message_ablation is not None:
+        if name not in LEARNED:
+            raise UnknownPlannerError(f"--message-ablation applies to the learned planners, not {name!r}")
+        options["message_ablation"] = message_ablation
     return REGISTRY[name](**options)
 
 

@@ -16,6 +16,8 @@ from agent.networks import MESSAGE_DIM, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT, CheckpointError
 from comms.schema import VECTOR_KINDS, Payload
 
+MESSAGE_ABLATIONS = (None, "zero", "shuffle")
+
 
 def load_policy(path: str | Path | None = None) -> PolicyNet:
     from agent.networks import NetConfig
@@ -52,9 +54,12 @@ class LearnedPlanner:
     composes_from_observation = True
 
     def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
-                 share_map: bool = False):
+                 share_map: bool = False, message_ablation: str | None = None):
+        if message_ablation not in MESSAGE_ABLATIONS:
+            raise ValueError(f"message ablation must be one of {MESSAGE_ABLATIONS}, got {message_ablation!r}")
         self.net = net if net is not None else shared_policy(checkpoint)
         self.sample = sample
+        self.message_ablation = message_ablation
         self.shares_map = share_map
         if share_map:
             self.name = "learned-global"
@@ -63,6 +68,7 @@ class LearnedPlanner:
         self.robot = robot
         self.rng = np.random.default_rng(seed)
         self._cache = None
+        self.ablation_rng = np.random.default_rng(seed + 1)  # its own stream: sampling stays as without ablation
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
 
     @torch.inference_mode()
@@ -85,8 +91,10 @@ class LearnedPlanner:
         if self._cache is None or self._cache[0] is not obs:
             self._encode(obs)  # decide without compose (e.g. a caller that drives decide alone)
         _, g, h, mu = self._cache
-        vecs = [m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot]
-        rec = torch.from_numpy(np.array(vecs, np.float32).reshape(1, len(vecs), MESSAGE_DIM))
+        vecs = np.array([m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot],
+                        np.float32).reshape(-1, MESSAGE_DIM)
+        vecs = self._ablate(vecs)
+        rec = torch.from_numpy(vecs.reshape(1, len(vecs), MESSAGE_DIM))
         logp = self.net.decide(g, h, mu, rec, torch.ones(1, len(vecs), dtype=torch.bool))[0].numpy()
         if self.sample:
             p = np.exp(logp - logp.max())
@@ -96,3 +104,14 @@ class LearnedPlanner:
             slot = int(np.argmax(logp))
         row = obs.neighbours[obs.current]
         return int(obs.node_ids[row[slot]])
+
+    def _ablate(self, vecs: np.ndarray) -> np.ndarray:
+        """The message ablation (a test of communication learning; positions are kept, they come
+        with the header): 'zero' hears every vector as zeros, 'shuffle' hears each sender's vector
+        as another sender's (a seeded derangement)."""
+        if self.message_ablation == "zero":
+            return np.zeros_like(vecs)
+        if self.message_ablation == "shuffle" and len(vecs) > 1:
+            shift = 1 + int(self.ablation_rng.integers(len(vecs) - 1))  # a cyclic shift moves every vector
+            return np.roll(vecs, shift, axis=0)
+        return vecs
