@@ -62,13 +62,19 @@ def test_router_client_delivery_and_liveliness():
              Z.open_session(Z.make_config("client", connect=[ep])) as b:
             b.declare_subscriber("bw/t", lambda s: got.append(s.payload.to_bytes()))
             tok = a.liveliness().declare_token("bw/alive/robot/0")
-            time.sleep(0.3)
+            wait_for(lambda: zenoh.SampleKind.PUT in alive, 10, "the liveliness token")
+
+            def probe() -> bool:  # the route a -> b exists once a probe arrives
+                a.put("bw/t", b"probe")
+                return b"probe" in got
+            wait_for(probe, 10, "the subscription to reach the router")
+            got.clear()
             for k in range(20):
                 a.put("bw/t", bytes([k]) * 256)
-            time.sleep(0.5)
+            wait_for(lambda: len([g for g in got if g != b"probe"]) >= 20, 10, "20 messages")
             tok.undeclare()
-            time.sleep(0.3)
-    assert len(got) == 20
+            wait_for(lambda: zenoh.SampleKind.DELETE in alive, 10, "the token's removal")
+    assert [g for g in got if g != b"probe"] == [bytes([k]) * 256 for k in range(20)]  # all, in order
     assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive
 
 
