@@ -36,7 +36,7 @@ PAPER = {
 LEARNED_NAMES = ("learned", "learned-global")  # (agent.planners.LEARNED, without importing torch-side code)
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
-              "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s"]
+              "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines"]
 
 
 class BenchError(ValueError):
@@ -125,6 +125,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
         "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
         "T_ms": round(float(np.mean(s["planning_time_s_per_robot"])) * 1e3, 4),
         "sim_time_s": s["sim_time_s"], "wall_s": round(wall, 3),
+        "missed_deadlines": int(sum(s["missed_deadlines"])),  # 0 in-process; kept so CSVs of runs line up
     }
 
 
@@ -179,7 +180,7 @@ def write_outputs(records: list[dict], spec: BenchSpec, out: Path) -> None:
         w = csv.DictWriter(f, CSV_FIELDS)
         w.writeheader()
         for r in records:
-            w.writerow({k: r[k] for k in CSV_FIELDS})
+            w.writerow({k: r.get(k, 0) for k in CSV_FIELDS})
     (out / "table.md").write_text(table_markdown(records, spec))
     plot(records, spec, out)
 

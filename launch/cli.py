@@ -62,17 +62,36 @@ def write_summary(summary: dict, path: Optional[Path]) -> None:
         raise UsageError(f"{path}: cannot write summary ({exc.strerror})") from None
 
 
+def print_header(command: str, s) -> None:
+    """What the run is about to do: map, team, link (so a preset that drops everything shows up front)."""
+    link = ", ".join(f"{k}={v}" for k, v in s.link.describe().items() if v not in (None, 0, 0.0)) or "ideal"
+    abl = f", message ablation {s.team.message_ablation}" if s.team.message_ablation else ""
+    console.print(f"[bold]{command}[/]: map {s.map.name} | {s.team.robots} x {s.team.planner}{abl} | seed {s.seed} | "
+                  f"theta {s.world.threshold}, max {s.world.max_steps} steps | link: {link}", highlight=False)
+
+
+def print_outputs(summary: dict, summary_json: Optional[Path]) -> None:
+    for label, path in (("summary", summary_json), ("recording", summary.get("recording")), ("logs", summary.get("logs"))):
+        if path:
+            console.print(f"{label}: {path}", highlight=False)
+
+
 def print_summary(summary: dict) -> None:
     t = Table(title=f"{summary['planner']} | {summary['robots']} robots | map {summary['map']} | seed {summary['seed']}")
-    for col in ("robot", "distance (m)", "upload (B)", "download (B)", "dropped (copies)", "plan time (ms/step)"):
+    for col in ("robot", "distance (m)", "upload (B)", "download (B)", "dropped (copies)", "plan time (ms/step)",
+                "missed deadlines"):
         t.add_column(col, justify="right")
     drops = summary.get("drops_per_robot") or [None] * summary["robots"]
+    missed = summary.get("missed_deadlines") or [0] * summary["robots"]
     for i in range(summary["robots"]):
         lost = " (lost)" if i in summary.get("lost_robots", []) else ""
         t.add_row(f"{i}{lost}", f"{summary['distance_per_robot_m'][i]:.1f}", f"{summary['upload_bytes'][i]:,}",
                   f"{summary['download_bytes'][i]:,}", "-" if drops[i] is None else str(drops[i]),
-                  f"{summary['planning_time_s_per_robot'][i] * 1e3:.2f}")
+                  f"{summary['planning_time_s_per_robot'][i] * 1e3:.2f}", str(missed[i]))
     console.print(t)
+    if any(missed):
+        console.print(f"[yellow]warning:[/] {sum(missed)} missed deadlines (robots held position): D depends on this "
+                      "machine's load; a longer --deadline or fewer robots per core avoids it")
     status = "[green]success[/]" if summary["success"] else "[red]not reached[/]"
     console.print(
         f"{status}: explored {summary['explored_rate'] * 100:.1f}% (theta {summary['threshold']}) in "
@@ -123,6 +142,7 @@ def sim(
     check_planner(s.team.planner, s.team.checkpoint)
     gmap = s.map.load()
     rcfg = O.recorder_config(record, viewer)
+    print_header("sim", s)
     t0 = time.perf_counter()
     make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails before the run
     ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation),
@@ -141,6 +161,7 @@ def sim(
     summary["map"] = s.map.name
     print_summary(summary)
     write_summary(summary, summary_json)
+    print_outputs(summary, summary_json)
     if image is not None:
         from world.images import draw_episode, write_rgb
 
@@ -376,6 +397,7 @@ def run(
     elif port_in_use(port):
         raise UsageError(f"port {port} is in use on 127.0.0.1; pick another --port or leave it out")
     O.recorder_config(record, viewer)  # validate before anything starts
+    print_header("run", s)
     t0 = time.perf_counter()
     try:
         summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap)
@@ -389,6 +411,7 @@ def run(
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     print_summary(summary)
     write_summary(summary, summary_json)
+    print_outputs(summary, summary_json)
 
 
 @app.command()

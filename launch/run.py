@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -198,18 +199,24 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
         summary = json.loads(summary_path.read_text())
-        summary["logs"] = str(tmp)
     finally:
         group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
         signal.signal(signal.SIGTERM, old_term)
+        if users_file is not None:
+            users_file.unlink(missing_ok=True)  # the run's passwords never outlive it
     if record:
         from launch.recording import merge, verify
 
         merge([p for p in parts if p.exists()], record)
         ok, msg = verify(record)
         if not ok:
-            raise RuntimeError(f"{record}: merged recording does not verify: {msg[-300:]}")
+            raise RuntimeError(f"{record}: merged recording does not verify: {msg[-300:]} (logs in {tmp})")
         summary["recording"] = str(record)
+    if workdir is None:  # a run that succeeded leaves nothing behind; a failed one keeps its logs (path in the error)
+        shutil.rmtree(tmp, ignore_errors=True)
+        summary["logs"] = None
+    else:
+        summary["logs"] = str(tmp)
     return summary
 
 

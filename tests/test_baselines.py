@@ -1,3 +1,5 @@
+import csv
+import io
 import subprocess
 import sys
 
@@ -88,8 +90,17 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
     # reproducible: a fresh folder gives the same CSV except wall-clock columns
     out2 = tmp_path / "c"
     subprocess.run(cmd[:-1] + [str(out2)], capture_output=True, text=True, timeout=300, check=True)
-    strip = lambda t: [",".join(l.split(",")[:-3]) for l in t.splitlines()]  # drop T_ms, sim_time, wall_s
+    def strip(text: str) -> list[dict]:  # drop the wall-clock columns
+        return [{k: v for k, v in row.items() if k not in ("T_ms", "wall_s")} for row in csv.DictReader(io.StringIO(text))]
     assert strip((out2 / "episodes.csv").read_text()) == strip(csv1)
+    # a changed setting never reuses an episode made with another one, and the table says what ran
+    r = subprocess.run(cmd + ["--loss", "0.5"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert len(list((out / "episodes").glob("*.json"))) == 2 * len(files)  # all re-run, none reused
+    table = (out / "table.md").read_text()
+    assert "loss=0.5" in table.splitlines()[0], table.splitlines()[0]
+    rows = strip((out / "episodes.csv").read_text())
+    assert rows != strip(csv1)  # new numbers (lossy links), not the cached ones
 
 
 @pytest.mark.parametrize("args,needle", [

@@ -99,3 +99,34 @@ def test_scenarios_load_and_flags_override(tmp_path):
     bad.write_text("lossy = 3\n")
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--scenario", str(bad)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "lossy" in r.stderr
+
+
+def test_scenario_precedence_types_and_bench(tmp_path):
+    """Flags given on the command line (short or long) win over the file; file values are typed like
+    flags; bench takes every link flag and --scenario."""
+    import json
+    import subprocess
+    import sys
+
+    f = tmp_path / "f.toml"
+    f.write_text("robots = 2\nmax-steps = 2\n")
+    for flag in ("-n", "--robots"):
+        out = tmp_path / f"s{flag}.json"
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", flag, "3", "--scenario", str(f), "--summary-json",
+                            str(out)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        s = json.loads(out.read_text())
+        assert s["robots"] == 3 and s["steps"] <= 2  # the flag wins; the file's other value holds
+    bad = tmp_path / "bad.toml"
+    bad.write_text('robots = "abc"\n')
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--scenario", str(bad)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "robots = 'abc'" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", "--generate", "1", "--robots", "2", "--planners",
+                        "greedy", "--max-steps", "3", "--scenario", "wifi", "--jitter", "3", "--queue", "4",
+                        "--max-message-bytes", "300", "--burst", "100", "--workers", "1", "--out", str(tmp_path / "b")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    head = (tmp_path / "b" / "table.md").read_text().splitlines()[0]
+    for part in ("bandwidth_bps=20000000.0", "jitter_s=0.003", "queue=4", "max_message_bytes=300", "burst_bytes=100"):
+        assert part in head, head

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_for
 import zenoh
 
 from agent.episode import Episode, EpisodeConfig
@@ -42,14 +43,6 @@ def alive(pid: int) -> bool:
 def named_children() -> list[str]:
     out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
     return [l for l in out.splitlines() if "bwexplore world" in l or "bwexplore robot" in l]
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > t_end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.05)
 
 
 def test_router_client_delivery_and_liveliness():
@@ -116,6 +109,8 @@ def test_stalled_robot_holds_then_resumes(tmp_path):
     holds = sum(1 for a, b in zip(t, t[1:]) if a == b)
     assert holds >= 1 and s["lost_robots"] == []
     assert len(set(t[6:])) > 1  # it moves again after the stall
+    assert s["missed_deadlines"][1] >= 1 and s["missed_deadlines"][0] == 0  # counted, for the stalled robot only
+    assert "missed deadlines" in r.stdout + r.stderr  # and the user is warned
 
 
 def test_bad_run_values_are_one_line_errors():

@@ -1,20 +1,12 @@
 """Authentication and access control on the world's router, with real sessions."""
 
-import time
 
 import pytest
+from waiting import wait_for
 import zenoh
 
 from comms import zenoh_io as Z
 from comms.security import client_auth, make_credentials, secure_router
-
-
-def wait_for(cond, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > t_end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 def test_robot_can_only_use_its_own_keys(tmp_path):

@@ -128,6 +128,7 @@ def summarize(core: WorldStep, planning_time_s_per_robot: list[float], **extra: 
         lost_robots=[i for i in range(w.n_robots) if not w.alive[i]],
         channel=core.link.describe(),
         trajectories=[list(map(int, t)) for t in w.trajectories],
+        missed_deadlines=[0] * w.n_robots,  # in-process robots never miss; the world server counts its own
     )
     m.update(extra)
     return m

@@ -70,6 +70,7 @@ class WorldServer:
         self.world, self.channel = self.core.world, self.core.channel
         self.spec = wcfg.lattice_spec
         self.planning = [0.0] * n
+        self.missed = [0] * n  # phases (message or action) a live robot missed its deadline in
         self.lost: list[int] = []
         self.events: queue.Queue = queue.Queue()
         self.link_events: list[dict] = []
@@ -107,7 +108,10 @@ class WorldServer:
             live_sub.undeclare()
         if self.viz is not None:
             self.viz.rec.close()
-        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3))
+        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3), missed_deadlines=self.missed)
+        if any(self.missed):
+            self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
+                     "on this machine's load")
         if summary_path is not None:
             summary_path.write_text(json.dumps(summary, indent=2))
         return summary
@@ -171,8 +175,13 @@ class WorldServer:
         self.session.put(Z.KEY_CONTROL, msgpack.packb(["done", w.step_count]))
 
     def collect(self, box: "Z.Inbox", parse) -> dict[int, object]:
+        """Each live robot's first valid answer of this phase, until the deadline. The first step
+        waits up to the start-up timeout instead: a robot's first decision includes its start-up
+        (imports, policy load), which is not a missed deadline."""
         got: dict[int, object] = {}
-        deadline = time.monotonic() + self.scfg.deadline_s
+        first = self.world.step_count == 0
+        deadline = time.monotonic() + (max(self.scfg.deadline_s, self.scfg.startup_timeout_s) if first
+                                       else self.scfg.deadline_s)
         while True:
             self.check_liveliness()
             want = set(self.core.alive_robots())
@@ -180,6 +189,8 @@ class WorldServer:
                 return got
             left = deadline - time.monotonic()
             if left <= 0:
+                for i in want - set(got):
+                    self.missed[i] += 1
                 return got
             item = box.get(timeout=min(left, 0.05))
             if item is None:
