@@ -29,7 +29,8 @@ class TeamExpert:
         self.graph.update(new, self.union.merge(new))
 
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
-        """robot -> label slot (index into the robot's own action list)."""
+        """robot -> label slot (index into the robot's own action list). ``self.last_targets`` then
+        holds each robot's target viewpoint (lattice node; absent when it has none)."""
         self.visited[list(robot_nodes.values())] = True
         anchor = min(robot_nodes)
         obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes, visited=self.visited)
@@ -51,6 +52,7 @@ class TeamExpert:
             robots = sorted(targets)
             dist = obs_u.distances_from([targets[r] for r in robots])
             dist_to = {r: dist[k] for k, r in enumerate(robots)}
+        self.last_targets = {r: int(obs_u.node_ids[j]) for r, j in targets.items()}
         xy = self.lattice.node_xy()
         for r, obs in student_obs.items():
             acts = obs.action_nodes()

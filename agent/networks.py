@@ -32,6 +32,8 @@ class NetConfig:
     layers: int = 6
     ff: int = 512
     clip: float = 10.0
+    intent_head: bool = False  # training aid: predict the sender's target direction from its message
+
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -164,6 +166,9 @@ class PolicyNet(_GraphStateNet):
         self.null_msg = nn.Parameter(torch.zeros(1, 1, c.d))
         self.ptr_q = nn.Linear(c.d, c.d)
         self.ptr_k = nn.Linear(c.d, c.d)
+        # auxiliary (training only): the message must say where its sender is heading -- what the
+        # sender knows (its own map, its expert target) that a receiver does not
+        self.intent = nn.Linear(MESSAGE_DIM, 2) if c.intent_head else None
 
     def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (node features (B, N, d), message mu (B, 64))."""

@@ -419,7 +419,9 @@ def run(
 def train(
     maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of paper-format training maps (default: generated dungeons)."),
     out: Path = typer.Option(Path("runs/train"), "--out", help="Run folder: ckpt.pt (resume), best.pt, data/, metrics.csv, curve.png."),
-    robots: int = typer.Option(4, "--robots", help="Robots per training episode."),
+    robots: int = typer.Option(4, "--robots", help="Robots per training episode (the smallest, with --robots-max)."),
+    robots_max: Optional[int] = typer.Option(None, "--robots-max", help="Draw each episode's team size from --robots..this (e.g. 3..8: one policy for N = 4 and 8)."),
+    intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
     betas: str = typer.Option("1,0.5,0.3,0.2,0.1,0", "--betas", help="Probability the expert drives, per iteration (the last repeats)."),
@@ -454,6 +456,10 @@ def train(
         raise UsageError(f"--link-drop must be in [0, 1), got {link_drop}")
     if robots < 1 or iterations < 1 or epochs < 1 or batch_teams < 1:
         raise UsageError("--robots, --iterations, --epochs and --batch-teams must be >= 1")
+    if robots_max is not None and robots_max < robots:
+        raise UsageError(f"--robots-max must be >= --robots ({robots}), got {robots_max}")
+    if intent_weight < 0:
+        raise UsageError(f"--intent-weight must be >= 0, got {intent_weight}")
     if maps is not None and not any(maps.glob("*.png")):
         raise UsageError(f"{maps}: no .png maps in it")
     if mode == "sac":
@@ -472,7 +478,8 @@ def train(
                           episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
                           batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
-                          ship_to=str(ship) if ship else None, net=NetConfig(layers=layers).to_dict())
+                          ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
+                          net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 
 

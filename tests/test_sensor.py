@@ -14,7 +14,9 @@ import math
 import numpy as np
 import pytest
 
-from world.geometry import cast_rays
+from world.geometry import cast_rays, ray_table
+from world.sensing import RangeSensor
+from world.world import WorldConfig
 
 
 def reference_scan(occ, r, c, R, points=(0.5,)):
@@ -86,3 +88,63 @@ def test_rays_stop_at_first_wall():
     cols = np.arange(fast.shape[1]) + c0
     assert (fast[:, cols > 30] == -1).all()
     assert (fast[15, cols == 30] == 1).all()
+
+
+def slow_ray_table(range_cells):
+    """The scalar loop ray_table was before it was vectorised (commit fb6c393), kept as its reference."""
+    n_rays = int(math.ceil(2 * math.pi * range_cells * 2))
+    step = 0.02
+    n_samples = int(math.ceil(range_cells / step)) + 1
+    rays = []
+    for k in range(n_rays):
+        a = 2 * math.pi * k / n_rays
+        ca, sa = math.cos(a), math.sin(a)
+        cells = []
+        for s in range(n_samples):
+            d = s * step
+            dr = int(math.floor(0.5 + d * sa))
+            dc = int(math.floor(0.5 + d * ca))
+            if dr * dr + dc * dc > range_cells * range_cells:
+                break
+            if not cells or cells[-1] != (dr, dc):
+                cells.append((dr, dc))
+        rays.append(cells)
+    longest = max(len(c) for c in rays)
+    offsets = np.zeros((n_rays, longest, 2), np.int32)
+    lengths = np.zeros(n_rays, np.int32)
+    for k, cells in enumerate(rays):
+        offsets[k, : len(cells)] = cells
+        lengths[k] = len(cells)
+    return offsets, lengths
+
+
+_CFG = WorldConfig()
+_CELL = RangeSensor().cell_size
+
+
+# Every range the simulator builds a table for (several name the same value), and the tests' own.
+_RANGES = {
+    "sensor-default": RangeSensor().range_cells,  # 20 m / 0.4 m = 50 cells
+    "world-sensor": _CFG.sensor_range_m / _CELL,  # what World gives its RangeSensor
+    "utility-radius": _CFG.utility_radius_m / _CELL,  # TruthGraph's visibility radius, 16 m / 0.4 m = 40 cells
+    "caster-tests": 12.0, "wall-test": 15.0, "open-ground": 20.0,
+    "tiny": 0.3, "one": 1.0, "half": 2.5, "odd": 7.49, "near-whole": 19.999,
+}
+
+
+@pytest.mark.parametrize("range_cells", sorted(set(_RANGES.values())))
+def test_ray_table_equals_slow_reference(range_cells):
+    ray_table.cache_clear()  # build it here, not whatever an earlier test left cached
+    offsets, lengths = ray_table(float(range_cells))
+    ref_offsets, ref_lengths = slow_ray_table(float(range_cells))
+    assert offsets.dtype == ref_offsets.dtype == np.int32 and lengths.dtype == ref_lengths.dtype == np.int32
+    assert offsets.shape == ref_offsets.shape and lengths.shape == ref_lengths.shape
+    assert np.array_equal(lengths, ref_lengths)
+    assert np.array_equal(offsets, ref_offsets)  # including the zero padding past each ray's length
+
+
+def test_ray_table_is_cached_and_rejects_empty_range():
+    a = ray_table(50.0)
+    assert ray_table(50.0)[0] is a[0]
+    with pytest.raises(ValueError):
+        ray_table(0.0)

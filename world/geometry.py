@@ -54,30 +54,50 @@ def ray_table(range_cells: float) -> tuple[np.ndarray, np.ndarray]:
     Returns (offsets (n_rays, n_steps, 2) int32, lengths (n_rays,) int32). Rays are spaced so that
     neighbouring rays are under half a cell apart at full range, so every cell in the disk is
     crossed by some ray; offsets are de-duplicated so each ray lists each cell once, in order.
+
+    Each ray is sampled every 0.02 cells, a sample's cell is floor(0.5 + d * sin/cos(angle)), the
+    ray ends before its first sample outside the range disk, and consecutive samples in the same
+    cell give that cell once. The samples are computed as numpy arrays, a block of rays at a time,
+    with per element the same IEEE operations in the same order as the scalar loop this replaced
+    (kept as the reference in tests/test_sensor.py) and the angles' cos/sin from ``math``, so the
+    table is bit-for-bit the loop's, ~20-40x faster (the loop cost ~1 s of each process's start-up).
     """
     n_rays = int(math.ceil(2 * math.pi * range_cells * 2))
     step = 0.02  # fine sampling = (nearly) exact grid traversal: rays cannot slip between diagonal walls
-    n_samples = int(math.ceil(range_cells / step)) + 1
-    rays: list[list[tuple[int, int]]] = []
-    for k in range(n_rays):
-        a = 2 * math.pi * k / n_rays
-        ca, sa = math.cos(a), math.sin(a)
-        cells: list[tuple[int, int]] = []
-        for s in range(n_samples):
-            d = s * step
-            dr = int(math.floor(0.5 + d * sa))
-            dc = int(math.floor(0.5 + d * ca))
-            if dr * dr + dc * dc > range_cells * range_cells:
-                break
-            if not cells or cells[-1] != (dr, dc):
-                cells.append((dr, dc))
-        rays.append(cells)
-    longest = max(len(c) for c in rays)
-    offsets = np.zeros((n_rays, longest, 2), np.int32)
-    lengths = np.zeros(n_rays, np.int32)
-    for k, cells in enumerate(rays):
-        offsets[k, : len(cells)] = cells
-        lengths[k] = len(cells)
+    n_samples = max(0, int(math.ceil(range_cells / step)) + 1)
+    if n_rays <= 0:
+        raise ValueError(f"ray_table: range {range_cells!r} cells gives no rays")
+    angles = [2 * math.pi * k / n_rays for k in range(n_rays)]
+    cos_all = np.array([math.cos(a) for a in angles])[:, None]  # math's, as the scalar loop's
+    sin_all = np.array([math.sin(a) for a in angles])[:, None]
+    d = np.arange(n_samples, dtype=np.float64) * step  # == s * step in Python floats
+    sample = np.arange(n_samples)[None, :]
+    r2 = range_cells * range_cells
+    rows_r: list[np.ndarray] = []
+    rows_c: list[np.ndarray] = []
+    counts: list[np.ndarray] = []
+    for k0 in range(0, n_rays, 32):  # 32 rays at a time: the temporaries stay in cache (~2x faster)
+        dr = d * sin_all[k0 : k0 + 32]  # (rays, samples); in place: the same IEEE operations, fewer temporaries
+        dr += 0.5
+        np.floor(dr, out=dr)  # whole numbers, exact in float64: squared and compared exactly
+        dc = d * cos_all[k0 : k0 + 32]
+        dc += 0.5
+        np.floor(dc, out=dc)
+        dist2 = dr * dr
+        dist2 += dc * dc
+        outside = dist2 > r2
+        stop = np.where(outside.any(axis=1), outside.argmax(axis=1), n_samples)  # first sample past range
+        keep = sample < stop[:, None]
+        keep[:, 1:] &= (dr[:, 1:] != dr[:, :-1]) | (dc[:, 1:] != dc[:, :-1])  # a new cell along the ray
+        rows_r.append(dr[keep])  # row-major: ray by ray, each in sample order
+        rows_c.append(dc[keep])
+        counts.append(keep.sum(axis=1))
+    lengths = np.concatenate(counts).astype(np.int32)
+    ray = np.repeat(np.arange(n_rays), lengths)
+    slot = np.arange(ray.size) - (np.cumsum(lengths) - lengths)[ray]
+    offsets = np.zeros((n_rays, int(lengths.max()), 2), np.int32)
+    offsets[ray, slot, 0] = np.concatenate(rows_r)
+    offsets[ray, slot, 1] = np.concatenate(rows_c)
     return offsets, lengths
 
 

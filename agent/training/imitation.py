@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from agent.graph import POS_SCALE_M
 from agent.networks import NetConfig, PolicyNet, collate, team_messages
 
 
@@ -31,7 +32,9 @@ from agent.networks import NetConfig, PolicyNet, collate, team_messages
 class ImitationConfig:
     out: str = "runs/train"
     maps: str | None = None  # folder of paper-format maps; None = generated dungeons
-    robots: int = 4
+    robots: int = 4  # robots per episode; with robots_max, the smallest of a range drawn per episode
+    robots_max: int | None = None  # e.g. 3..8: one policy for N = 4 and 8
+    intent_weight: float = 0.0  # > 0: auxiliary loss (the message predicts its sender's target direction)
     seed: int = 0
     iterations: int = 4
     episodes_per_iter: tuple[int, ...] = (120, 60, 60, 60)
@@ -52,8 +55,12 @@ class ImitationConfig:
 
 # ------------------------------------------------------------------------------ rollouts
 def _map_for(cfg: ImitationConfig, k: int):
+    """Map k of the training set (paper maps or generated dungeons); k < 0: generated dungeon -k,
+    the held-out evaluation maps (training never draws negative indices)."""
     from world.maps import generate_dungeon, load_paper_png
 
+    if k < 0:
+        return generate_dungeon(-k)
     if cfg.maps:
         files = sorted(Path(cfg.maps).glob("*.png"))
         return load_paper_png(files[k % len(files)])
@@ -81,7 +88,7 @@ class _ExpertDriven:
 
 
 def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: int, beta: float,
-            label: bool = True) -> tuple[list[dict], dict]:
+            label: bool = True, n_robots: int | None = None) -> tuple[list[dict], dict]:
     """One episode. With probability beta per step the expert's action is executed, else the
     student's (a sampled action). Returns (team-step samples, episode summary)."""
     from agent.episode import Episode, EpisodeConfig
@@ -94,7 +101,8 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     # without a student the expert drives; the robots' planners only compose position messages,
     # but from the observation a learned robot would see (built before receiving)
     factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: _ExpertDriven())
-    ep = Episode(gmap, factory, EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
+    n = n_robots or cfg.robots
+    ep = Episode(gmap, factory, EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     expert = TeamExpert(ep.world.lattice) if label else None
     samples: list[dict] = []
 
@@ -106,16 +114,20 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
         alive = sorted(obs)
         expert.absorb([ep.robots[i].belief.grid for i in alive])
         labels = expert.labels({i: ep.world.nodes[i] for i in alive}, obs)
+        xy = ep.world.node_xy
+        intent = [((xy[expert.last_targets[i]] - xy[ep.world.nodes[i]]) / POS_SCALE_M).astype(np.float32)
+                  if i in expert.last_targets else np.full(2, np.nan, np.float32) for i in alive]
         samples.append({"feats": [obs[i].features for i in alive],
                         "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
-                        "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive]})
+                        "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive],
+                        "intent": intent})
         if net is not None and rng.random() >= beta:
             return {}
         return {i: int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]]) for i in alive}
 
     s = ep.run(choose=choose)
     return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index,
-                     "explored": s["explored_rate"]}
+                     "explored": s["explored_rate"], "robots": n}
 
 
 class RolloutWorker:
@@ -130,14 +142,15 @@ class RolloutWorker:
     def set_weights(self, state: dict) -> None:
         self.net.load_state_dict(state)
 
-    def collect(self, jobs: list[tuple[int, int, float, bool]], use_student: bool) -> list[tuple[list[dict], dict]]:
+    def collect(self, jobs: list[tuple], use_student: bool) -> list[tuple[list[dict], dict]]:
+        """jobs: (map index, seed, beta, label[, robots])."""
         net = self.net if use_student else None
-        return [rollout(net, self.cfg, m, s, b, label) for m, s, b, label in jobs]
+        return [rollout(net, self.cfg, *job) for job in jobs]
 
 
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
-              rng: np.random.Generator | None) -> tuple[torch.Tensor, torch.Tensor]:
+              rng: np.random.Generator | None, with_mu: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' freshly computed messages (each link kept with probability ``keep_p``; None = all
     kept, 0 = all lost), and the expert labels."""
@@ -154,14 +167,22 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     if keep_p is not None and keep_p < 1:
         keep = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
     rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids), keep)
-    return net.decide(g, h, mu, rec, mask), torch.tensor(labels)
+    logp = net.decide(g, h, mu, rec, mask)
+    if with_mu:
+        return logp, torch.tensor(labels), mu
+    return logp, torch.tensor(labels)
 
 
-def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator
-               ) -> tuple[torch.Tensor, float]:
-    logp, y = team_logp(net, teams, detach, 1.0 - link_drop, rng)
+def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
+               intent_weight: float = 0.0) -> tuple[torch.Tensor, float]:
+    logp, y, mu = team_logp(net, teams, detach, 1.0 - link_drop, rng, with_mu=True)
     loss = F.nll_loss(logp, y)
     acc = float((logp.argmax(-1) == y).float().mean())
+    if intent_weight > 0 and net.intent is not None and all("intent" in t for t in teams):
+        target = torch.from_numpy(np.stack([v for t in teams for v in t["intent"]]))
+        ok = ~torch.isnan(target).any(-1)
+        if ok.any():
+            loss = loss + intent_weight * F.mse_loss(net.intent(mu[ok]), target[ok])
     return loss, acc
 
 
@@ -240,7 +261,9 @@ class ImitationTrainer:
         n = self.cfg.episodes_per_iter[min(it, len(self.cfg.episodes_per_iter) - 1)]
         beta = self.cfg.betas[min(it, len(self.cfg.betas) - 1)]
         base = 100_000 * (it + 1) + self.cfg.seed
-        jobs = [(int(self.rng.integers(0, 1 << 30)), base + k, beta, True) for k in range(n)]
+        lo, hi = self.cfg.robots, self.cfg.robots_max or self.cfg.robots
+        jobs = [(int(self.rng.integers(0, 1 << 30)), base + k, beta, True, int(self.rng.integers(lo, hi + 1)))
+                for k in range(n)]
         t0 = time.time()
         results = self._map(jobs, use_student=it > 0)
         new = [s for samples, _ in results for s in samples]
@@ -249,7 +272,8 @@ class ImitationTrainer:
         eps = [r for _, r in results]
         return {"collect_s": time.time() - t0, "new_team_steps": len(new), "beta": beta,
                 "rollout_success": float(np.mean([e["success"] for e in eps])),
-                "env_steps_per_s": sum(e["steps"] for e in eps) * self.cfg.robots / max(time.time() - t0, 1e-9)}
+                "env_steps_per_s": sum(e["steps"] * e["robots"] for e in eps) / max(time.time() - t0, 1e-9),
+                "team_steps_per_s": len(new) / max(time.time() - t0, 1e-9)}
 
     def train_epochs(self) -> dict:
         self.net.train()
@@ -264,14 +288,14 @@ class ImitationTrainer:
             order = self.rng.permutation(len(self.data))
             for k in range(0, min(len(order) - bt + 1, (total - len(losses)) * bt), bt):
                 loss, acc = batch_loss(self.net, [self.data[j] for j in order[k:k + bt]], self.cfg.detach_messages,
-                                       self.cfg.link_drop, self.rng)
+                                       self.cfg.link_drop, self.rng, self.cfg.intent_weight)
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
                 self.opt.step()
                 losses.append(loss.item())
                 accs.append(acc)
-                n += bt * self.cfg.robots
+                n += sum(len(self.data[j]["label"]) for j in order[k:k + bt])
                 bar.update()
         bar.close()
         self.net.eval()
@@ -281,7 +305,11 @@ class ImitationTrainer:
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:
-        jobs = [(10_000 + k, 7 + k, 0.0, False) for k in range(self.cfg.eval_maps)]
+        """Greedy episodes on held-out generated maps (seeds 8000+, never trained on), at the team
+        sizes trained for (both ends of a mixed range)."""
+        sizes = sorted({self.cfg.robots, self.cfg.robots_max or self.cfg.robots} | ({4, 8} if self.cfg.robots_max else set()))
+        sizes = [n for n in sizes if self.cfg.robots <= n <= (self.cfg.robots_max or self.cfg.robots)]
+        jobs = [(-(8000 + k), 7 + k, 0.0, False, n) for n in sizes for k in range(self.cfg.eval_maps)]
         res = [r for _, r in self._map(jobs, use_student=True)]
         return {"eval_success": float(np.mean([r["success"] for r in res])),
                 "eval_explored": float(np.mean([r["explored"] for r in res])),
@@ -308,6 +336,11 @@ class ImitationTrainer:
                            self.out / "best.pt")
                 if self.cfg.ship_to:
                     shutil.copy(self.out / "best.pt", self.cfg.ship_to)
+            snap = self.out / "policies"
+            snap.mkdir(exist_ok=True)
+            torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,
+                        "trained": {"iteration": it, "team_steps": len(self.data), "wall_s": row["wall_s"]}},
+                       snap / f"iter_{it:03d}.pt")  # every iteration: selection on a large held-out set happens after
             self.iteration += 1
             self._save()
             new = not metrics_path.exists()
