@@ -437,7 +437,7 @@ def train(
     ship: Optional[Path] = typer.Option(None, "--ship", help="Copy the best policy to this file (e.g. agent/checkpoints/learned.pt)."),
     layers: int = typer.Option(6, "--layers", help="Encoder layers (paper: 6)."),
     mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert) or sac (fine-tune with the privileged critic)."),
-    init: Optional[Path] = typer.Option(None, "--init", help="sac: policy checkpoint to start from (e.g. runs/train/best.pt)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Policy checkpoint to start from (e.g. agent/checkpoints/learned.pt); imitation then starts with DAgger."),
     updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
 ) -> None:
     """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger), then
@@ -462,11 +462,11 @@ def train(
         raise UsageError(f"--intent-weight must be >= 0, got {intent_weight}")
     if maps is not None and not any(maps.glob("*.png")):
         raise UsageError(f"{maps}: no .png maps in it")
+    if init is not None and not init.exists():
+        raise UsageError(f"--init {init}: checkpoint not found")
     if mode == "sac":
         from agent.training.sac import SACConfig, train_sac
 
-        if init is not None and not init.exists():
-            raise UsageError(f"--init {init}: checkpoint not found")
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,
@@ -479,6 +479,7 @@ def train(
                           batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
+                          init=str(init) if init else None,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 

@@ -50,6 +50,7 @@ class ImitationConfig:
     workers: int = 2
     ray_address: str | None = None
     ship_to: str | None = None  # copy the best policy here (e.g. agent/checkpoints/learned.pt)
+    init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
 
@@ -200,6 +201,11 @@ class ImitationTrainer:
         self.data: list[dict] = []
         self.t_start = time.time()
         self.wall_before = 0.0
+        if cfg.init and not (self.out / "ckpt.pt").exists():
+            blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
+            missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
+            if unexpected or any(not k.startswith("intent.") for k in missing):
+                raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self._resume()
         self.workers = self._start_workers()
 
@@ -265,7 +271,7 @@ class ImitationTrainer:
         jobs = [(int(self.rng.integers(0, 1 << 30)), base + k, beta, True, int(self.rng.integers(lo, hi + 1)))
                 for k in range(n)]
         t0 = time.time()
-        results = self._map(jobs, use_student=it > 0)
+        results = self._map(jobs, use_student=it > 0 or bool(self.cfg.init))
         new = [s for samples, _ in results for s in samples]
         torch.save(new, self.out / "data" / f"iter_{it:03d}.pt")
         self.data += new
