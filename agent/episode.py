@@ -45,8 +45,9 @@ class Episode:
     """A running episode; ``step()`` advances one decision step. See module docstring."""
 
     def __init__(self, gmap: GridMap, planner_factory: Callable[[int], Planner], config: EpisodeConfig,
-                 on_step: Callable[["Episode", StepRecord], None] | None = None):
+                 on_step: Callable[["Episode", StepRecord], None] | None = None, batch_team: bool = True):
         self.gmap = gmap
+        self.batch_team = batch_team  # one policy pass for the team (in-process only; same decisions)
         self.config = config
         self.core = WorldStep(gmap, config.n_robots, config.world, config.link, config.seed, config.decision_window_s)
         self.world, self.channel = self.core.world, self.core.channel
@@ -66,8 +67,21 @@ class Episode:
     def done(self) -> bool:
         return self.core.done
 
+    def _prepare_team(self, alive: list[int]) -> None:
+        """Planners that can work as a team in one process (``prepare_team``: the learned planner's
+        one batched encoder pass) get every robot's observation of the step at once."""
+        groups: dict = {}
+        for i in alive:
+            p = self.robots[i].planner
+            if getattr(p, "prepare_team", None) is not None and p.composes_from_observation:
+                groups.setdefault(type(p), []).append(i)
+        for cls, idx in groups.items():
+            cls.prepare_team([self.robots[i].planner for i in idx], [self.robots[i].observe() for i in idx])
+
     def step(self, choose: Chooser | None = None) -> StepRecord:
         alive = self.core.alive_robots()
+        if self.batch_team:
+            self._prepare_team(alive)
         outgoing = {}
         for i in alive:
             msg = self.robots[i].compose()

@@ -207,3 +207,16 @@ def test_message_ablation_zeroes_or_swaps_what_the_receiver_hears():
     assert np.array_equal(plain._ablate(vecs), vecs)
     with pytest.raises(ValueError):
         LearnedPlanner(net, message_ablation="half")
+
+
+def test_one_batched_team_pass_gives_the_same_decisions(dungeon):
+    """In-process, the team's encoders run as one padded forward; decisions equal the per-robot path
+    (the distributed runtime's), for fixed seeds."""
+    for seed in (0, 1):
+        runs = []
+        for batch in (False, True):
+            ep = Episode(dungeon, lambda i: LearnedPlanner(load_policy()), EpisodeConfig(
+                n_robots=4, seed=seed, world=WorldConfig(max_steps=15)), batch_team=batch)
+            runs.append((ep.run()["trajectories"], [r.planner.encoder_passes for r in ep.robots], ep.world.step_count))
+        assert runs[0][0] == runs[1][0]
+        assert runs[1][1] == [runs[1][2]] * 4  # still one encoder pass per robot per step

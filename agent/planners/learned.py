@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agent.networks import MESSAGE_DIM, PolicyNet, collate, obs_item
+from agent.networks import MESSAGE_DIM, GraphBatch, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT, CheckpointError
 from comms.schema import VECTOR_KINDS, Payload
 
@@ -71,6 +71,28 @@ class LearnedPlanner:
         self.ablation_rng = np.random.default_rng(seed + 1)  # its own stream: sampling stays as without ablation
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
 
+    @classmethod
+    @torch.inference_mode()
+    def prepare_team(cls, planners: list["LearnedPlanner"], observations: list) -> None:
+        """In-process teams: one padded encoder pass for every robot's observation of this step
+        (instead of one pass per robot); each planner's compose and decide then use its slice."""
+        by_net: dict[int, list[int]] = {}
+        for k, p in enumerate(planners):
+            by_net.setdefault(id(p.net), []).append(k)
+        for ks in by_net.values():
+            if len(ks) < 2:
+                continue
+            net = planners[ks[0]].net
+            g = collate([obs_item(observations[k]) for k in ks])
+            h, mu = net.encode(g)
+            for j, k in enumerate(ks):
+                n = len(observations[k].features)
+                gk = GraphBatch(g.feats[j:j + 1, :n], g.node_mask[j:j + 1, :n], g.adj[j:j + 1, :n, :n],
+                                g.current[j:j + 1], g.slots[j:j + 1], g.slot_mask[j:j + 1])
+                p = planners[k]
+                p._cache = (observations[k], gk, h[j:j + 1, :n], mu[j:j + 1])
+                p.encoder_passes += 1
+
     @torch.inference_mode()
     def _encode(self, obs):
         g = collate([obs_item(obs)])
@@ -81,7 +103,9 @@ class LearnedPlanner:
 
     def compose(self, obs, view) -> Payload:
         """The message is the current node's 64-float state vector of this step's observation."""
-        mu = self._encode(obs)[0].numpy()
+        if self._cache is None or self._cache[0] is not obs:
+            self._encode(obs)
+        mu = self._cache[3][0].numpy()
         if self.shares_map:
             return Payload.map_and_vector(view.belief, mu)
         return Payload.vector(mu)
