@@ -142,6 +142,8 @@ def sim(
     check_planner(s.team.planner, s.team.checkpoint)
     gmap = s.map.load()
     rcfg = O.recorder_config(record, viewer)
+    if image is not None:
+        O.check_output(image, "--image")
     print_header("sim", s)
     t0 = time.perf_counter()
     make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails before the run
@@ -513,6 +515,7 @@ def render(
         raise UsageError(f"--out {out}: use a .mp4 or .gif file name")
     if fps < 1:
         raise UsageError(f"--fps must be >= 1, got {fps}")
+    O.check_output(out, "--out")
     try:
         n = render_video(file, out, fps)
     except (StopIteration, KeyError, ValueError) as exc:
@@ -536,8 +539,7 @@ def export(
         raise UsageError(f"--compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
     if mcap.suffix != ".mcap":
         raise UsageError(f"--mcap {mcap}: the file must end in .mcap")
-    if not mcap.parent.exists():
-        raise UsageError(f"--mcap {mcap}: folder {mcap.parent} does not exist")
+    O.check_output(mcap, "--mcap")
     st = export_mcap(file, mcap, compression=compression)
     console.print(f"wrote {mcap}: {st['messages']} messages on {len(st['topics'])} topics, {st['steps']} steps, "
                   f"{st['bytes']:,} B ({st['bytes_per_step']:,.0f} B/step; the recording: {st['rrd_bytes_per_step']:,.0f} B/step)")

@@ -49,6 +49,17 @@ ViewerLingerOpt = typer.Option(None, "--viewer-linger", help="With --viewer web:
 VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
 
 
+def check_output(path: Path, flag: str) -> None:
+    """An output file's folder must exist and be writable before a run starts, not after it."""
+    import os
+
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise UsageError(f"{flag} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UsageError(f"{flag} {path}: folder {folder} is not writable")
+
+
 def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id: str = "bwexplore"):
     if record is None and viewer is None:
         return None  # (rerun is imported only when something is recorded)
@@ -56,6 +67,8 @@ def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id:
 
     if record is not None and record.suffix != ".rrd":
         raise UsageError(f"--record {record}: the file must end in .rrd")
+    if record is not None:
+        check_output(record, "--record")
     if viewer is not None and viewer != "spawn" and not viewer.startswith(VIEWER_SCHEMES):
         if viewer == "web" or viewer.startswith("web:"):
             raise UsageError(f"--viewer {viewer}: the web viewer is hosted by `bwexplore sim` and `bwexplore run`; "

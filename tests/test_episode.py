@@ -70,6 +70,9 @@ def test_sim_cli_writes_summary(tmp_path):
     (["--robots", "0"], "--robots"), (["--threshold", "1.5"], "--threshold"), (["--loss", "-0.1"], "loss"),
     (["--planner", "nope"], "unknown planner"), (["--map", "/no/such.png"], "not found"),
     (["--gilbert", "0.1"], "gilbert"),
+    (["--record", "/no/such/dir/x.rrd"], "does not exist"), (["--image", "/no/such/dir/x.png"], "does not exist"),
+    (["--planner", "greedy", "--message-ablation", "zero"], "learned planners"),
+    (["--message-ablation", "half"], "zero or shuffle"),
 ])
 def test_sim_cli_bad_values_one_line(args, needle):
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", *args], capture_output=True, text=True, timeout=60)
