@@ -32,12 +32,13 @@ class RobotProcessConfig:
     idle_timeout_s: float = 120.0
     recorder: object | None = None  # world.viz.RecorderConfig
     message_ablation: str | None = None
+    lease_ms: int | None = None  # the Zenoh lease (as the world's)
 
 
 def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
     """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
-    conf = client_auth(Z.make_config("client", connect=list(cfg.connect)))  # credentials from the environment
+    conf = client_auth(Z.make_config("client", connect=list(cfg.connect), lease_ms=cfg.lease_ms))  # credentials from the environment
     robot, n = cfg.robot, cfg.n_robots
     planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation)  # a bad checkpoint fails here, before joining
     agent: RobotAgent | None = None

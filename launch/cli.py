@@ -89,6 +89,8 @@ def print_summary(summary: dict) -> None:
                   f"{summary['download_bytes'][i]:,}", "-" if drops[i] is None else str(drops[i]),
                   f"{summary['planning_time_s_per_robot'][i] * 1e3:.2f}", str(missed[i]))
     console.print(t)
+    if any(summary.get("outages") or []):
+        console.print(f"outages (lost, then rejoined) per robot: {summary['outages']}")
     if any(missed):
         console.print(f"[yellow]warning:[/] {sum(missed)} missed deadlines (robots held position): D depends on this "
                       "machine's load; a longer --deadline or fewer robots per core avoids it")
@@ -287,6 +289,7 @@ def world(
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
     deadline: float = O.DeadlineOpt,
+    lease: Optional[float] = O.LeaseOpt,
     bandwidth: Optional[str] = O.BandwidthOpt,
     burst: int = O.BurstOpt,
     latency: float = O.LatencyOpt,
@@ -357,6 +360,7 @@ def run(
     max_steps: int = O.MaxStepsOpt,
     port: Optional[int] = typer.Option(None, "--port", help="Loopback TCP port of the world's Zenoh router (default: a free one)."),
     deadline: float = O.DeadlineOpt,
+    lease: Optional[float] = O.LeaseOpt,
     bandwidth: Optional[str] = O.BandwidthOpt,
     burst: int = O.BurstOpt,
     latency: float = O.LatencyOpt,

@@ -83,6 +83,8 @@ ScenarioOpt = typer.Option(None, "--scenario", help="A TOML file of run settings
 MessageAblationOpt = typer.Option(None, "--message-ablation", help="Learned planners only: 'zero' hears every team mate's "
                                   "64-float vector as zeros, 'shuffle' as another sender's (positions are kept): "
                                   "the test of whether the messages carry what the policy uses.")
+LeaseOpt = typer.Option(None, "--lease", help="Seconds of silence after which a robot counts as lost (Zenoh's liveliness "
+                        "lease; default 10). A robot heard again rejoins where it stood, and the outage is counted.")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 
 def _recording_error():

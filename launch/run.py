@@ -126,6 +126,7 @@ def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, us
     from world.server import ServerConfig, WorldServer
 
     scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
+                        lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
                         users_file=users, recorder=recorder, settings={"command": "run", **s.describe()})
     return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg).serve(summary_path)
 
@@ -175,7 +176,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         robots = [group.start(
             lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
                                                      recorder=rec_cfg(i + 1),
-                                                     message_ablation=s.team.message_ablation)),
+                                                     message_ablation=s.team.message_ablation,
+                                                     lease_ms=int(s.lease_s * 1000) if s.lease_s else None)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
               + f" (logs in {tmp})", file=sys.stderr, flush=True)

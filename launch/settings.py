@@ -62,6 +62,7 @@ class RunSettings:
     link: LinkConfig = field(default_factory=LinkConfig)
     seed: int = 0
     deadline_s: float = 10.0  # distributed runs: wall seconds per phase before a robot holds
+    lease_s: float | None = None  # distributed runs: silence after which a robot counts as lost (Zenoh lease)
     recording: RecordSettings = field(default_factory=RecordSettings)
 
     def describe(self) -> dict:
@@ -181,6 +182,9 @@ def settings_from(p: dict) -> RunSettings:
     deadline = p.get("deadline", 10.0)
     if not deadline > 0:
         raise UsageError(f"--deadline must be > 0 seconds, got {deadline}")
+    lease = p.get("lease")
+    if lease is not None and not lease > 0:
+        raise UsageError(f"--lease must be > 0 seconds, got {lease}")
     ck = p.get("checkpoint")
     ablation = p.get("message_ablation")
     if ablation not in (None, "zero", "shuffle"):
@@ -192,5 +196,6 @@ def settings_from(p: dict) -> RunSettings:
         link=link_from(p),
         seed=p.get("seed", 0),
         deadline_s=deadline,
+        lease_s=lease,
         recording=RecordSettings(p.get("record"), p.get("viewer")),
     )

@@ -105,6 +105,12 @@ class WorldStep:
         self.world.kill(i)
         self.channel.set_alive(i, False)
 
+    def rejoin(self, i: int) -> None:
+        """Robot i is back (a stall longer than the liveliness lease, a robot returning to contact):
+        it rejoins where it stood, and the radio carries its traffic again."""
+        self.world.revive(i)
+        self.channel.set_alive(i, True)
+
     @property
     def done(self) -> bool:
         return self.world.done

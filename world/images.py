@@ -1,17 +1,33 @@
-"""Still images of maps and episodes (PNG via opencv)."""
+"""Still images of maps and episodes (PNG via opencv), and the one robot palette.
+
+The palette is shared by everything that draws a robot: these PNGs, the Rerun recording
+(``world.viz``, ``agent.viz``) and the rendered videos (``launch.recording``), so robot 2 is the
+same blue everywhere. This module does not import Rerun.
+"""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
-ROBOT_COLOURS = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
-                 (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (170, 110, 40), (128, 0, 0),
-                 (170, 255, 195), (128, 128, 0), (255, 215, 180), (0, 0, 128)]  # RGB
+# (name, RGB): Sasha Trubetskoy's 16 distinct colours, the ones that stand out on a light map first,
+# red and green last (the radio links are green when delivered, red when dropped). The name goes
+# into panel titles ("robot 0 belief (blue)").
+ROBOT_PALETTE: tuple[tuple[str, tuple[int, int, int]], ...] = (
+    ("blue", (0, 130, 200)), ("orange", (245, 130, 48)), ("purple", (145, 30, 180)), ("magenta", (240, 50, 230)),
+    ("teal", (0, 128, 128)), ("brown", (170, 110, 40)), ("navy", (0, 0, 128)), ("olive", (128, 128, 0)),
+    ("maroon", (128, 0, 0)), ("cyan", (70, 240, 240)), ("lime", (210, 245, 60)), ("pink", (250, 190, 212)),
+    ("apricot", (255, 215, 180)), ("mint", (170, 255, 195)), ("red", (230, 25, 75)), ("green", (60, 180, 75)),
+)
+COLOURS = np.array([rgb for _, rgb in ROBOT_PALETTE], np.uint8)  # (16, 3) RGB
 
 
 def robot_colour(i: int) -> tuple[int, int, int]:
-    return ROBOT_COLOURS[i % len(ROBOT_COLOURS)]
+    return ROBOT_PALETTE[i % len(ROBOT_PALETTE)][1]
+
+
+def robot_colour_name(i: int) -> str:
+    return ROBOT_PALETTE[i % len(ROBOT_PALETTE)][0]
 
 
 def draw_episode(occupied: np.ndarray, beliefs: list[np.ndarray], trajectories_xy: list[np.ndarray],

@@ -71,6 +71,8 @@ class WorldServer:
         self.spec = wcfg.lattice_spec
         self.planning = [0.0] * n
         self.missed = [0] * n  # phases (message or action) a live robot missed its deadline in
+        self.outages = [0] * n  # times a robot was lost (liveliness lapsed) and came back
+        self._scanned_at: dict[int, int] = {}  # robot -> step of the last scan it was sent
         self.lost: list[int] = []
         self.events: queue.Queue = queue.Queue()
         self.link_events: list[dict] = []
@@ -108,7 +110,8 @@ class WorldServer:
             live_sub.undeclare()
         if self.viz is not None:
             self.viz.rec.close()
-        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3), missed_deadlines=self.missed)
+        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3), missed_deadlines=self.missed,
+                            outages=self.outages)
         if any(self.missed):
             self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
                      "on this machine's load")
@@ -154,14 +157,24 @@ class WorldServer:
                 i, alive = self.events.get_nowait()
             except queue.Empty:
                 return
-            if not alive and 0 <= i < self.n and self.world.alive[i]:
+            if not 0 <= i < self.n:
+                continue
+            if not alive and self.world.alive[i]:
                 self.core.lose(i)
                 self.lost.append(i)
                 self.log(f"world: robot {i} lost at step {self.world.step_count}")
+            elif alive and not self.world.alive[i] and i in self.lost:
+                self.core.rejoin(i)
+                self.lost.remove(i)
+                self.outages[i] += 1
+                self.log(f"world: robot {i} rejoined at step {self.world.step_count}")
+                if self._scanned_at.get(i) != self.world.step_count:  # this step's scan: it takes part again
+                    self.send_scans({i: self.world.sense(i)})
 
     def send_scans(self, scans: dict) -> None:
         w, g = self.world, self.gmap
         for i, sc in scans.items():
+            self._scanned_at[i] = w.step_count
             if w.alive[i]:
                 self.session.put(Z.key_scan(i), encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window,
                                                             g.shape, g.cell_size, spacing_m=self.spec.spacing_m,

@@ -1,9 +1,25 @@
 """Rerun logging of the world side: true map, explored area, robot poses and trajectories, radio
-links, byte counters, the run's settings. Entity paths: ``world/...``, ``channel/...``,
-``settings``; timelines ``step`` (sequence) and ``sim_time`` (simulated seconds).
+links, byte counters, the run's settings; and the blueprint (panel layout) a viewer opens with.
+Entity paths: ``world/...``, ``channel/...``, ``settings``; timelines ``step`` (sequence) and
+``sim_time`` (simulated seconds).
 
 Coordinates are map cells (x = column, y = row) so points sit on the map images' pixels.
 A run without --record/--viewer never creates a :class:`Recorder`, so it does no Rerun work.
+
+What the layout shows (:func:`blueprint`), for a person to read at a glance:
+- world: the true map with the unexplored part dimmed (``world/explored`` is a mask over it),
+  robots as large discs in their palette colours (``world.images``; panel titles name them),
+  each robot's goal as a hollow square of its colour (``robots/I/goal``, logged by the robot),
+  radio links as thin lines (green delivered, red dropped); a link's size and cause are its
+  label, hidden by default: hover a link, or switch "show labels" on in the selection panel;
+- one belief panel per robot, titled with the robot and its colour ("robot 0 (blue)");
+- upload bytes and download bytes (one panel each, one line per robot in its colour),
+  explored rate, and drops stacked by cause (the top line is the total; "no drops yet" while none);
+- the settings as a short table.
+
+Entities read by other tools keep their layout: ``world/map`` (one byte a cell, wall 40, free
+235), ``channel/bytes`` (upload, download per robot, interleaved), ``channel/drops`` (one count
+per cause), ``channel/links`` labels ``"S->T BYTES B OUTCOME"``.
 """
 
 from __future__ import annotations
@@ -15,30 +31,59 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from world.images import COLOURS, robot_colour, robot_colour_name
+
 APP_ID = "bwexplore"
-COLOURS = np.array([(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240),
-                    (240, 50, 230), (210, 245, 60), (250, 190, 212), (0, 128, 128), (170, 110, 40), (128, 0, 0),
-                    (170, 255, 195), (128, 128, 0), (255, 215, 180), (0, 0, 128)], np.uint8)
+DEAD = (90, 90, 90)
+DELIVERED, DROPPED = (40, 170, 60), (225, 30, 30)
+UNEXPLORED = (10, 12, 24, 165)  # RGBA laid over the true map where no robot has looked yet
+CAUSE_COLOURS = {"loss": (225, 30, 30), "range": (245, 130, 48), "queue": (145, 30, 180), "burst": (0, 130, 200),
+                 "size": (170, 110, 40), "malformed": (128, 128, 128), "receiver_lost": (40, 40, 40)}
+# draw order in the world view, bottom to top
+Z_MAP, Z_MASK, Z_TRAIL, Z_LINK, Z_GOAL, Z_ROBOT = 0.0, 1.0, 20.0, 30.0, 35.0, 40.0
+ROBOT_RADIUS = rr.Radius.ui_points(10.0)  # screen size: robots stay large however far one zooms out
 
 
-def robot_colour(i: int) -> np.ndarray:
-    return COLOURS[i % len(COLOURS)]
+def belief_title(i: int) -> str:
+    return f"robot {i} ({robot_colour_name(i)})"  # its belief map; short enough for a small panel
+
+
+WORLD_TITLE = "world (dimmed: unexplored)"
+PLOT_TITLES = ("upload bytes", "download bytes", "explored rate", "drops by cause")  # drops: stacked
+SETTINGS_TITLE = "settings"
+
+
+def panel_titles(n: int) -> list[str]:
+    """Every panel's title in :func:`blueprint` (tests look for them in the viewer)."""
+    return [WORLD_TITLE, *(belief_title(i) for i in range(n)), *PLOT_TITLES, SETTINGS_TITLE]
 
 
 def blueprint(n: int) -> rrb.Blueprint:
-    robots = [rrb.Spatial2DView(origin=f"robots/{i}", name=f"robot {i} belief") for i in range(n)]
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
+    # a line per robot, in its colour; past four robots a legend would cover the plot (the belief
+    # panels' titles name the colours, and hovering a line names it)
+    robots_legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=n <= 4)
+    world = rrb.Spatial2DView(origin="/", name=WORLD_TITLE,
+                              contents=["world/**", "channel/links/**", *(f"robots/{i}/goal" for i in range(n))])
+    beliefs = rrb.Grid(*(rrb.Spatial2DView(origin=f"robots/{i}", name=belief_title(i)) for i in range(n)),
+                       grid_columns=2 if n <= 4 else (3 if n <= 9 else 4))
+    upload, download, explored, drops = PLOT_TITLES
+    plots = rrb.Grid(
+        rrb.TimeSeriesView(origin="channel/bytes/upload", name=upload, plot_legend=robots_legend),
+        rrb.TimeSeriesView(origin="channel/bytes/download", name=download, plot_legend=robots_legend),
+        rrb.TimeSeriesView(origin="world/explored_rate", name=explored, plot_legend=rrb.PlotLegend(visible=False),
+                           axis_y=rrb.ScalarAxis(range=(0.0, 1.0))),
+        # the per-cause stack lives under channel/drops/; channel/drops itself holds the raw counts
+        rrb.TimeSeriesView(origin="channel/drops", contents=["$origin/**", "- $origin"], name=drops, plot_legend=legend),
+        grid_columns=2,
+    )
+    settings = rrb.TextDocumentView(origin="settings", name=SETTINGS_TITLE)
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin="/", contents=["world/**", "channel/links/**"], name="world"),
-            rrb.Vertical(
-                rrb.Grid(*robots),
-                rrb.Horizontal(rrb.TimeSeriesView(origin="channel/bytes", name="bytes"),
-                               rrb.TimeSeriesView(origin="world/explored_rate", name="explored rate"),
-                               rrb.TimeSeriesView(origin="channel/drops", name="drops")),
-                rrb.TextDocumentView(origin="settings", name="settings"),
-                row_shares=[3, 2, 1],
-            ),
-            column_shares=[3, 2],
+            world,
+            settings,  # a narrow column: the square map leaves that width free on a wide screen
+            rrb.Vertical(beliefs, plots, row_shares=[5, 6]),
+            column_shares=[9, 4, 8],
         ),
         collapse_panels=True,
     )
@@ -67,7 +112,11 @@ class Recorder:
             sinks.append(rr.GrpcSink(url))
         if cfg.path:
             sinks.append(rr.FileSink(cfg.path))
-        self.rec.set_sinks(*sinks, default_blueprint=bp)
+        self.rec.set_sinks(*sinks)
+        if bp is not None:
+            # active, not only default: in a distributed run the robots' rows can reach a viewer
+            # before the world's blueprint, and a viewer keeps the layout it made up for them
+            self.rec.send_blueprint(bp, make_active=True, make_default=True)
         self.closed = False
 
     def at(self, step: int, sim_time_s: float | None = None) -> None:
@@ -100,7 +149,8 @@ class Recorder:
 
 
 def grid_image(grid: np.ndarray) -> np.ndarray:
-    """int8 belief (-1/0/1) or bool occupancy -> one-channel image: wall 40, unknown 140, free 245.
+    """int8 belief (-1/0/1) or bool occupancy -> one-channel image: wall 40, unknown 140, free 245
+    (true map: free 235).
 
     One byte a cell (not three) keeps logging a belief per robot per step cheap."""
     if grid.dtype == bool:
@@ -109,8 +159,46 @@ def grid_image(grid: np.ndarray) -> np.ndarray:
     return lut[grid.astype(np.int64) + 1]
 
 
-def gray(img: np.ndarray) -> rr.Image:
-    return rr.Image(img, color_model="L")
+def gray(img: np.ndarray, draw_order: float | None = None) -> rr.Image:
+    return rr.Image(img, color_model="L", draw_order=draw_order)
+
+
+# settings keys -> (short column name, value formatter); other keys are shown as they are
+def _ms(v) -> str:
+    return f"{v * 1e3:g} ms"
+
+
+def _rate(v) -> str:
+    for div, unit in ((1e6, "Mbps"), (1e3, "kbps")):
+        if v >= div:
+            return f"{v / div:g} {unit}"
+    return f"{v:g} bps"
+
+
+_SETTING_FORMATS = {"max_steps": ("max steps", None), "bandwidth_bps": ("bandwidth", _rate), "burst_bytes": ("burst", "{:g} B"),
+                    "latency_s": ("latency", _ms), "jitter_s": ("jitter", _ms), "range_m": ("range", "{:g} m"),
+                    "max_message_bytes": ("max message", "{:g} B"), "gilbert": ("gilbert", None)}
+_UNSET = {"bandwidth_bps": "unlimited", "range_m": "unlimited", "max_message_bytes": "none", "queue": "unbounded",
+          "gilbert": "off"}
+
+
+def settings_table(settings: dict) -> str:
+    """The run's settings as a short two-column markdown table (setting | value), units in the values."""
+    rows = ["| setting | value |", "|---|---|"]
+    for k, v in settings.items():
+        name, f = _SETTING_FORMATS.get(k, (k.replace("_", " "), None))
+        if v is None:
+            text = _UNSET.get(k, "-")
+        elif isinstance(v, (list, tuple)):
+            text = ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)
+        elif callable(f):
+            text = f(v)
+        elif isinstance(f, str):
+            text = f.format(v)
+        else:
+            text = f"{v:g}" if isinstance(v, float) else str(v)
+        rows.append(f"| {name} | `{text.replace('|', '/')}` |")
+    return "\n".join(rows)
 
 
 class WorldViz:
@@ -119,11 +207,22 @@ class WorldViz:
         self.trails: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._named = False
         self._explored_cells = -1
+        self._causes_seen: set[str] = set()
+        self._any_drop = False
 
     def static(self, occupied: np.ndarray, settings: dict) -> None:
-        self.rec.log("world/map", gray(grid_image(occupied)), static=True)
-        text = "\n".join(f"- **{k}**: `{v}`" for k, v in settings.items())
-        self.rec.log("settings", rr.TextDocument(f"# run settings\n{text}", media_type="text/markdown"), static=True)
+        self.rec.log("world/map", gray(grid_image(occupied), Z_MAP), static=True)
+        # the map's resolution (m/cell): lets exports (MCAP, launch/ros2_export.py) place cells in metres
+        self.rec.log("world/map", rr.AnyValues(cell_size_m=float(self.cs)), static=True)
+        self.rec.log("world/explored", rr.AnnotationContext([rr.AnnotationInfo(0, "explored", (0, 0, 0, 0)),
+                                                             rr.AnnotationInfo(1, "unexplored", UNEXPLORED)]), static=True)
+        self.rec.log("settings", rr.TextDocument(settings_table(settings), media_type="text/markdown"), static=True)
+        cols = [robot_colour(i) for i in range(self.n)]
+        for d in ("upload", "download"):
+            self.rec.log(f"channel/bytes/{d}", rr.SeriesLines(names=[f"r{i}" for i in range(self.n)], colors=cols,
+                                                               widths=2.0), static=True)
+        self.rec.log("world/explored_rate", rr.SeriesLines(names="explored", colors=(60, 60, 60), widths=2.0), static=True)
+        self.rec.log("channel/drops/none", rr.SeriesLines(names="no drops yet", colors=(150, 150, 150), widths=2.0), static=True)
 
     def step(self, step: int, sim_time_s: float, xy: np.ndarray, alive: np.ndarray, explored: np.ndarray,
              explored_rate: float, events: list[dict], counters: list) -> None:
@@ -131,17 +230,17 @@ class WorldViz:
         r = self.rec
         r.at(step, sim_time_s)
         pts = xy / self.cs
-        cols = np.array([robot_colour(i) if alive[i] else (90, 90, 90) for i in range(self.n)], np.uint8)
+        cols = np.array([COLOURS[i % len(COLOURS)] if alive[i] else DEAD for i in range(self.n)], np.uint8)
         for i in range(self.n):
             self.trails[i].append(pts[i])
-        r.log("world/robots", rr.Points2D(pts, colors=cols, radii=3.0, labels=[f"robot {i}" for i in range(self.n)],
-                                          class_ids=np.arange(self.n)))
-        r.log("world/trajectories", rr.LineStrips2D([np.asarray(t) for t in self.trails], colors=cols, radii=0.6))
+        r.log("world/robots", rr.Points2D(pts, colors=cols, radii=ROBOT_RADIUS, labels=[f"robot {i}" for i in range(self.n)],
+                                          show_labels=False, draw_order=Z_ROBOT))  # colours name them; hover for the label
+        r.log("world/trajectories", rr.LineStrips2D([np.asarray(t) for t in self.trails], colors=cols,
+                                                    radii=rr.Radius.ui_points(1.5), draw_order=Z_TRAIL))
         n_explored = int(explored.sum())
         if n_explored != self._explored_cells:  # the viewer shows the latest image; skip repeats
             self._explored_cells = n_explored
-            r.log("world/explored", rr.Image(np.where(explored, np.uint8(120), np.uint8(0)), color_model="L",
-                                             opacity=0.35, draw_order=1.0))
+            r.log("world/explored", rr.SegmentationImage((~explored).astype(np.uint8), opacity=1.0, draw_order=Z_MASK))
         r.log("world/explored_rate", rr.Scalars(float(explored_rate)))
         latest: dict[tuple[int, int], dict] = {}
         for e in events:
@@ -151,16 +250,42 @@ class WorldViz:
             keys = sorted(latest)
             ok = [latest[k]["outcome"] == "delivered" for k in keys]
             r.log("channel/links", rr.LineStrips2D([[pts[s], pts[t]] for s, t in keys],
-                                                   colors=[(60, 200, 60) if g else (230, 40, 40) for g in ok], radii=0.4,
+                                                   colors=[DELIVERED if g else DROPPED for g in ok],
+                                                   radii=rr.Radius.ui_points(1.2), draw_order=Z_LINK, show_labels=False,
                                                    labels=[f"{s}->{t} {latest[(s, t)]['bytes']} B {latest[(s, t)]['outcome']}"
                                                            for s, t in keys]))
         else:
             r.log("channel/links", rr.Clear(recursive=False))
         r.log("channel/bytes", rr.Scalars([float(v) for c in counters for v in (c.upload_bytes, c.download_bytes)]))
+        r.log("channel/bytes/upload", rr.Scalars([float(c.upload_bytes) for c in counters]))
+        r.log("channel/bytes/download", rr.Scalars([float(c.download_bytes) for c in counters]))
         causes = list(counters[0].dropped) if counters else []
-        r.log("channel/drops", rr.Scalars([float(sum(c.dropped[k] for c in counters)) for k in causes]))
+        totals = [sum(c.dropped[k] for c in counters) for k in causes]
+        r.log("channel/drops", rr.Scalars([float(v) for v in totals]))
+        self._log_drop_stack(causes, totals)
         if not self._named:
             self._named = True
             r.log("channel/bytes", rr.SeriesLines(names=[f"robot {i} {d}" for i in range(self.n)
                                                           for d in ("upload", "download")]), static=True)
             r.log("channel/drops", rr.SeriesLines(names=causes), static=True)
+
+    def _log_drop_stack(self, causes: list[str], totals: list[int]) -> None:
+        """Drops stacked by cause (a line per cause that has occurred, at the running sum of the
+        causes before it and its own: the top line is the total); a "no drops yet" line at 0 while none."""
+        r = self.rec
+        if not any(totals) and not self._any_drop:
+            r.log("channel/drops/none", rr.Scalars(0.0))
+            return
+        if not self._any_drop:
+            self._any_drop = True
+            r.log("channel/drops/none", rr.Clear(recursive=False))
+        stacked = 0
+        for cause, v in zip(causes, totals):
+            stacked += v
+            if v == 0 and cause not in self._causes_seen:
+                continue
+            if cause not in self._causes_seen:
+                self._causes_seen.add(cause)
+                r.log(f"channel/drops/{cause}", rr.SeriesLines(names=cause, colors=CAUSE_COLOURS.get(cause, (0, 0, 0)),
+                                                               widths=2.0, interpolation_mode="StepAfter"), static=True)
+            r.log(f"channel/drops/{cause}", rr.Scalars(float(stacked)))

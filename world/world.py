@@ -196,6 +196,10 @@ class World:
     def kill(self, i: int) -> None:
         self.alive[i] = False
 
+    def revive(self, i: int) -> None:
+        """A robot that was lost (e.g. out of contact) is back, where it stood."""
+        self.alive[i] = True
+
     # ---------------------------------------------------------------- metrics
     def metrics(self) -> dict:
         return {
