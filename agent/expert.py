@@ -17,7 +17,7 @@ from world.lattice import Lattice
 
 
 class TeamExpert:
-    def __init__(self, lattice: Lattice, utility_radius_m: float = 16.0, max_viewpoints: int = 40):
+    def __init__(self, lattice: Lattice, utility_radius_m: float, max_viewpoints: int = 40):
         self.lattice = lattice
         self.union = Belief.empty(lattice.shape)
         self.graph = InformativeGraph(lattice, utility_radius_m)

@@ -192,7 +192,7 @@ class Observation:
 class InformativeGraph:
     """Per-robot graph state, kept in lattice index space and compacted on demand."""
 
-    def __init__(self, lattice: Lattice, utility_radius_m: float = 16.0):
+    def __init__(self, lattice: Lattice, utility_radius_m: float):
         self.lattice = lattice
         self.node_cells = lattice.node_cells()
         self.node_xy = lattice.node_xy()
@@ -210,7 +210,7 @@ class InformativeGraph:
 
     @classmethod
     def from_arrays(cls, lattice: Lattice, node_free: np.ndarray, edges: np.ndarray, utility: np.ndarray,
-                    utility_radius_m: float = 16.0) -> "InformativeGraph":
+                    utility_radius_m: float) -> "InformativeGraph":
         """A graph over given node/edge/utility arrays (e.g. the ground-truth graph), so the critic's
         observation is built by the very same code as the robots'."""
         g = cls(lattice, utility_radius_m)

@@ -165,8 +165,8 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
 
 # ----------------------------------------------------------------------------- world <-> robot
 def encode_scan(robot: int, step: int, node: int, origin: tuple[int, int], cell: tuple[int, int],
-                window: np.ndarray, map_shape: tuple[int, int], cell_size: float, done: bool = False,
-                spacing_m: float = 4.0, utility_radius_m: float = 16.0) -> bytes:
+                window: np.ndarray, map_shape: tuple[int, int], cell_size: float, *, spacing_m: float,
+                utility_radius_m: float, done: bool = False) -> bytes:
     """World -> robot: the robot's pose (lattice node), its scan window (int8, 1 byte a cell) and
     the lattice spec (node spacing, utility radius) the world's graph is built with."""
     w = np.ascontiguousarray(window, np.int8)

@@ -59,7 +59,7 @@ def explored(dungeon):
     """A belief after a few scans around the start, and its graph."""
     lat = Lattice(dungeon.shape, dungeon.cell_size)
     belief = Belief.empty(dungeon.shape)
-    g = InformativeGraph(lat)
+    g = InformativeGraph(lat, 16.0)
     sensor = RangeSensor()
     cells = lat.node_cells()
     start = lat.nearest_node(dungeon.start_center_cell())
@@ -110,7 +110,7 @@ def test_utility_counts_visible_frontiers_within_range(explored):
 
 def test_incremental_update_equals_rebuild(explored):
     _, lat, belief, g, _ = explored
-    full = InformativeGraph(lat)
+    full = InformativeGraph(lat, 16.0)
     full.rebuild(belief.grid)
     assert np.array_equal(full.frontier, g.frontier)
     assert np.array_equal(full.node_free, g.node_free)

@@ -146,7 +146,8 @@ def test_rogue_session_is_refused_by_a_secure_run(tmp_path):
         if p.poll() is None:
             p.kill()
     assert p.returncode == 0, err
-    assert json.loads(out.read_text())["messages"]["dropped"]["malformed"] == 0
+    s = json.loads(out.read_text())
+    assert s["lost_robots"] == [] and s["steps"] > 0  # the run went on undisturbed
 
 
 def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):

@@ -31,8 +31,8 @@ class LatticeSpec:
     """How a map becomes a graph: node spacing and the utility radius. The world owns it and sends it
     to every robot with its first scan, so robots have no second copy of these numbers."""
 
-    spacing_m: float = 4.0
-    utility_radius_m: float = 16.0  # 0.8 x the sensor range
+    spacing_m: float
+    utility_radius_m: float
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

@@ -184,7 +184,9 @@ class WorldServer:
         w, g = self.world, self.gmap
         for i in self.core.alive_robots():
             self.session.put(Z.key_scan(i), encode_scan(i, w.step_count, w.nodes[i], (0, 0), (0, 0),
-                                                        np.zeros((0, 0), np.int8), g.shape, g.cell_size, done=True))
+                                                        np.zeros((0, 0), np.int8), g.shape, g.cell_size, done=True,
+                                                        spacing_m=self.spec.spacing_m,
+                                                        utility_radius_m=self.spec.utility_radius_m))
         self.session.put(Z.KEY_CONTROL, msgpack.packb(["done", w.step_count]))
 
     def collect(self, box: "Z.Inbox", parse) -> dict[int, object]:

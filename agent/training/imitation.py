@@ -104,7 +104,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: _ExpertDriven())
     n = n_robots or cfg.robots
     ep = Episode(gmap, factory, EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
-    expert = TeamExpert(ep.world.lattice) if label else None
+    expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m) if label else None
     samples: list[dict] = []
 
     def choose(ep, obs, latest) -> dict[int, int]:

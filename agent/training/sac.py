@@ -58,7 +58,8 @@ def truth_graph(world):
     from agent.graph import InformativeGraph
 
     t = world.truth
-    return InformativeGraph.from_arrays(world.lattice, t.node_free, t.edges, np.zeros(world.lattice.n_nodes))
+    return InformativeGraph.from_arrays(world.lattice, t.node_free, t.edges, np.zeros(world.lattice.n_nodes),
+                                        world.config.utility_radius_m)
 
 
 def truth_item(g, world, robot: int, student_action_nodes: np.ndarray) -> tuple:
