@@ -201,6 +201,15 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
         summary = json.loads(summary_path.read_text())
+    except BaseException as exc:
+        # a failed or interrupted run still keeps what was recorded: merge the parts that exist
+        group.stop()
+        if record:
+            note = salvage_recording(parts, record)
+            if isinstance(exc, (RuntimeError, TimeoutError)):
+                raise type(exc)(f"{exc}; {note}") from None
+            print(note, file=sys.stderr, flush=True)
+        raise
     finally:
         group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
         signal.signal(signal.SIGTERM, old_term)
@@ -220,6 +229,30 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     else:
         summary["logs"] = str(tmp)
     return summary
+
+
+def salvage_recording(parts: list[Path], record: Path) -> str:
+    """Merge the recording parts that exist and verify each (a part cut off by a crash is left out);
+    returns what was written and what is missing."""
+    from launch.recording import merge, verify
+
+    good, missing = [], []
+    for p in parts:
+        if p.exists() and p.stat().st_size > 0 and verify(p)[0]:
+            good.append(p)
+        else:
+            missing.append(p.stem)
+    if not good:
+        return f"no recording written: no readable part (parts were in {parts[0].parent})"
+    try:
+        merge(good, record)
+        ok, msg = verify(record)
+    except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+        return f"recording not written: merging the parts failed ({exc}); parts in {parts[0].parent}"
+    if not ok:
+        return f"recording {record} does not verify ({msg[-200:]}); parts in {parts[0].parent}"
+    gone = f"; missing or unreadable: {', '.join(missing)}" if missing else ""
+    return f"partial recording written to {record} ({len(good)} of {len(parts)} parts{gone})"
 
 
 def _last_line(log: Path) -> str:

@@ -171,11 +171,15 @@ def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
     assert s["messages"]["dropped"]["malformed"] > 0
 
 
-def test_ctrl_c_leaves_no_orphans():
-    """The launcher reports its children's pids; after Ctrl-C in mid-run every one of them is gone.
+def test_ctrl_c_leaves_no_orphans_and_keeps_the_recording(tmp_path):
+    """The launcher reports its children's pids; after Ctrl-C in mid-run every one of them is gone,
+    and what was recorded so far is merged into the --record file.
     (Checked to fail: with ProcessGroup.stop() made a no-op, the four children outlive the launcher.)"""
+    from launch.recording import verify
+
+    rrd = tmp_path / "cut.rrd"
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1",
-                          "--max-steps", "500", "--threshold", "1.0"],
+                          "--max-steps", "500", "--threshold", "1.0", "--record", str(rrd)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = ""
     while not line.startswith("processes:"):
@@ -189,9 +193,11 @@ def test_ctrl_c_leaves_no_orphans():
     assert any(f"{pids['robot2']} bwexplore robot 2" in l.strip() for l in names), names
     wait_for(lambda: "robots up" in open(os.path.join(logs, "world.log")).read(), 60, "the run to start")
     p.send_signal(signal.SIGINT)
-    p.communicate(timeout=30)
+    _, err = p.communicate(timeout=60)
     assert p.returncode == 130
     assert not [k for k, pid in pids.items() if alive(pid)]
+    assert "partial recording written" in err, err[-500:]
+    assert rrd.exists() and verify(rrd)[0]
 
 
 def test_bandwidth_cap_holds_back_maps_but_not_small_messages(tmp_path):
