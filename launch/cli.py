@@ -62,12 +62,34 @@ def write_summary(summary: dict, path: Optional[Path]) -> None:
         raise UsageError(f"{path}: cannot write summary ({exc.strerror})") from None
 
 
-def print_header(command: str, s) -> None:
+def message_fit_warning(planner: str, link, gmap) -> str | None:
+    """A warning when the planner's messages cannot fit the link's per-message cap (every one of them
+    would be dropped), computed from a real encoded message of that planner on this map."""
+    if link.max_message_bytes is None:
+        return None
+    import numpy as np
+
+    from comms.schema import Payload, RobotMessage
+
+    belief = np.zeros(gmap.shape, np.int8)
+    payload = {"learned": Payload.vector(np.zeros(64)), "learned-global": Payload.map_and_vector(belief, np.zeros(64)),
+               "mtsp": Payload.map(belief), "frontier": Payload.goal(0)}.get(planner, Payload())
+    size = len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
+    if size <= link.max_message_bytes:
+        return None
+    return (f"{planner}'s messages are about {size} B but the link carries at most {link.max_message_bytes} B per "
+            "message: every message will be dropped for size (the robots explore without hearing each other)")
+
+
+def print_header(command: str, s, gmap=None) -> None:
     """What the run is about to do: map, team, link (so a preset that drops everything shows up front)."""
     link = ", ".join(f"{k}={v}" for k, v in s.link.describe().items() if v not in (None, 0, 0.0)) or "ideal"
     abl = f", message ablation {s.team.message_ablation}" if s.team.message_ablation else ""
     console.print(f"[bold]{command}[/]: map {s.map.name} | {s.team.robots} x {s.team.planner}{abl} | seed {s.seed} | "
                   f"theta {s.world.threshold}, max {s.world.max_steps} steps | link: {link}", highlight=False)
+    warn = message_fit_warning(s.team.planner, s.link, gmap) if gmap is not None else None
+    if warn:
+        err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
 
 
 def print_outputs(summary: dict, summary_json: Optional[Path]) -> None:
@@ -146,7 +168,7 @@ def sim(
     rcfg = O.recorder_config(record, viewer)
     if image is not None:
         O.check_output(image, "--image")
-    print_header("sim", s)
+    print_header("sim", s, gmap)
     t0 = time.perf_counter()
     make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails before the run
     ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation),
@@ -243,6 +265,14 @@ def bench(
         raise UsageError("--generate must be >= 1")
     if message_ablation not in (None, "zero", "shuffle"):
         raise UsageError(f"--message-ablation must be zero or shuffle, got {message_ablation!r}")
+    if link.max_message_bytes is not None:
+        from world.maps import generate_dungeon, load_map
+
+        first = generate_dungeon(int(names[0].split(":")[1])) if names[0].startswith("generated:") else load_map(names[0])
+        for p in ps:
+            warn = message_fit_warning(p, link, first)
+            if warn:
+                err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
                      checkpoint=str(checkpoint) if checkpoint else None, message_ablation=message_ablation)
     t0 = time.perf_counter()
@@ -301,17 +331,34 @@ def world(
     queue: Optional[int] = O.QueueOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
     scenario: Optional[str] = O.ScenarioOpt,
-    users: Optional[Path] = typer.Option(None, "--users", help="user:password file: require authentication and enforce per-robot access control."),
+    users: Optional[Path] = typer.Option(None, "--users", help="Required unless --insecure: the users file, one line per user, robotI:PASSWORD for each robot I and operator:PASSWORD (chmod 600). Every session must authenticate, and robot I may use only its own keys. Each robot reads its user and password from BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD in its environment."),
+    insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control: any session on the port reads and writes every key (debugging only)."),
     record: Optional[Path] = O.RecordOpt,
     viewer: Optional[str] = O.ViewerOpt,
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
 ) -> None:
-    """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router)."""
+    """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router).
+
+    Secure by default: give --users FILE (lines robotI:PASSWORD, operator:PASSWORD) and start each
+    robot with BWEXPLORE_ZENOH_USER=robotI and BWEXPLORE_ZENOH_PASSWORD=... in its environment."""
     from launch.run import serve_world
 
+    from comms.security import USERS_FORMAT, check_users_file
+
     s = settings_from(locals())
-    if users is not None and not users.exists():
-        raise UsageError(f"{users}: users file not found")
+    if users is not None and insecure:
+        raise UsageError("give either --users FILE or --insecure, not both")
+    if users is None and not insecure:
+        raise UsageError(f"bwexplore world is secure by default: give --users FILE ({USERS_FORMAT}, "
+                         f"I = 0..{s.team.robots - 1}; chmod 600), or --insecure for no authentication (debugging only)")
+    if users is not None:
+        try:
+            check_users_file(users, s.team.robots)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if users.stat().st_mode & 0o077:
+            err_console.print(f"[bold yellow]warning:[/] {users} is readable by other users (chmod 600 it)",
+                              highlight=False, soft_wrap=True)
     serve_world(s, [listen], connect.split(",") if connect else None, users,
                 O.recorder_config(record, viewer, recording_id), summary_json)
 
@@ -403,7 +450,7 @@ def run(
     elif port_in_use(port):
         raise UsageError(f"port {port} is in use on 127.0.0.1; pick another --port or leave it out")
     O.recorder_config(record, viewer)  # validate before anything starts
-    print_header("run", s)
+    print_header("run", s, gmap)
     t0 = time.perf_counter()
     try:
         summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap)

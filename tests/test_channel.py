@@ -127,6 +127,25 @@ def test_scenario_precedence_types_and_bench(tmp_path):
                         "--max-message-bytes", "300", "--burst", "100", "--workers", "1", "--out", str(tmp_path / "b")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+    assert "mtsp" not in r.stderr  # greedy's messages fit the 300 B cap: no warning
     head = (tmp_path / "b" / "table.md").read_text().splitlines()[0]
     for part in ("bandwidth_bps=20000000.0", "jitter_s=0.003", "queue=4", "max_message_bytes=300", "burst_bytes=100"):
         assert part in head, head
+
+
+def test_a_preset_whose_cap_drops_the_planners_messages_is_warned_about_before_the_run(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "learned", "--scenario", "lora",
+                        "--generate", "2", "--robots", "2", "--max-steps", "3", "--summary-json", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "warning" in r.stderr and "222 B" in r.stderr  # said before the run, with the cap
+    s = json.loads(out.read_text())
+    assert s["messages"]["delivered"] == 0 and s["messages"]["dropped"]["size"] > 0  # what it warned of
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "frontier", "--scenario", "lora-sf12",
+                        "--generate", "2", "--robots", "2", "--max-steps", "3"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "warning" not in r.stderr  # a 4-byte goal fits a 51-byte LoRa frame
