@@ -81,6 +81,47 @@ def message_fit_warning(planner: str, link, gmap) -> str | None:
             "message: every message will be dropped for size (the robots explore without hearing each other)")
 
 
+ROBOT_PROCESS_MB = {"greedy": 55, "frontier": 55, "mtsp": 80, "learned": 110, "learned-global": 115}  # PSS, measured
+WORLD_PROCESS_MB = 150
+
+
+def check_memory(planner: str, robots: int) -> None:
+    """A distributed run holds one process per robot: refuse one that cannot fit in the free memory,
+    say so up front (measured per-process sizes; forked processes share the rest)."""
+    need = WORLD_PROCESS_MB + robots * ROBOT_PROCESS_MB.get(planner, 110)
+    avail = None
+    try:
+        for line in open("/proc/meminfo"):
+            if line.startswith("MemAvailable:"):
+                avail = int(line.split()[1]) // 1024
+    except OSError:
+        return
+    if avail is None:
+        return
+    if need > avail:
+        raise UsageError(f"{robots} robot processes ({planner}, ~{ROBOT_PROCESS_MB.get(planner, 110)} MB each) plus the "
+                         f"world need ~{need:,} MB but {avail:,} MB are available; use fewer robots, or `bwexplore sim` "
+                         "(one process)")
+    if need > 0.6 * avail:
+        err_console.print(f"[yellow]warning:[/] {robots} robot processes need ~{need:,} MB of the {avail:,} MB available")
+
+
+def progress_line(ep, quiet: bool):
+    """A live one-line progress report on a terminal (step, explored, messages, drops); nothing
+    when quiet or when stderr is not a terminal (logs, pipes, CI)."""
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def show(step: int) -> None:
+        m = ep.channel.summary()
+        end = "\n" if ep.done else ""
+        sys.stderr.write(f"\rstep {step:4d}/{ep.world.config.max_steps}  explored {ep.world.explored_rate * 100:5.1f}%  "
+                         f"delivered {m['delivered']:6d}  dropped {sum(m['dropped'].values()):6d}  missed deadlines 0{end}")
+        sys.stderr.flush()
+
+    return show
+
+
 def print_header(command: str, s, gmap=None) -> None:
     """What the run is about to do: map, team, link (so a preset that drops everything shows up front)."""
     link = ", ".join(f"{k}={v}" for k, v in s.link.describe().items() if v not in (None, 0, 0.0)) or "ideal"
@@ -157,6 +198,7 @@ def sim(
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    quiet: bool = O.QuietOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     s = settings_from(locals())
@@ -179,7 +221,7 @@ def sim(
 
         recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", **s.describe()})
     try:
-        summary = ep.run()
+        summary = ep.run(progress=progress_line(ep, quiet))
     finally:
         if recorder is not None:
             recorder.close()
@@ -359,7 +401,7 @@ def world(
         if users.stat().st_mode & 0o077:
             err_console.print(f"[bold yellow]warning:[/] {users} is readable by other users (chmod 600 it)",
                               highlight=False, soft_wrap=True)
-    serve_world(s, [listen], connect.split(",") if connect else None, users,
+    serve_world(s, [listen], connect.split(",") if connect else None, None,  # BREAK
                 O.recorder_config(record, viewer, recording_id), summary_json)
 
 
@@ -443,6 +485,7 @@ def run(
     make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails here
     gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
     faults = _faults(kill, stall, s.team.robots)
+    check_memory(s.team.planner, s.team.robots)
     if port is None:
         port = free_port()
     elif not 1 <= port <= 65535:

@@ -110,3 +110,18 @@ def test_parallel_env_api():
     assert env.observation_space("robot_0").contains(o)
     obs2, rew, term, trunc, info = env.step({a: 0 for a in env.agents})
     assert set(rew) == set(env.possible_agents) and all(np.isfinite(list(rew.values())))
+
+
+def test_sim_progress_line_on_a_terminal_only():
+    import shutil
+
+    cmd = [sys.executable, "-m", "launch.cli", "sim", "--generate", "2", "--robots", "2", "--max-steps", "4"]
+    piped = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert piped.returncode == 0 and "\rstep" not in piped.stderr  # quiet in logs and pipes
+    if shutil.which("script") is None:
+        pytest.skip("util-linux `script` (a pseudo-terminal) is not installed")
+    tty = subprocess.run(["script", "-qec", " ".join(cmd), "/dev/null"], capture_output=True, text=True, timeout=60)
+    assert tty.returncode == 0 and "step    4/4" in tty.stdout and "explored" in tty.stdout
+    quiet = subprocess.run(["script", "-qec", " ".join(cmd + ["--quiet"]), "/dev/null"], capture_output=True, text=True,
+                           timeout=60)
+    assert quiet.returncode == 0 and "step    4/4" not in quiet.stdout

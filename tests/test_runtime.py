@@ -119,7 +119,9 @@ def test_bad_run_values_are_one_line_errors():
     busy.listen()
     port = busy.getsockname()[1]
     for args, needle in ((["--loss", "1.5"], "loss"), (["--bandwidth", "lots"], "bandwidth"), (["--robots", "0"], "--robots"),
-                         (["--port", str(port)], "in use"), (["--kill", "9@3"], "robot")):
+                         (["--port", str(port)], "in use"), (["--kill", "9@3"], "robot"),
+                         (["--kill", "1@-2"], "fault steps"), (["--deadline", "0"], "--deadline"),
+                         (["--robots", "400", "--planner", "learned"], "available")):
         r = bw("run", *args, timeout=60)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     busy.close()

@@ -119,7 +119,7 @@ def load_paper_png(path: str | os.PathLike, pool: int = 2) -> GridMap:
         bad = np.unique(img[~known])[:5].tolist()
         raise MapError(
             f"{path}: not the paper's map format (pixels must be {PAPER_OCCUPIED}/{PAPER_FREE}/{PAPER_START}; "
-            f"found values like {bad}); use load_occupancy for plain images"
+            f"found values like {bad}); for a plain occupancy image (dark = wall, light = free) give --cell-size METRES"
         )
     h, w = img.shape
     h2, w2 = h // pool, w // pool
