@@ -231,6 +231,10 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]
     else:
         lines += ["", "Paper numbers are from its 100 test maps; these are maps of its data set (training split)."]
+    lines += ["", "The paper's UV / DV column is its own accounting, about 1000x ours: 5.7 MB of 256-byte messages "
+              "would be 22,000 messages from one robot in at most 128 steps, so it cannot be the raw bytes of the "
+              "messages it describes. Compare our UV / DV columns with each other (they are the encoded bytes a "
+              "radio would carry), and the paper's D with ours."]
     return "\n".join(lines) + "\n"
 
 
