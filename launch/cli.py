@@ -6,6 +6,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from functools import wraps
 from pathlib import Path
 from typing import Optional
@@ -133,8 +134,45 @@ def print_header(command: str, s, gmap=None) -> None:
         err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
 
 
+def check_mcap_output(mcap: Path) -> None:
+    if mcap.suffix != ".mcap":
+        raise UsageError(f"--mcap {mcap}: the file must end in .mcap")
+    O.check_output(mcap, "--mcap")
+
+
+def mcap_recording(record: Optional[Path], mcap: Optional[Path]) -> tuple[Optional[Path], Optional[Path]]:
+    """--mcap is "record, then convert" (one mechanism: a killed robot's part still gives a readable
+    file): without --record the run records to a temporary .rrd. Returns (record path, temp folder)."""
+    if mcap is None:
+        return record, None
+    check_mcap_output(mcap)
+    if record is not None:
+        return record, None
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="bwexplore-mcap-"))
+    return tmp / "run.rrd", tmp
+
+
+def export_mcap_file(rrd: Path, mcap: Path, tmp: Optional[Path] = None, compression: str = "zstd") -> Path:
+    from launch.ros2_export import export_mcap
+
+    try:
+        st = export_mcap(rrd, mcap, compression=compression)
+    finally:
+        if tmp is not None:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
+    console.print(f"wrote {mcap}: {st['messages']} ROS 2 messages on {len(st['topics'])} topics, {st['steps']} steps, "
+                  f"{st['bytes']:,} B ({st['bytes_per_step']:,.0f} B/step; the Rerun recording: "
+                  f"{st['rrd_bytes_per_step']:,.0f} B/step)", highlight=False)
+    return mcap
+
+
 def print_outputs(summary: dict, summary_json: Optional[Path]) -> None:
-    for label, path in (("summary", summary_json), ("recording", summary.get("recording")), ("logs", summary.get("logs"))):
+    for label, path in (("summary", summary_json), ("recording", summary.get("recording")), ("mcap", summary.get("mcap")),
+                        ("logs", summary.get("logs"))):
         if path:
             console.print(f"{label}: {path}", highlight=False)
 
@@ -193,6 +231,7 @@ def sim(
     scenario: Optional[str] = O.ScenarioOpt,
     image: Optional[Path] = O.ImageOpt,
     record: Optional[Path] = O.RecordOpt,
+    mcap: Optional[Path] = O.McapOpt,
     viewer: Optional[str] = O.ViewerOpt,
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
@@ -207,6 +246,7 @@ def sim(
 
     check_planner(s.team.planner, s.team.checkpoint)
     gmap = s.map.load()
+    record, tmp_rrd = mcap_recording(record, mcap)
     rcfg = O.recorder_config(record, viewer)
     if image is not None:
         O.check_output(image, "--image")
@@ -227,6 +267,10 @@ def sim(
             recorder.close()
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     summary["map"] = s.map.name
+    if mcap is not None:
+        summary["mcap"] = str(export_mcap_file(record, mcap, tmp_rrd))
+    elif record is not None:
+        summary["recording"] = str(record)
     print_summary(summary)
     write_summary(summary, summary_json)
     print_outputs(summary, summary_json)
@@ -401,7 +445,7 @@ def world(
         if users.stat().st_mode & 0o077:
             err_console.print(f"[bold yellow]warning:[/] {users} is readable by other users (chmod 600 it)",
                               highlight=False, soft_wrap=True)
-    serve_world(s, [listen], connect.split(",") if connect else None, None,  # BREAK
+    serve_world(s, [listen], connect.split(",") if connect else None, users,
                 O.recorder_config(record, viewer, recording_id), summary_json)
 
 
@@ -465,6 +509,7 @@ def run(
     scenario: Optional[str] = O.ScenarioOpt,
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     record: Optional[Path] = O.RecordOpt,
+    mcap: Optional[Path] = O.McapOpt,
     viewer: Optional[str] = O.ViewerOpt,
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
@@ -492,6 +537,9 @@ def run(
         raise UsageError(f"--port must be in 1..65535, got {port}")
     elif port_in_use(port):
         raise UsageError(f"port {port} is in use on 127.0.0.1; pick another --port or leave it out")
+    record, tmp_rrd = mcap_recording(record, mcap)
+    if record != s.recording.record:
+        s = replace(s, recording=replace(s.recording, record=record))
     O.recorder_config(record, viewer)  # validate before anything starts
     print_header("run", s, gmap)
     t0 = time.perf_counter()
@@ -505,6 +553,10 @@ def run(
     summary["planner"] = s.team.planner
     summary["map"] = s.map.name
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    if mcap is not None:
+        summary["mcap"] = str(export_mcap_file(record, mcap, tmp_rrd))
+        if tmp_rrd:
+            summary.pop("recording", None)
     print_summary(summary)
     write_summary(summary, summary_json)
     print_outputs(summary, summary_json)
@@ -627,16 +679,12 @@ def export(
     """Export a recording to MCAP with standard ROS 2 messages: /world/map and /robot_I/belief
     (nav_msgs/OccupancyGrid), /robot_I/pose (PoseStamped), /robot_I/path (nav_msgs/Path),
     /robot_I/graph and /channel/links (visualization_msgs/MarkerArray), /channel/stats."""
-    from launch.ros2_export import COMPRESSIONS, export_mcap
+    from launch.ros2_export import COMPRESSIONS
 
     if compression not in COMPRESSIONS:
         raise UsageError(f"--compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
-    if mcap.suffix != ".mcap":
-        raise UsageError(f"--mcap {mcap}: the file must end in .mcap")
-    O.check_output(mcap, "--mcap")
-    st = export_mcap(file, mcap, compression=compression)
-    console.print(f"wrote {mcap}: {st['messages']} messages on {len(st['topics'])} topics, {st['steps']} steps, "
-                  f"{st['bytes']:,} B ({st['bytes_per_step']:,.0f} B/step; the recording: {st['rrd_bytes_per_step']:,.0f} B/step)")
+    check_mcap_output(mcap)
+    export_mcap_file(file, mcap, compression=compression)
 
 
 @maps_app.command("generate")

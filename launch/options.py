@@ -85,6 +85,8 @@ MessageAblationOpt = typer.Option(None, "--message-ablation", help="Learned plan
                                   "the test of whether the messages carry what the policy uses.")
 LeaseOpt = typer.Option(None, "--lease", help="Seconds of silence after which a robot counts as lost (Zenoh's liveliness "
                         "lease; default 10). A robot heard again rejoins where it stood, and the outage is counted.")
+McapOpt = typer.Option(None, "--mcap", help="Also write the run as MCAP with standard ROS 2 messages (maps, poses, paths, "
+                       "graphs, radio links; see `bwexplore export --help`), converted from its Rerun recording.")
 QuietOpt = typer.Option(False, "--quiet", help="No live progress line (it is also off when stderr is not a terminal).")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 

@@ -225,10 +225,12 @@ def test_not_a_bwexplore_recording_is_a_one_line_error(tmp_path):
 
 
 def test_a_killed_robots_run_still_exports(tmp_path):
-    bwexplore("run", "--robots", "2", "--generate", "3", "--max-steps", "10", "--planner", "greedy",
-              "--kill", "1@3", "--record", "run.rrd", cwd=tmp_path)
-    stats = export_mcap(tmp_path / "run.rrd", tmp_path / "run.mcap")
+    """`run --mcap` (recording to a temporary .rrd, then converting) with robot 1 killed mid-run."""
+    r = bwexplore("run", "--robots", "2", "--generate", "3", "--max-steps", "10", "--planner", "greedy",
+                  "--kill", "1@3", "--mcap", "run.mcap", cwd=tmp_path)
+    assert "run.mcap" in r.stdout and not list(tmp_path.glob("*.rrd"))  # the recording was only a means
     schemas, msgs = read_mcap(tmp_path / "run.mcap")
+    stats = {"steps": max(m.step for topic, _, m in msgs if topic == "/channel/stats")}
     assert set(schemas) == {p.format(i=i) for p in TOPIC_TYPES for i in range(2)}
     steps = {m.step: t for topic, t, m in msgs if topic == "/channel/stats"}
     assert sorted(steps) == list(range(stats["steps"] + 1))
@@ -248,3 +250,20 @@ def test_export_is_deterministic_and_reading_in_windows_changes_nothing(exported
     again = export_mcap(d / "run.rrd", tmp_path / "again.mcap")
     assert again["topics"] == stats["topics"]
     assert (tmp_path / "again.mcap").read_bytes() == (d / "run.mcap").read_bytes()
+
+
+def test_sim_mcap_and_export_cli(tmp_path):
+    r = bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--mcap", "sim.mcap", cwd=tmp_path)
+    schemas, msgs = read_mcap(tmp_path / "sim.mcap")
+    assert set(schemas) == {p.format(i=i) for p in TOPIC_TYPES for i in range(2)}
+    assert "mcap: sim.mcap" in r.stdout
+    bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--record", "sim.rrd", cwd=tmp_path)
+    r = bwexplore("export", "sim.rrd", "--mcap", "again.mcap", cwd=tmp_path)
+    assert read_mcap(tmp_path / "again.mcap")[0] == schemas and "ROS 2 messages" in r.stdout
+    exe = [sys.executable, "-m", "launch.cli"]
+    for args, needle in ((["export", "sim.rrd", "--mcap", "x.txt"], "must end in .mcap"),
+                         (["export", "sim.rrd", "--mcap", "no/such/dir/x.mcap"], "does not exist"),
+                         (["export", "nothing.rrd", "--mcap", "x.mcap"], "nothing.rrd"),
+                         (["sim", "--generate", "3", "--mcap", "no/such/dir/x.mcap"], "does not exist")):
+        bad = subprocess.run(exe + args, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)
