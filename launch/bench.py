@@ -212,8 +212,8 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         "distance; UV/DV = that robot's upload/download in MB (raw msgpack bytes; z = map payloads zlib-compressed); "
         "T = planning time per robot per step.",
         "",
-        "| planner | N | success | D (m) | UV (MB) | DV (MB) | UV z (MB) | DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| planner | N | success | D (m) | D 95% CI (m) | UV (MB) | DV (MB) | UV z (MB) | DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p, n, rs in _groups(records, spec):
         D = np.array([r["D_m"] for r in rs])
@@ -225,7 +225,9 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         T = np.mean([r["T_ms"] for r in rs])
         succ = np.mean([r["success"] for r in rs]) * 100
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED_NAMES else p
-        lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
+        half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
+        lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "
+                     f"{D.mean() + half:.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
                      f"{m('UV_z_bytes')} | {m('DV_z_bytes')} | {T:.2f} | {pd} | {pb} |")
     if not spec.paper_maps:
         lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]
