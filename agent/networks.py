@@ -100,6 +100,11 @@ class GraphBatch:
     slots: torch.Tensor  # (B, K) long: node index of each action slot (0 where invalid)
     slot_mask: torch.Tensor  # (B, K) bool
 
+    def to(self, device: torch.device | str) -> "GraphBatch":
+        """The batch on a training device (the learner on a GPU; rollouts stay on the CPU)."""
+        return GraphBatch(*(getattr(self, f).to(device) for f in ("feats", "node_mask", "adj", "current", "slots",
+                                                                   "slot_mask")))
+
 
 
 def collate(items: list[tuple[np.ndarray, np.ndarray, int]]) -> GraphBatch:

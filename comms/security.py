@@ -8,6 +8,9 @@ session against a dictionary file and enforces, with default deny:
   operator  (the launcher's fault injector) may only subscribe to the control key.
 A session without valid credentials is refused at connect; robot i holding its own credentials
 can neither publish as robot j nor read robot j's traffic.
+
+Across hosts (`bwexplore world --users FILE`, `bwexplore robot --connect ...`), a robot process
+reads its credentials from the environment variables ENV_USER / ENV_PASSWORD below.
 """
 
 from __future__ import annotations
@@ -39,6 +42,46 @@ def make_credentials(n: int, folder: Path) -> tuple[Path, dict[str, str]]:
     path.write_text("".join(f"{u}:{p}\n" for u, p in creds.items()))
     os.chmod(path, 0o600)
     return path, creds
+
+
+USERS_FORMAT = "one line per user, robotI:PASSWORD for each robot I and operator:PASSWORD"
+
+
+def check_users_file(path: Path, n: int) -> dict[str, str]:
+    """The users of a world's ``--users`` dictionary for n robots, checked before the router reads
+    it (the router's own error names no line): one ``USER:PASSWORD`` a line (blank lines allowed,
+    no comments), users robot0..robot{n-1}, each once, and optionally operator. ValueError (one
+    line, naming the bad line, never echoing a password) otherwise."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ValueError(f"{path}: users file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the users file: {exc}") from None
+    robots = {robot_user(i) for i in range(n)}
+    users: dict[str, str] = {}
+    for k, line in enumerate(text.splitlines(), 1):
+        if not line:
+            continue
+        user, sep, password = line.partition(":")
+        where = f"{path} line {k}"
+        if not sep:
+            raise ValueError(f"{where}: expected USER:PASSWORD, found no ':' ({USERS_FORMAT})")
+        if user not in robots | {OPERATOR}:
+            hint = (f"but --robots is {n}, so robots are robot0..robot{n - 1}" if user.startswith("robot")
+                    else f"users are robot0..robot{n - 1} and {OPERATOR}")
+            raise ValueError(f"{where}: unknown user {user!r} ({hint})")
+        if not password:
+            raise ValueError(f"{where}: empty password for {user}")
+        if user in users:
+            raise ValueError(f"{where}: {user} is listed twice")
+        users[user] = password
+    missing = sorted(robots - users.keys(), key=lambda u: int(u[len("robot"):]))
+    if missing:
+        raise ValueError(f"{path}: no line for {', '.join(missing)} (such a robot could never connect; "
+                         f"{USERS_FORMAT})")
+    return users
 
 
 def _acl(n: int) -> dict:

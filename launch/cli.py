@@ -569,6 +569,7 @@ def train(
     out: Path = typer.Option(Path("runs/train"), "--out", help="Run folder: ckpt.pt (resume), best.pt, data/, metrics.csv, curve.png."),
     robots: int = typer.Option(4, "--robots", help="Robots per training episode (the smallest, with --robots-max)."),
     robots_max: Optional[int] = typer.Option(None, "--robots-max", help="Draw each episode's team size from --robots..this (e.g. 3..8: one policy for N = 4 and 8)."),
+    device: str = typer.Option("cpu", "--device", help="The learner's torch device: cpu or cuda (rollouts always run on CPU cores)."),
     intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
@@ -608,6 +609,13 @@ def train(
         raise UsageError(f"--robots-max must be >= --robots ({robots}), got {robots_max}")
     if intent_weight < 0:
         raise UsageError(f"--intent-weight must be >= 0, got {intent_weight}")
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise UsageError(f"--device must be cpu or cuda, got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UsageError("--device cuda: no CUDA device here (this torch build or machine has none)")
     if maps is not None and not any(maps.glob("*.png")):
         raise UsageError(f"{maps}: no .png maps in it")
     if init is not None and not init.exists():
@@ -627,7 +635,7 @@ def train(
                           batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
-                          init=str(init) if init else None,
+                          init=str(init) if init else None, device=device,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 

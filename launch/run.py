@@ -279,11 +279,31 @@ class _FaultWatcher:
         self._stack = contextlib.ExitStack()
         conf = client_auth(Z.make_config("client", connect=[endpoint]), OPERATOR if password else None, password)
         self.session = self._stack.enter_context(Z.open_session(conf))
-        self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)
         self.done: set[tuple[str, int]] = set()
+        self._warned = False
+        self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)  # last: it may fire at once
+
+    @staticmethod
+    def _parse(data: bytes) -> tuple[str, int] | None:
+        """The world's ``["step" | "done", STEP]``, or None for anything else (garbage, trailing
+        bytes, other shapes or types): a callback that raised would only print a traceback."""
+        try:
+            msg = msgpack.unpackb(data)
+        except Exception:  # msgpack's ExtraData, FormatError, StackError, OutOfData, ...
+            return None
+        if (isinstance(msg, list) and len(msg) == 2 and msg[0] in ("step", "done")
+                and isinstance(msg[1], int) and not isinstance(msg[1], bool)):
+            return msg[0], msg[1]
+        return None
 
     def _on_control(self, sample) -> None:
-        kind, step = msgpack.unpackb(sample.payload.to_bytes())
+        msg = self._parse(sample.payload.to_bytes())
+        if msg is None:  # not the world's [kind, step]: ignored (without --users anyone may put here)
+            if not self._warned:
+                self._warned = True
+                self.log("fault injector: ignored a malformed message on the control key")
+            return
+        step = msg[1]
         for i, at in self.faults.kill.items():
             if step >= at and ("kill", i) not in self.done:
                 self.done.add(("kill", i))

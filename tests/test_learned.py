@@ -220,3 +220,18 @@ def test_one_batched_team_pass_gives_the_same_decisions(dungeon):
             runs.append((ep.run()["trajectories"], [r.planner.encoder_passes for r in ep.robots], ep.world.step_count))
         assert runs[0][0] == runs[1][0]
         assert runs[1][1] == [runs[1][2]] * 4  # still one encoder pass per robot per step
+
+
+def test_gpu_training_script_runs_its_tiny_cpu_path(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = os.environ | {"PATH": os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")}
+    r = subprocess.run(["bash", os.path.join(root, "tools", "train_gpu.sh"), str(tmp_path / "gpu"), "--tiny"],
+                       capture_output=True, text=True, timeout=600, cwd=root, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for f in ("best.pt", "metrics.csv", "curve.png", "policies/iter_000.pt"):
+        assert (tmp_path / "gpu" / f).exists(), f
+    load_policy(tmp_path / "gpu" / "best.pt")  # a policy the planner can load

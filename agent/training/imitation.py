@@ -50,6 +50,7 @@ class ImitationConfig:
     workers: int = 2
     ray_address: str | None = None
     ship_to: str | None = None  # copy the best policy here (e.g. agent/checkpoints/learned.pt)
+    device: str = "cpu"  # the learner's device ("cuda" on a GPU machine); rollouts always run on CPUs
     init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
@@ -161,17 +162,20 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
             items.append((f, nb.astype(np.int64), c))
             team_ids.append(t)
             labels.append(y)
-    g = collate(items)
+    dev = next(net.parameters()).device
+    g = collate(items).to(dev)
     h, mu = net.encode(g)
     b = len(items)
     keep = None
     if keep_p is not None and keep_p < 1:
         keep = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
-    rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids), keep)
+        keep = keep.to(dev)
+    rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids, device=dev), keep)
     logp = net.decide(g, h, mu, rec, mask)
+    y = torch.tensor(labels, device=dev)
     if with_mu:
-        return logp, torch.tensor(labels), mu
-    return logp, torch.tensor(labels)
+        return logp, y, mu
+    return logp, y
 
 
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
@@ -180,7 +184,7 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
     loss = F.nll_loss(logp, y)
     acc = float((logp.argmax(-1) == y).float().mean())
     if intent_weight > 0 and net.intent is not None and all("intent" in t for t in teams):
-        target = torch.from_numpy(np.stack([v for t in teams for v in t["intent"]]))
+        target = torch.from_numpy(np.stack([v for t in teams for v in t["intent"]])).to(mu.device)
         ok = ~torch.isnan(target).any(-1)
         if ok.any():
             loss = loss + intent_weight * F.mse_loss(net.intent(mu[ok]), target[ok])
@@ -194,7 +198,7 @@ class ImitationTrainer:
         (self.out / "data").mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        self.net = PolicyNet(NetConfig(**cfg.net))
+        self.net = PolicyNet(NetConfig(**cfg.net)).to(cfg.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.iteration = 0
         self.best = None  # (success rate, -D)
@@ -243,7 +247,7 @@ class ImitationTrainer:
         return [Actor.remote(asdict(self.cfg)) for _ in range(self.cfg.workers)]
 
     def _map(self, jobs: list, use_student: bool) -> list:
-        state = {k: v.clone() for k, v in self.net.state_dict().items()}
+        state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}  # rollouts run on CPUs
         if self.cfg.workers <= 0:
             w = self.workers[0]
             w.set_weights(state)
