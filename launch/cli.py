@@ -123,6 +123,20 @@ def progress_line(ep, quiet: bool):
     return show
 
 
+def run_progress_line(max_steps: int, quiet: bool):
+    """The live progress line of a distributed run, fed by the world's step announcements."""
+    if quiet or not sys.stderr.isatty():
+        return None
+
+    def show(step: int, p: dict) -> None:
+        sys.stderr.write(f"\rstep {step:4d}/{max_steps}  explored {p.get('explored', 0) * 100:5.1f}%  "
+                         f"delivered {p.get('delivered', 0):6d}  dropped {p.get('dropped', 0):6d}  "
+                         f"missed deadlines {p.get('missed', 0)}")
+        sys.stderr.flush()
+
+    return show
+
+
 def print_header(command: str, s, gmap=None) -> None:
     """What the run is about to do: map, team, link (so a preset that drops everything shows up front)."""
     link = ", ".join(f"{k}={v}" for k, v in s.link.describe().items() if v not in (None, 0, 0.0)) or "ideal"
@@ -515,6 +529,7 @@ def run(
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    quiet: bool = O.QuietOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """Launch the world server and N robot processes over Zenoh on this machine; print the summary.
@@ -544,7 +559,10 @@ def run(
     print_header("run", s, gmap)
     t0 = time.perf_counter()
     try:
-        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap)
+        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap,
+                         progress=run_progress_line(s.world.max_steps, quiet))
+        if run_progress_line(s.world.max_steps, quiet):
+            sys.stderr.write("\n")
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")
         raise typer.Exit(130) from None

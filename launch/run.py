@@ -132,7 +132,7 @@ def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, us
 
 
 def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
-           log=print, secure: bool = True, gmap=None) -> dict:
+           log=print, secure: bool = True, gmap=None, progress: Callable[[int, dict], None] | None = None) -> dict:
     """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
     loaded it already (the forked world inherits it instead of loading it again)."""
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
@@ -181,8 +181,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
               + f" (logs in {tmp})", file=sys.stderr, flush=True)
-        watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR))
-                   if (faults.kill or faults.stall) else None)
+        watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR), progress)
+                   if (faults.kill or faults.stall or progress) else None)
         t_end = time.monotonic() + timeout_s
         while world.poll() is None:
             if time.monotonic() > t_end:
@@ -274,8 +274,8 @@ class _FaultWatcher:
     """Follows the world's step announcements and injects kill / stall faults into robot processes."""
 
     def __init__(self, endpoint: str, robots: list[ForkedChild], faults: Faults, log,
-                 password: str | None) -> None:
-        self.robots, self.faults, self.log = robots, faults, log
+                 password: str | None, progress: Callable[[int, dict], None] | None = None) -> None:
+        self.robots, self.faults, self.log, self.progress = robots, faults, log, progress
         self._stack = contextlib.ExitStack()
         conf = client_auth(Z.make_config("client", connect=[endpoint]), OPERATOR if password else None, password)
         self.session = self._stack.enter_context(Z.open_session(conf))
@@ -284,16 +284,18 @@ class _FaultWatcher:
         self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)  # last: it may fire at once
 
     @staticmethod
-    def _parse(data: bytes) -> tuple[str, int] | None:
-        """The world's ``["step" | "done", STEP]``, or None for anything else (garbage, trailing
-        bytes, other shapes or types): a callback that raised would only print a traceback."""
+    def _parse(data: bytes) -> tuple[str, int, dict] | None:
+        """The world's ``["step" | "done", STEP]`` (a step may carry a third element, a progress
+        dict), or None for anything else (garbage, trailing bytes, other shapes or types): a
+        callback that raised would only print a traceback."""
         try:
             msg = msgpack.unpackb(data)
         except Exception:  # msgpack's ExtraData, FormatError, StackError, OutOfData, ...
             return None
-        if (isinstance(msg, list) and len(msg) == 2 and msg[0] in ("step", "done")
-                and isinstance(msg[1], int) and not isinstance(msg[1], bool)):
-            return msg[0], msg[1]
+        if (isinstance(msg, list) and len(msg) in (2, 3) and msg[0] in ("step", "done")
+                and isinstance(msg[1], int) and not isinstance(msg[1], bool)
+                and (len(msg) == 2 or isinstance(msg[2], dict))):
+            return msg[0], msg[1], (msg[2] if len(msg) == 3 else {})
         return None
 
     def _on_control(self, sample) -> None:
@@ -304,6 +306,8 @@ class _FaultWatcher:
                 self.log("fault injector: ignored a malformed message on the control key")
             return
         step = msg[1]
+        if self.progress is not None and msg[0] == "step" and msg[2]:
+            self.progress(step, msg[2])
         for i, at in self.faults.kill.items():
             if step >= at and ("kill", i) not in self.done:
                 self.done.add(("kill", i))

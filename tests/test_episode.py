@@ -125,3 +125,7 @@ def test_sim_progress_line_on_a_terminal_only():
     quiet = subprocess.run(["script", "-qec", " ".join(cmd + ["--quiet"]), "/dev/null"], capture_output=True, text=True,
                            timeout=60)
     assert quiet.returncode == 0 and "step    4/4" not in quiet.stdout
+    run = [sys.executable, "-m", "launch.cli", "run", "--generate", "2", "--robots", "2", "--max-steps", "4", "--planner",
+           "greedy"]
+    tty = subprocess.run(["script", "-qec", " ".join(run), "/dev/null"], capture_output=True, text=True, timeout=120)
+    assert tty.returncode == 0 and "step    4/4" in tty.stdout and "missed deadlines 0" in tty.stdout  # from the world

@@ -129,7 +129,10 @@ class WorldServer:
         acts = self.collect(actions, self._parse_action)
         rec, scans = self.core.move([acts.get(i) for i in range(self.n)])
         self.link_events = rec.channel_events
-        s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count]))
+        m = self.channel.summary()
+        s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count, {  # the step, and progress for the launcher
+            "explored": round(w.explored_rate, 4), "delivered": m["delivered"], "dropped": sum(m["dropped"].values()),
+            "missed": sum(self.missed)}]))
         if not w.done:
             self.send_scans(scans)
         self.log_step()
