@@ -97,6 +97,8 @@ def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
     traj = s["trajectories"][2]
     assert len(set(traj[6:])) <= 1  # the dead robot never moves again
     assert not [pid for pid in run_pids(r.stderr).values() if alive(pid)]
+    logs = next(l for l in r.stderr.splitlines() if l.startswith("processes:")).split("(logs in ")[1].rstrip(")")
+    assert not os.path.exists(logs)  # a run that succeeded leaves no temp folder (nor its password file) behind
 
 
 def test_stalled_robot_holds_then_resumes(tmp_path):
@@ -230,3 +232,37 @@ def test_a_crashing_robot_fails_the_run_with_its_error(tmp_path):
     assert time.monotonic() - t0 < 30  # not after the world's 60 s start-up timeout
     r = bw("run", "--robots", "2", "--generate", "1", "--checkpoint", str(bad), timeout=60)
     assert r.returncode == 2 and "not a bwexplore policy checkpoint" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_lost_robot_that_is_heard_again_rejoins():
+    """The world's liveliness bookkeeping with a real Zenoh session: robot 1's token vanishes (a
+    stall past the lease) and comes back; it rejoins where it stood, gets this step's scan, and the
+    outage is counted. (End to end: run --lease 1 --stall 1@2:3 on a paper map gave outages [0, 1, 0].)"""
+    from world.server import ServerConfig, WorldServer
+
+    port = Z.free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    srv = WorldServer(generate_dungeon(3), 2, WorldConfig(max_steps=10), LinkConfig(), 0, ServerConfig(listen=(ep,)),
+                      log=lambda m: None)
+    got = []
+    with Z.open_session(Z.make_config("router", listen=[ep])) as s, \
+         Z.open_session(Z.make_config("client", connect=[ep])) as robot1:
+        srv.session = s
+        robot1.declare_subscriber(Z.key_scan(1), lambda smp: got.append(smp.payload.to_bytes()))
+
+        def routed() -> bool:
+            s.put(Z.key_scan(1), b"probe")
+            return bool(got)
+        wait_for(routed, 10, "robot 1's subscription")
+        got.clear()
+        srv.events.put((1, False))
+        srv.check_liveliness()
+        assert not srv.world.alive[1] and not srv.channel.alive[1] and srv.lost == [1]
+        srv.events.put((1, True))
+        srv.check_liveliness()
+        assert srv.world.alive[1] and srv.channel.alive[1] and srv.lost == [] and srv.outages == [0, 1]
+        wait_for(lambda: any(g != b"probe" for g in got), 10, "the rejoined robot's scan")
+    from comms.schema import decode_scan
+
+    scan = decode_scan(next(g for g in got if g != b"probe"))
+    assert scan.robot == 1 and scan.step == 0 and scan.node == srv.world.nodes[1]
