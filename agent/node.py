@@ -32,6 +32,7 @@ class RobotProcessConfig:
     idle_timeout_s: float = 120.0
     recorder: object | None = None  # world.viz.RecorderConfig
     message_ablation: str | None = None
+    message_format: str = "f32"
     lease_ms: int | None = None  # the Zenoh lease (as the world's)
 
 
@@ -40,7 +41,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
     q: queue.Queue = queue.Queue()
     conf = client_auth(Z.make_config("client", connect=list(cfg.connect), lease_ms=cfg.lease_ms))  # credentials from the environment
     robot, n = cfg.robot, cfg.n_robots
-    planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation)  # a bad checkpoint fails here, before joining
+    planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation, cfg.message_format)  # a bad checkpoint fails here, before joining
     agent: RobotAgent | None = None
     rec = None
     if cfg.recorder is not None:

@@ -7,6 +7,7 @@ raises :class:`MessageError`; callers drop and count, never crash.
 
 from __future__ import annotations
 
+import struct
 import zlib
 from dataclasses import dataclass, field
 
@@ -24,9 +25,48 @@ KIND_GOAL = "goal"  # int32 goal node (frontier baseline)
 KIND_MAP = "map"  # belief, int8 per cell
 KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
 KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
-KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED)
+# the learned vector quantised, sent in the compact wire format (below): 64 x float16 (128 B), int8
+# with a per-message float16 scale (66 B), 4-bit with a float16 scale (34 B)
+KIND_F16, KIND_Q8, KIND_Q4 = "learned_f16", "learned_q8", "learned_q4"
+QUANTISED = {KIND_F16: 2 * LEARNED_DIM, KIND_Q8: 2 + LEARNED_DIM, KIND_Q4: 2 + LEARNED_DIM // 2}  # payload bytes
+MESSAGE_FORMATS = {"f32": KIND_LEARNED, "f16": KIND_F16, "q8": KIND_Q8, "q4": KIND_Q4}
+KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
 MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED)
-VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED)
+VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
+
+# Compact wire format of the quantised kinds, so a whole message fits one small radio frame (a q4
+# message is 45 B: one LoRa frame at its slowest data rates carries 51 B; q8, 77 B, fits its 222 B):
+#   magic 0xC1 (a byte msgpack never emits) | kind code | sender u8 | step u16 | node u16 | x, y f16 (m)
+COMPACT_MAGIC = 0xC1
+_COMPACT = struct.Struct("<BBBHHee")
+_COMPACT_CODES = {KIND_F16: 1, KIND_Q8: 2, KIND_Q4: 3}
+_COMPACT_KINDS = {v: k for k, v in _COMPACT_CODES.items()}
+
+
+def quantise(vec: np.ndarray, kind: str) -> bytes:
+    """The payload of a quantised kind: |error| <= scale / 2 per value (scale = max|v| / 127 or / 7)."""
+    v = np.asarray(vec, np.float32).ravel()
+    if kind == KIND_F16:
+        return v.astype("<f2").tobytes()
+    levels = 127 if kind == KIND_Q8 else 7
+    scale = np.float16(max(float(np.abs(v).max()) / levels, 6.2e-5))  # >= float16's smallest normal: never 0
+    q = np.clip(np.round(v / np.float32(scale)), -levels, levels).astype(np.int8)
+    if kind == KIND_Q8:
+        return scale.astype("<f2").tobytes() + q.tobytes()
+    nib = (q + 8).astype(np.uint8)  # 1..15
+    return scale.astype("<f2").tobytes() + (nib[0::2] | (nib[1::2] << 4)).astype(np.uint8).tobytes()
+
+
+def dequantise(payload: bytes, kind: str) -> np.ndarray:
+    if kind == KIND_F16:
+        return np.frombuffer(payload, "<f2").astype(np.float32)
+    scale = np.float32(np.frombuffer(payload[:2], "<f2")[0])
+    if kind == KIND_Q8:
+        return np.frombuffer(payload[2:], np.int8).astype(np.float32) * scale
+    b = np.frombuffer(payload[2:], np.uint8)
+    q = np.empty(2 * len(b), np.int8)
+    q[0::2], q[1::2] = (b & 0x0F).astype(np.int8) - 8, (b >> 4).astype(np.int8) - 8
+    return q.astype(np.float32) * scale
 
 
 class MessageError(ValueError):
@@ -42,11 +82,15 @@ class Payload:
     shape: tuple[int, int] = (0, 0)  # map payloads: (H, W)
 
     @classmethod
-    def vector(cls, vec: np.ndarray) -> "Payload":
+    def vector(cls, vec: np.ndarray, fmt: str = "f32") -> "Payload":
+        """The learned planner's 64-float message, as float32 or quantised (``fmt``: f32 f16 q8 q4)."""
         v = np.asarray(vec, dtype="<f4").ravel()
         if v.size != LEARNED_DIM:
             raise MessageError(f"learned message must be {LEARNED_DIM} floats, got {v.size}")
-        return cls(KIND_LEARNED, v.tobytes())
+        if fmt not in MESSAGE_FORMATS:
+            raise MessageError(f"message format must be one of {', '.join(MESSAGE_FORMATS)}, got {fmt!r}")
+        kind = MESSAGE_FORMATS[fmt]
+        return cls(kind, v.tobytes() if kind == KIND_LEARNED else quantise(v, kind))
 
     @classmethod
     def map(cls, belief: np.ndarray, compress: bool = False) -> "Payload":
@@ -81,6 +125,11 @@ class RobotMessage:
     def encode(self) -> bytes:
         if self.kind not in KINDS:
             raise MessageError(f"unknown payload kind {self.kind!r}")
+        if self.kind in _COMPACT_CODES:
+            if not (0 <= self.sender < 256 and 0 <= self.node < 65536):
+                raise MessageError("the compact format holds senders < 256 and nodes < 65536")
+            return _COMPACT.pack(COMPACT_MAGIC, _COMPACT_CODES[self.kind], self.sender, self.step & 0xFFFF, self.node,
+                                 self.x, self.y) + bytes(self.payload)
         return msgpack.packb(
             [SCHEMA_VERSION, "m", int(self.sender), int(self.step), float(self.x), float(self.y),
              int(self.node), self.kind, bytes(self.payload), list(self.shape)],
@@ -102,8 +151,11 @@ class RobotMessage:
         return cls.of(sender, step, x, y, node, Payload.map(belief, compress))
 
     def vector(self) -> np.ndarray:
+        """The 64 floats, whatever format they travelled in."""
         if self.kind not in VECTOR_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a learned vector")
+        if self.kind in QUANTISED:
+            return dequantise(self.payload, self.kind)
         return np.frombuffer(self.payload[:LEARNED_BYTES], dtype="<f4").astype(np.float32)
 
     def belief(self) -> np.ndarray:
@@ -130,6 +182,8 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     """Decode and validate; raises MessageError naming what was wrong."""
     if max_bytes is not None and len(data) > max_bytes:
         raise MessageError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte cap")
+    if data[:1] == bytes([COMPACT_MAGIC]):
+        return _decode_compact(data)
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several exception types on garbage
@@ -159,6 +213,24 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     if kind == KIND_MAP_LEARNED and len(payload) < LEARNED_BYTES:
         raise MessageError(f"map_learned payload must start with {LEARNED_BYTES} vector bytes")
     if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
+        raise MessageError("learned vector holds NaN or infinity")
+    return msg
+
+
+def _decode_compact(data: bytes) -> RobotMessage:
+    if len(data) < _COMPACT.size:
+        raise MessageError(f"compact message of {len(data)} bytes is shorter than its {_COMPACT.size}-byte header")
+    _, code, sender, step, node, x, y = _COMPACT.unpack_from(data)
+    kind = _COMPACT_KINDS.get(code)
+    if kind is None:
+        raise MessageError(f"unknown compact kind code {code}")
+    payload = bytes(data[_COMPACT.size:])
+    if len(payload) != QUANTISED[kind]:
+        raise MessageError(f"{kind} payload must be {QUANTISED[kind]} bytes, got {len(payload)}")
+    if not np.isfinite([x, y]).all():
+        raise MessageError("position must be finite numbers")
+    msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload)
+    if not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
     return msg
 

@@ -55,6 +55,7 @@ class BenchSpec:
     paper_maps: bool = False
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
     message_ablation: str | None = None  # learned planners: 'zero' / 'shuffle' the received vectors
+    message_format: str = "f32"  # learned planner: f32 / f16 / q8 / q4
 
     def tasks(self) -> list[tuple[int, str, str, int]]:
         return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
@@ -74,7 +75,8 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
     return {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
-            "message_ablation": spec.message_ablation if planner in LEARNED else None}
+            "message_ablation": spec.message_ablation if planner in LEARNED else None,
+            "message_format": spec.message_format if planner == "learned" else "f32"}
 
 
 def episode_key(settings: dict) -> str:
@@ -107,7 +109,8 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
 
     t0 = time.perf_counter()
     ablation = spec.message_ablation if planner in LEARNED else None
-    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint, ablation), cfg, on_step=count_compressed)
+    fmt = spec.message_format if planner == "learned" else "f32"
+    ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint, ablation, fmt), cfg, on_step=count_compressed)
     shares_map = ep.robots[0].planner.shares_map
     s = ep.run()
     wall = time.perf_counter() - t0
@@ -225,6 +228,7 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         T = np.mean([r["T_ms"] for r in rs])
         succ = np.mean([r["success"] for r in rs]) * 100
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED_NAMES else p
+        name += f" [{spec.message_format}]" if spec.message_format != "f32" and p == "learned" else ""
         half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
         lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "
                      f"{D.mean() + half:.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "

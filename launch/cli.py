@@ -63,7 +63,7 @@ def write_summary(summary: dict, path: Optional[Path]) -> None:
         raise UsageError(f"{path}: cannot write summary ({exc.strerror})") from None
 
 
-def message_fit_warning(planner: str, link, gmap) -> str | None:
+def message_fit_warning(planner: str, link, gmap, message_format: str = "f32") -> str | None:
     """A warning when the planner's messages cannot fit the link's per-message cap (every one of them
     would be dropped), computed from a real encoded message of that planner on this map."""
     if link.max_message_bytes is None:
@@ -73,12 +73,13 @@ def message_fit_warning(planner: str, link, gmap) -> str | None:
     from comms.schema import Payload, RobotMessage
 
     belief = np.zeros(gmap.shape, np.int8)
-    payload = {"learned": Payload.vector(np.zeros(64)), "learned-global": Payload.map_and_vector(belief, np.zeros(64)),
+    payload = {"learned": Payload.vector(np.zeros(64), message_format), "learned-global": Payload.map_and_vector(belief, np.zeros(64)),
                "mtsp": Payload.map(belief), "frontier": Payload.goal(0)}.get(planner, Payload())
     size = len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
     if size <= link.max_message_bytes:
         return None
-    return (f"{planner}'s messages are about {size} B but the link carries at most {link.max_message_bytes} B per "
+    fmt = f" ({message_format})" if planner == "learned" else ""
+    return (f"{planner}'s messages{fmt} are about {size} B but the link carries at most {link.max_message_bytes} B per "
             "message: every message will be dropped for size (the robots explore without hearing each other)")
 
 
@@ -141,9 +142,10 @@ def print_header(command: str, s, gmap=None) -> None:
     """What the run is about to do: map, team, link (so a preset that drops everything shows up front)."""
     link = ", ".join(f"{k}={v}" for k, v in s.link.describe().items() if v not in (None, 0, 0.0)) or "ideal"
     abl = f", message ablation {s.team.message_ablation}" if s.team.message_ablation else ""
+    abl += f", messages {s.team.message_format}" if s.team.message_format != "f32" else ""
     console.print(f"[bold]{command}[/]: map {s.map.name} | {s.team.robots} x {s.team.planner}{abl} | seed {s.seed} | "
                   f"theta {s.world.threshold}, max {s.world.max_steps} steps | link: {link}", highlight=False)
-    warn = message_fit_warning(s.team.planner, s.link, gmap) if gmap is not None else None
+    warn = message_fit_warning(s.team.planner, s.link, gmap, s.team.message_format) if gmap is not None else None
     if warn:
         err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
 
@@ -251,6 +253,7 @@ def sim(
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    message_format: str = O.MessageFormatOpt,
     quiet: bool = O.QuietOpt,
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
@@ -266,8 +269,8 @@ def sim(
         O.check_output(image, "--image")
     print_header("sim", s, gmap)
     t0 = time.perf_counter()
-    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails before the run
-    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation),
+    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format)  # a wrong combination fails before the run
+    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format),
                  EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
     recorder = None
     if rcfg is not None:
@@ -335,6 +338,7 @@ def bench(
     scenario: Optional[str] = O.ScenarioOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    message_format: str = O.MessageFormatOpt,
 ) -> None:
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume
     (an episode is reused only when every setting that made it matches)."""
@@ -365,16 +369,21 @@ def bench(
         raise UsageError("--generate must be >= 1")
     if message_ablation not in (None, "zero", "shuffle"):
         raise UsageError(f"--message-ablation must be zero or shuffle, got {message_ablation!r}")
+    if message_format not in ("f32", "f16", "q8", "q4"):
+        raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
+    if message_format != "f32" and ps != ["learned"] and "learned" not in ps:
+        raise UsageError("--message-format applies to the learned planner; add it to --planners")
     if link.max_message_bytes is not None:
         from world.maps import generate_dungeon, load_map
 
         first = generate_dungeon(int(names[0].split(":")[1])) if names[0].startswith("generated:") else load_map(names[0])
         for p in ps:
-            warn = message_fit_warning(p, link, first)
+            warn = message_fit_warning(p, link, first, message_format)
             if warn:
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
-                     checkpoint=str(checkpoint) if checkpoint else None, message_ablation=message_ablation)
+                     checkpoint=str(checkpoint) if checkpoint else None, message_ablation=message_ablation,
+                     message_format=message_format)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)
     print((out / "table.md").read_text())
@@ -476,6 +485,7 @@ def robot(
     recording_id: str = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run."),
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    message_format: str = O.MessageFormatOpt,
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
     shape and the lattice spec come from the world with the first scan."""
@@ -488,7 +498,7 @@ def robot(
     run_robot(RobotProcessConfig(id, robots, planner, seed, tuple(connect.split(",")),
                                  str(checkpoint) if checkpoint else None,
                                  recorder=O.recorder_config(record, viewer, recording_id),
-                                 message_ablation=message_ablation))
+                                 message_ablation=message_ablation, message_format=message_format))
 
 
 @app.command()
@@ -529,6 +539,7 @@ def run(
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
+    message_format: str = O.MessageFormatOpt,
     quiet: bool = O.QuietOpt,
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
@@ -542,7 +553,7 @@ def run(
     from launch.run import launch
 
     check_planner(s.team.planner, s.team.checkpoint, load=True)
-    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation)  # a wrong combination fails here
+    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format)  # a wrong combination fails here
     gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
     faults = _faults(kill, stall, s.team.robots)
     check_memory(s.team.planner, s.team.robots)

@@ -87,6 +87,9 @@ LeaseOpt = typer.Option(None, "--lease", help="Seconds of silence after which a 
                         "lease; default 10). A robot heard again rejoins where it stood, and the outage is counted.")
 McapOpt = typer.Option(None, "--mcap", help="Also write the run as MCAP with standard ROS 2 messages (maps, poses, paths, "
                        "graphs, radio links; see `bwexplore export --help`), converted from its Rerun recording.")
+MessageFormatOpt = typer.Option("f32", "--message-format", help="Learned planner: how its 64-float vector travels: f32 "
+                                "(297 B message), f16 (139 B), q8 (77 B: int8 + scale) or q4 (45 B: 4-bit + scale, one "
+                                "51-byte LoRa frame); quantised formats use a compact header.")
 QuietOpt = typer.Option(False, "--quiet", help="No live progress line (it is also off when stderr is not a terminal).")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 

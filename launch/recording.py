@@ -1,7 +1,12 @@
-"""Recording an in-process episode to Rerun, reading recordings back, and rendering videos."""
+"""Recording an in-process episode to Rerun, reading recordings back, and rendering videos.
+
+Rerun's command-line tool is always the binary bundled with the installed rerun-sdk
+(:data:`RERUN_BIN`), never a ``rerun`` found on PATH (another version, or a Python wrapper that
+does not forward signals to the real binary)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 from pathlib import Path
 
@@ -9,7 +14,17 @@ import cv2
 import numpy as np
 
 from agent.viz import log_robot
-from world.viz import Recorder, RecorderConfig, WorldViz, robot_colour
+from world.images import robot_colour
+from world.viz import Recorder, RecorderConfig, WorldViz
+
+
+def _bundled_rerun() -> Path:
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).resolve().parent / ("rerun.exe" if os.name == "nt" else "rerun")
+
+
+RERUN_BIN = _bundled_rerun()
 
 
 class EpisodeRecorder:
@@ -21,7 +36,11 @@ class EpisodeRecorder:
         w = episode.world
         self.wviz = WorldViz(self.rec, w.gmap.cell_size, w.n_robots)
         self.wviz.static(w.gmap.occupied, settings)
-        episode.on_step = lambda ep, rec: self.log(ep, ep.history[-1].channel_events)
+        hook = lambda ep, rec: self.log(ep, rec.channel_events)  # noqa: E731
+        if isinstance(episode.on_step, list):
+            episode.on_step.append(hook)
+        else:
+            episode.on_step = hook
         self.log(episode, [])
 
     def log(self, ep, events: list[dict]) -> None:
@@ -37,9 +56,7 @@ class EpisodeRecorder:
 
 
 def rerun_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    import os
-
-    return subprocess.run(["rerun", *args], capture_output=True, text=True, timeout=timeout,
+    return subprocess.run([str(RERUN_BIN), *args], capture_output=True, text=True, timeout=timeout,
                           env=os.environ | {"CI": os.environ.get("CI", "1")})
 
 
@@ -63,10 +80,13 @@ def read_columns(path: str | Path, entities: list[str], index: str = "step"):
         return ds.filter_contents(entities).reader(index=index).to_arrow_table()
 
 
-def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> int:
-    """Draw a recording's world view (map, explored area, trajectories, robots) to MP4 or GIF.
+def _image(cell, fmt) -> np.ndarray:
+    return np.frombuffer(bytes(cell[0]), np.uint8).reshape(fmt["height"], fmt["width"], -1)
 
-    Returns the number of frames (one per step)."""
+
+def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> int:
+    """Draw a recording's world view (map with the unexplored part dimmed, trajectories, robots)
+    to MP4 or GIF, in the viewer's colours. Returns the number of frames (one per step)."""
     table = read_columns(path, ["/world/**"])
     cols = table.column_names
     steps = table.column("step").to_pylist()
@@ -75,16 +95,26 @@ def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> i
     pos_col = next(c for c in cols if c.startswith("/world/robots:") and c.endswith(":positions"))
     first = next(v for v in table.column(map_col).to_pylist() if v)
     fmt = next(v for v in table.column(fmt_col).to_pylist() if v)[0]
-    h, w = fmt["height"], fmt["width"]
-    base = np.frombuffer(bytes(first[0]), np.uint8).reshape(h, w, -1)
-    base = np.repeat(base, 3, axis=2) if base.shape[2] == 1 else base.copy()
-    base = cv2.resize(base, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    base = _image(first, fmt)
+    base = np.repeat(base, 3, axis=2) if base.shape[2] == 1 else base[:, :, :3].copy()
+    mask_col = next((c for c in cols if c.startswith("/world/explored:SegmentationImage:buffer")), None)
+    mask_fmt = next((c for c in cols if c.startswith("/world/explored:SegmentationImage:format")), None)
+    masks = table.column(mask_col).to_pylist() if mask_col and mask_fmt else [None] * len(steps)
+    mfmts = table.column(mask_fmt).to_pylist() if mask_col and mask_fmt else [None] * len(steps)
+    from world.viz import UNEXPLORED
+
+    a = UNEXPLORED[3] / 255
+    dim = (base * (1 - a) + np.array(UNEXPLORED[:3]) * a).astype(np.uint8)
     positions = table.column(pos_col).to_pylist()
     n = max(len(p) for p in positions if p)
     trails: list[list[tuple[int, int]]] = [[] for _ in range(n)]
     frames = []
+    unexplored = np.ones(base.shape[:2], bool)  # nothing explored before the first mask
     for k, step in enumerate(steps):
-        img = base.copy()
+        if masks[k] and mfmts[k]:
+            unexplored = _image(masks[k], mfmts[k][0])[:, :, 0] > 0
+        img = np.where(unexplored[:, :, None], dim, base)
+        img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
         for i in range(n):
             if positions[k]:
                 x, y = positions[k][i]

@@ -177,6 +177,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
                                                      recorder=rec_cfg(i + 1),
                                                      message_ablation=s.team.message_ablation,
+                                                     message_format=s.team.message_format,
                                                      lease_ms=int(s.lease_s * 1000) if s.lease_s else None)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))

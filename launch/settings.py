@@ -46,6 +46,7 @@ class TeamSettings:
     planner: str = "greedy"
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
     message_ablation: str | None = None  # learned planners: 'zero' or 'shuffle' the received vectors
+    message_format: str = "f32"  # learned planner: f32, or quantised f16 / q8 / q4 (compact wire format)
 
 
 @dataclass(frozen=True)
@@ -68,7 +69,7 @@ class RunSettings:
     def describe(self) -> dict:
         """Flat, JSON-friendly view (recordings' settings document, run headers)."""
         return {"map": self.map.name, "planner": self.team.planner, "robots": self.team.robots, "seed": self.seed,
-                "message_ablation": self.team.message_ablation,
+                "message_ablation": self.team.message_ablation, "message_format": self.team.message_format,
                 "threshold": self.world.threshold, "max_steps": self.world.max_steps, **self.link.describe()}
 
 
@@ -187,11 +188,14 @@ def settings_from(p: dict) -> RunSettings:
         raise UsageError(f"--lease must be > 0 seconds, got {lease}")
     ck = p.get("checkpoint")
     ablation = p.get("message_ablation")
+    fmt = p.get("message_format") or "f32"
+    if fmt not in ("f32", "f16", "q8", "q4"):
+        raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {fmt!r}")
     if ablation not in (None, "zero", "shuffle"):
         raise UsageError(f"--message-ablation must be zero or shuffle, got {ablation!r}")
     return RunSettings(
         map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size")),
-        team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation),
+        team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation, fmt),
         world=WorldConfig(threshold=threshold, max_steps=max_steps),
         link=link_from(p),
         seed=p.get("seed", 0),

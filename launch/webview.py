@@ -13,8 +13,8 @@ the same kind of proxy.
 The binary runs in its own process group (session), and stopping it signals that whole group:
 SIGTERM, then SIGKILL if it lingers. (Stopping a ``rerun`` *Python wrapper* would leave the real
 binary running with its ports open: the wrapper does not forward signals.) On Linux the binary
-also gets SIGTERM if the launcher itself dies (``PR_SET_PDEATHSIG``), so even a SIGKILLed
-launcher leaves no viewer behind.
+is also killed when the launcher itself dies (``PR_SET_PDEATHSIG``, SIGKILL: a binary that has
+served data leaves a SIGTERM pending there), so even a SIGKILLed launcher leaves no viewer behind.
 
 Loopback only by default. ``--viewer-host 0.0.0.0`` (or an interface address) exposes the viewer
 and the recording to the network with no authentication; the launcher warns about it.
@@ -77,11 +77,19 @@ def _accepts(host: str, port: int) -> bool:
     return False
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    with contextlib.suppress(Exception):
+def _pdeathsig():
+    """A function for Popen's ``preexec_fn`` that has the child killed when this process dies
+    (Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``); None elsewhere. libc is looked up here, in the
+    parent: a forked child of a threaded process must not load libraries."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, 9)  # PR_SET_PDEATHSIG, SIGKILL
 
 
 class WebViewer:
@@ -145,7 +153,7 @@ class WebViewer:
         self._log_file = tempfile.NamedTemporaryFile(prefix="bwexplore-viewer-", suffix=".log", delete=False)
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=self._log_file, stderr=subprocess.STDOUT,
                                      start_new_session=True, env=os.environ | {"CI": os.environ.get("CI", "1")},
-                                     preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+                                     preexec_fn=_pdeathsig())
         t_end = time.monotonic() + timeout_s
         while not (_accepts(self._local_host, self.web_port) and _accepts(self._local_host, self.grpc_port)):
             if self.proc.poll() is not None or time.monotonic() > t_end:

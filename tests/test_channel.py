@@ -149,3 +149,42 @@ def test_a_preset_whose_cap_drops_the_planners_messages_is_warned_about_before_t
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "frontier", "--scenario", "lora-sf12",
                         "--generate", "2", "--robots", "2", "--max-steps", "3"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "warning" not in r.stderr  # a 4-byte goal fits a 51-byte LoRa frame
+
+
+@pytest.mark.parametrize("fmt,size", [("f32", 297), ("f16", 139), ("q8", 77), ("q4", 45)])
+def test_quantised_messages_wire_sizes_and_error_bounds(fmt, size):
+    from comms.schema import Payload, RobotMessage
+
+    rng = np.random.default_rng(1)
+    for scale in (1e-6, 0.3, 5.0):  # tiny vectors must not divide by a zero scale
+        v = (rng.normal(size=64) * scale).astype(np.float32)
+        data = RobotMessage.of(7, 300, 63.7, 12.25, 2047, Payload.vector(v, fmt)).encode()
+        # the whole message, header included (msgpack's f32 header varies by a few bytes with the integers)
+        assert len(data) == size if fmt != "f32" else abs(len(data) - size) <= 4
+        m = decode_message(data)
+        assert (m.sender, m.step, m.node) == (7, 300, 2047) and abs(m.x - 63.7) < 0.05 and abs(m.y - 12.25) < 0.05
+        err = np.abs(m.vector() - v).max()
+        bound = {"f32": 0.0, "f16": 1e-3 * np.abs(v).max() + 1e-7, "q8": np.abs(v).max() / 127 * 0.51 + 1e-4,
+                 "q4": np.abs(v).max() / 7 * 0.51 + 1e-4}[fmt]
+        assert err <= bound, (fmt, scale, err, bound)
+    assert len(data) <= (51 if fmt == "q4" else 222 if fmt in ("q8", "f16") else 301)  # LoRa frames: slowest / fastest
+
+
+def test_receivers_cope_with_mixed_message_formats():
+    """A team whose senders use different formats: the channel validates each, the learned planner
+    reads every vector the same way."""
+    from comms.schema import Payload, RobotMessage
+
+    v = np.linspace(-2, 2, 64).astype(np.float32)
+    ch = Channel(4, LinkConfig(max_message_bytes=200))
+    for i, fmt in enumerate(("f32", "f16", "q8", "q4")):
+        ch.send(i, RobotMessage.of(i, 0, 1.0, 2.0, 3, Payload.vector(v, fmt)).encode(), 0.0)
+    got = ch.advance(1.0)
+    heard = {d.message.kind: d.message.vector() for d in got[0]}
+    assert set(heard) == {"learned_f16", "learned_q8", "learned_q4"}  # f32 (297 B) is over the 200 B cap
+    assert ch.counters[0].dropped["size"] == 3
+    for kind, vec in heard.items():
+        assert np.abs(vec - v).max() < 0.2, kind
+    for bad in (bytes([0xC1, 9]) + bytes(20), bytes([0xC1, 2, 0, 0, 0]), bytes([0xC1, 2]) + bytes(9) + bytes(10)):
+        with pytest.raises(MessageError):
+            decode_message(bad)

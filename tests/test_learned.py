@@ -235,3 +235,23 @@ def test_gpu_training_script_runs_its_tiny_cpu_path(tmp_path):
     for f in ("best.pt", "metrics.csv", "curve.png", "policies/iter_000.pt"):
         assert (tmp_path / "gpu" / f).exists(), f
     load_policy(tmp_path / "gpu" / "best.pt")  # a policy the planner can load
+
+
+def test_q4_learned_run_fits_a_51_byte_frame(tmp_path):
+    """With --max-message-bytes 51 (one LoRa frame at its slowest data rate) a q4 learned team
+    delivers every message it sends (f32 would lose them all to the cap)."""
+    import json
+    import subprocess
+    import sys
+
+    out = {}
+    for fmt in ("q4", "f32"):
+        path = tmp_path / f"{fmt}.json"
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "learned", "--generate", "3",
+                            "--robots", "3", "--max-steps", "128", "--max-message-bytes", "51", "--message-format", fmt,
+                            "--summary-json", str(path)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[fmt] = json.loads(path.read_text())
+    q4 = out["q4"]["messages"]
+    assert q4["sent"] > 0 and q4["delivered"] == q4["sent"] and out["q4"]["success"]
+    assert out["f32"]["messages"]["delivered"] == 0 and out["f32"]["messages"]["dropped"]["size"] > 0

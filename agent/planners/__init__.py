@@ -60,7 +60,7 @@ LEARNED = ("learned", "learned-global")
 
 
 def make_planner(name: str, checkpoint: str | None = None, message_ablation: str | None = None,
-                 **options: object) -> Planner:
+                 message_format: str = "f32", **options: object) -> Planner:
     """A planner by name; ``checkpoint`` selects the policy of the learned planners (default: shipped),
     ``message_ablation`` ('zero' or 'shuffle') what they hear of their team mates' vectors."""
     if name not in REGISTRY:
@@ -71,6 +71,10 @@ def make_planner(name: str, checkpoint: str | None = None, message_ablation: str
         if name not in LEARNED:
             raise UnknownPlannerError(f"--message-ablation applies to the learned planners, not {name!r}")
         options["message_ablation"] = message_ablation
+    if message_format != "f32":
+        if name != "learned":
+            raise UnknownPlannerError(f"--message-format applies to the learned planner, not {name!r}")
+        options["message_format"] = message_format
     return REGISTRY[name](**options)
 
 

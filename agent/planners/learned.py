@@ -14,7 +14,7 @@ import torch
 
 from agent.networks import MESSAGE_DIM, GraphBatch, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT, CheckpointError
-from comms.schema import VECTOR_KINDS, Payload
+from comms.schema import MESSAGE_FORMATS, VECTOR_KINDS, Payload
 
 MESSAGE_ABLATIONS = (None, "zero", "shuffle")
 
@@ -54,12 +54,15 @@ class LearnedPlanner:
     composes_from_observation = True
 
     def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
-                 share_map: bool = False, message_ablation: str | None = None):
+                 share_map: bool = False, message_ablation: str | None = None, message_format: str = "f32"):
         if message_ablation not in MESSAGE_ABLATIONS:
             raise ValueError(f"message ablation must be one of {MESSAGE_ABLATIONS}, got {message_ablation!r}")
         self.net = net if net is not None else shared_policy(checkpoint)
         self.sample = sample
         self.message_ablation = message_ablation
+        if message_format not in MESSAGE_FORMATS:
+            raise ValueError(f"message format must be one of {', '.join(MESSAGE_FORMATS)}, got {message_format!r}")
+        self.message_format = message_format  # how the vector travels: f32, or quantised f16 / q8 / q4
         self.shares_map = share_map
         if share_map:
             self.name = "learned-global"
@@ -108,7 +111,7 @@ class LearnedPlanner:
         mu = self._cache[3][0].numpy()
         if self.shares_map:
             return Payload.map_and_vector(view.belief, mu)
-        return Payload.vector(mu)
+        return Payload.vector(mu, self.message_format)
 
     @torch.inference_mode()
     def decide(self, obs, inbox, view) -> int:
