@@ -73,21 +73,21 @@ class Episode:
         groups: dict = {}
         for i in alive:
             p = self.robots[i].planner
-            if getattr(p, "prepare_team", None) is not None and p.composes_from_observation:
+            if getattr(p, "prepare_team", None) is not None:
                 groups.setdefault(type(p), []).append(i)
         for cls, idx in groups.items():
             cls.prepare_team([self.robots[i].planner for i in idx], [self.robots[i].observe() for i in idx])
 
     def step(self, choose: Chooser | None = None) -> StepRecord:
         alive = self.core.alive_robots()
-        if self.batch_team:
-            self._prepare_team(alive)
         outgoing = {}
         for i in alive:
             msg = self.robots[i].compose()
             outgoing[i] = (msg.encode(), msg)
         delivered = self.core.deliver(outgoing)
         latest = {i: self.robots[i].receive([d.message for d in delivered.get(i, [])]) for i in alive}
+        if self.batch_team:
+            self._prepare_team(alive)  # builds each robot's observation (after receiving) and encodes them at once
         chosen = choose(self, {i: self.robots[i].observe() for i in alive}, latest) if choose else {}
         targets: list[int | None] = [None] * self.world.n_robots
         for i in alive:

@@ -1,13 +1,12 @@
 """One robot's whole decision state: belief, informative graph, what it knows of the others.
 
 The in-process episode and the distributed robot process both drive this class, in one order:
-``sense`` (pose + scan) -> ``compose`` -> ``receive`` (what the channel delivered) -> ``decide``.
-The step's observation is built once, on first use, and kept for the step. A planner whose
-message is computed from it (learned: the state vector) builds it at ``compose``, before
-receiving, so the message it sends and the observation its decision and training use are the
-same; what it hears this step enters the next step's observation. The others build it at
-``decide``, after receiving fresh team positions and shared maps. A robot sees only its own
-scans and its inbox.
+``sense`` (pose + scan) -> ``compose`` (from what it knows before this step's messages) ->
+``receive`` (what the channel delivered) -> ``decide``. The step's one observation is built at
+the decision, after receiving (fresh team positions, shared maps), and kept for the step. The
+learned planner's message is the state vector of its last decision, so one encoder pass per step
+serves the decision and the next message, and training recomputes a message from exactly the
+stored observation it came from. A robot sees only its own scans and its inbox.
 """
 
 from __future__ import annotations
@@ -82,8 +81,7 @@ class RobotAgent:
 
     def compose(self) -> RobotMessage:
         t0 = time.perf_counter()
-        obs = self.observe() if self.planner.composes_from_observation else None
-        payload = self.planner.compose(obs, self.view)
+        payload = self.planner.compose(self.view)
         x, y = self.node_xy[self.node]
         self.sent = RobotMessage.of(self.robot, self.step, float(x), float(y), self.node, payload)
         self.planning_time_s += time.perf_counter() - t0
@@ -92,8 +90,8 @@ class RobotAgent:
     # ------------------------------------------------------------ radio -> robot -> world
     def receive(self, inbox: list[RobotMessage]) -> list[RobotMessage]:
         """Take in delivered messages: team mates' positions and shared maps merged into the belief
-        (seen by this step's observation if it is not built yet, else by the next). Returns the
-        newest message per team mate, by sender."""
+        (this step's observation, built after this, sees them). Returns the newest message per
+        team mate, by sender."""
         latest: dict[int, RobotMessage] = {}
         for m in inbox:
             if m.sender == self.robot or not (0 <= m.sender < self.n_robots):

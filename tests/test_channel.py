@@ -145,7 +145,7 @@ def test_a_preset_whose_cap_drops_the_planners_messages_is_warned_about_before_t
     assert r.returncode == 0, r.stderr
     assert "warning" in r.stderr and "222 B" in r.stderr  # said before the run, with the cap
     s = json.loads(out.read_text())
-    assert s["messages"]["delivered"] == 0 and s["messages"]["dropped"]["size"] > 0  # what it warned of
+    assert s["messages"]["delivered"] == 2 and s["messages"]["dropped"]["size"] > 0  # all but step 0 (positions only)
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "frontier", "--scenario", "lora-sf12",
                         "--generate", "2", "--robots", "2", "--max-steps", "3"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "warning" not in r.stderr  # a 4-byte goal fits a 51-byte LoRa frame

@@ -106,8 +106,9 @@ def test_checkpoint_round_trip_and_planner(tmp_path, dungeon):
     ep = Episode(dungeon, lambda i: LearnedPlanner(back), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=5)))
     s = ep.run()
     one = len(RobotMessage.learned(0, 0, 0.0, 0.0, 0, np.zeros(64)).encode())
+    first = len(RobotMessage(0, 0, 0.0, 0.0, 0).encode())  # step 0: position only (no decision yet)
     assert s["steps"] == 5
-    assert all(abs(b - 5 * one) <= 5 * 8 for b in s["upload_bytes"])  # 256-byte vector + small header
+    assert all(abs(b - (4 * one + first)) <= 5 * 8 for b in s["upload_bytes"])  # 256-byte vector + small header
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"nope")
     from agent.planners import CheckpointError
@@ -168,29 +169,39 @@ def test_tiny_ray_rollout():
 
 
 def test_deployed_messages_equal_the_ones_training_recomputes(dungeon):
-    """The message a robot sends is computed from the very observation it decides on and that
-    imitation stores, so the learner's recomputed messages (team_logp) are the deployed ones; and
-    the encoder runs once per robot per step."""
+    """A robot's message is the state vector of its last decision, computed from the very
+    observation imitation stores for that decision, so the learner's recomputed messages
+    (team_logp encodes each sample's "msg" observations) are the deployed ones; and the encoder runs
+    once per robot per step, on the step's one observation (built after receiving)."""
+    from agent.training.imitation import ImitationConfig, rollout
+
     torch.manual_seed(0)
     net = PolicyNet(SMALL).eval()
     ep = Episode(dungeon, lambda i: LearnedPlanner(net), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=6)))
     steps = []
 
     def choose(ep, obs, latest):
-        # what imitation.rollout stores per team step, and what each robot put on the air
+        # what rollout stores per team step, and what each robot put on the air this step
+        sent = [decode_message(ep.robots[i].sent.encode()) for i in sorted(obs)]
         steps.append(([(obs[i].features, obs[i].neighbours.astype(np.int16), obs[i].current) for i in sorted(obs)],
-                      [decode_message(ep.robots[i].sent.encode()).vector() for i in sorted(obs)]))
+                      [m.vector() if m.kind == "learned" else None for m in sent]))
         return {}
 
     ep.run(choose=choose)
-    assert len(steps) == ep.world.step_count > 0
-    for stored, sent in steps:
+    assert len(steps) == ep.world.step_count > 1
+    assert steps[0][1] == [None] * 3  # before the first decision: positions only
+    for (stored, _), (_, sent) in zip(steps, steps[1:]):
         g = collate([(f, nb.astype(np.int64), c) for f, nb, c in stored])  # as team_logp batches them
         with torch.no_grad():
             _, mu = net.encode(g)
         assert np.allclose(mu.numpy(), np.stack(sent), atol=1e-5)
     assert [r.planner.encoder_passes for r in ep.robots] == [ep.world.step_count] * 3
     assert [r.observation_builds for r in ep.robots] == [ep.world.step_count] * 3
+    # and rollout stores, per sample, the observation each robot's message came from
+    samples, _ = rollout(net, ImitationConfig(robots=3, max_steps=5, net=SMALL.to_dict()), -3, 1, 0.0)
+    assert samples[0]["msg"] == [None] * 3
+    for a, b in zip(samples, samples[1:]):
+        assert all(np.array_equal(m[0], f) for m, f in zip(b["msg"], a["feats"]))
 
 
 def test_message_ablation_zeroes_or_swaps_what_the_receiver_hears():
@@ -254,4 +265,5 @@ def test_q4_learned_run_fits_a_51_byte_frame(tmp_path):
         out[fmt] = json.loads(path.read_text())
     q4 = out["q4"]["messages"]
     assert q4["sent"] > 0 and q4["delivered"] == q4["sent"] and out["q4"]["success"]
-    assert out["f32"]["messages"]["delivered"] == 0 and out["f32"]["messages"]["dropped"]["size"] > 0
+    f32 = out["f32"]["messages"]
+    assert f32["delivered"] == 3 * 2 and f32["dropped"]["size"] > 0  # only step 0's position-only messages fit

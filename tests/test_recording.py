@@ -6,7 +6,7 @@ import sys
 import cv2
 import pytest
 
-from tools.recording import read_columns, verify
+from launch.recording import read_columns, verify
 
 WORLD = ["/world/map", "/world/robots", "/world/trajectories", "/world/explored", "/world/explored_rate"]
 
@@ -39,8 +39,10 @@ def test_sim_recording_verifies_and_has_one_row_per_step(sim_recording):
     assert t.column("step").to_pylist() == list(range(summary["steps"] + 1))
     found = entities(t)
     for e in WORLD + ["/channel/links", "/channel/bytes", "/channel/drops", "/settings",
-                      "/robots/0/belief", "/robots/1/graph/nodes", "/robots/1/graph/edges", "/robots/0/frontiers"]:
+                      "/robots/0/belief", "/robots/1/graph/nodes", "/robots/1/graph/edges", "/robots/0/frontiers",
+                      "/channel/bytes/upload", "/channel/bytes/download", "/channel/drops/loss"]:  # the viewer's panels
         assert e in found, e
+    assert "/world/explored:SegmentationImage:buffer" in t.column_names  # the mask that dims the unexplored
     for e in ("/world/robots:Points2D:positions", "/world/explored_rate:Scalars:scalars",
               "/robots/0/graph/nodes:Points2D:positions", "/channel/bytes:Scalars:scalars"):
         assert all(v is not None for v in t.column(e).to_pylist()), e  # one entry per step
@@ -57,6 +59,14 @@ def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
     assert r.returncode == 0, r.stderr
     cap = cv2.VideoCapture(str(out))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == summary["steps"] + 1
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    bright = [int((f.min(axis=2) > 200).sum()) for f in (frames[0], frames[-1])]
+    assert bright[1] > 1.5 * bright[0], bright  # the unexplored part is dimmed: the explored area grows
     gif = tmp_path / "run.gif"
     assert bw("render", str(path), "--out", str(gif)).returncode == 0 and gif.stat().st_size > 1000
     bad = bw("render", str(tmp_path / "none.rrd"))

@@ -24,6 +24,7 @@ per cause), ``channel/links`` labels ``"S->T BYTES B OUTCOME"``.
 
 from __future__ import annotations
 
+import json
 import signal
 from dataclasses import dataclass
 
@@ -217,6 +218,8 @@ class WorldViz:
         self.rec.log("world/explored", rr.AnnotationContext([rr.AnnotationInfo(0, "explored", (0, 0, 0, 0)),
                                                              rr.AnnotationInfo(1, "unexplored", UNEXPLORED)]), static=True)
         self.rec.log("settings", rr.TextDocument(settings_table(settings), media_type="text/markdown"), static=True)
+        # the same settings, machine-readable (exports read this, not the table's formatted text)
+        self.rec.log("settings", rr.AnyValues(settings_json=json.dumps(settings, default=str)), static=True)
         cols = [robot_colour(i) for i in range(self.n)]
         for d in ("upload", "download"):
             self.rec.log(f"channel/bytes/{d}", rr.SeriesLines(names=[f"r{i}" for i in range(self.n)], colors=cols,

@@ -1,10 +1,12 @@
 """The planner interface: what every planner (greedy, frontier, mTSP, learned) implements.
 
 A decision step has two phases, because messages are published before decisions are taken:
-``compose`` turns the robot's observation into the payload of the message its robot broadcasts
-(the robot writes the header: sender, step, pose), and ``decide`` picks the next waypoint from
-the same observation and the messages the channel delivered. A planner sees its robot only
-through a read-only :class:`RobotView`.
+``compose`` returns the payload of the message its robot broadcasts (the robot writes the header:
+sender, step, pose) from what the robot knows before this step's messages arrive, and ``decide``
+picks the next waypoint from the step's one observation (built after receiving: fresh team
+positions, merged maps) and the delivered messages. A planner whose message depends on its
+observation (learned: the state vector) sends what its last decision computed. A planner sees
+its robot only through a read-only :class:`RobotView`.
 """
 
 from __future__ import annotations
@@ -48,15 +50,10 @@ class RobotView:
 class Planner(Protocol):
     name: str
     shares_map: bool  # True when the message payload is the belief map (map-sharing planners)
-    # True when the message is computed from the observation (the learned planner's state vector):
-    # the step's observation is then built before receiving, and the decision uses that same one.
-    # Otherwise it is built at the decision, after receiving (fresh team positions, merged maps),
-    # and ``compose`` gets None. Either way: one observation per robot per step.
-    composes_from_observation: bool
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None: ...
 
-    def compose(self, obs: "Observation | None", view: RobotView) -> Payload: ...
+    def compose(self, view: RobotView) -> Payload: ...
 
     def decide(self, obs: "Observation", inbox: list[RobotMessage], view: RobotView) -> int:
         """Return the lattice node id of the next waypoint (one of ``obs.action_nodes()``)."""

@@ -16,7 +16,6 @@ from comms.schema import KIND_GOAL, Payload
 class FrontierPlanner:
     name = "frontier"
     shares_map = False
-    composes_from_observation = False
 
     def __init__(self, penalty_radius_m: float = 16.0, penalty_m: float = 30.0):
         self.penalty_radius_m = penalty_radius_m
@@ -27,7 +26,7 @@ class FrontierPlanner:
         self.goal = -1  # lattice node id of the current goal
         self.others_goals: dict[int, int] = {}
 
-    def compose(self, obs, view) -> Payload:
+    def compose(self, view) -> Payload:
         return Payload.goal(self.goal)
 
     def decide(self, obs, inbox, view) -> int:

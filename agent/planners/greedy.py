@@ -13,12 +13,11 @@ class GreedyPlanner:
 
     name = "greedy"
     shares_map = False
-    composes_from_observation = False
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None:
         self.robot = robot
 
-    def compose(self, obs, view) -> Payload:
+    def compose(self, view) -> Payload:
         return Payload()  # position only (the header)
 
     def decide(self, obs, inbox, view) -> int:

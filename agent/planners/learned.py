@@ -51,7 +51,6 @@ def shared_policy(path: str | Path | None = None) -> PolicyNet:
 class LearnedPlanner:
     name = "learned"
     shares_map = False
-    composes_from_observation = True
 
     def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
                  share_map: bool = False, message_ablation: str | None = None, message_format: str = "f32"):
@@ -71,6 +70,7 @@ class LearnedPlanner:
         self.robot = robot
         self.rng = np.random.default_rng(seed)
         self._cache = None
+        self._last_mu: np.ndarray | None = None  # the state vector of the last decision: the next message
         self.ablation_rng = np.random.default_rng(seed + 1)  # its own stream: sampling stays as without ablation
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
 
@@ -104,20 +104,24 @@ class LearnedPlanner:
         self.encoder_passes += 1
         return mu
 
-    def compose(self, obs, view) -> Payload:
-        """The message is the current node's 64-float state vector of this step's observation."""
-        if self._cache is None or self._cache[0] is not obs:
-            self._encode(obs)
-        mu = self._cache[3][0].numpy()
+    def compose(self, view) -> Payload:
+        """The message is the 64-float state vector of the robot's last decision (the current node's
+        state on the observation it decided on, one step ago; the header carries its position now).
+        So the step's one observation is built after receiving, with team mates' fresh positions,
+        and one encoder pass serves both that decision and the next message. Before the first
+        decision there is no state: the message is the position (and the map, for learned-global)."""
+        if self._last_mu is None:
+            return Payload.map(view.belief) if self.shares_map else Payload()
         if self.shares_map:
-            return Payload.map_and_vector(view.belief, mu)
-        return Payload.vector(mu, self.message_format)
+            return Payload.map_and_vector(view.belief, self._last_mu)
+        return Payload.vector(self._last_mu, self.message_format)
 
     @torch.inference_mode()
     def decide(self, obs, inbox, view) -> int:
         if self._cache is None or self._cache[0] is not obs:
             self._encode(obs)  # decide without compose (e.g. a caller that drives decide alone)
         _, g, h, mu = self._cache
+        self._last_mu = mu[0].numpy().copy()
         vecs = np.array([m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot],
                         np.float32).reshape(-1, MESSAGE_DIM)
         vecs = self._ablate(vecs)

@@ -153,7 +153,6 @@ def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], max_viewpoin
 class MTSPPlanner:
     name = "mtsp"
     shares_map = True
-    composes_from_observation = False
 
     def __init__(self, compress: bool = False, max_viewpoints: int = 40, time_limit_s: float = 1.0):
         self.compress = compress
@@ -165,7 +164,7 @@ class MTSPPlanner:
         self.last_routes: list[list[int]] = []
         self.last_viewpoints: list[int] = []
 
-    def compose(self, obs, view) -> Payload:
+    def compose(self, view) -> Payload:
         return Payload.map(view.belief, compress=self.compress)
 
     def decide(self, obs, inbox, view) -> int:

@@ -69,44 +69,25 @@ def _map_for(cfg: ImitationConfig, k: int):
     return generate_dungeon(k)
 
 
-class _ExpertDriven:
-    """The planner of a robot the expert drives (behaviour-cloning rollouts): a position message,
-    composed like the learned planner's, so stored observations are the ones deployment builds."""
-
-    name = "expert-driven"
-    shares_map = False
-    composes_from_observation = True
-
-    def reset(self, robot: int, n_robots: int, seed: int) -> None:
-        pass
-
-    def compose(self, obs, view):
-        from comms.schema import Payload
-
-        return Payload()
-
-    def decide(self, obs, inbox, view) -> int:
-        raise RuntimeError("an expert-driven robot decides only through the expert")
-
-
 def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: int, beta: float,
             label: bool = True, n_robots: int | None = None) -> tuple[list[dict], dict]:
     """One episode. With probability beta per step the expert's action is executed, else the
     student's (a sampled action). Returns (team-step samples, episode summary)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.expert import TeamExpert
+    from agent.planners.greedy import GreedyPlanner
     from agent.planners.learned import LearnedPlanner
     from world.world import WorldConfig
 
     gmap = _map_for(cfg, map_index)
     rng = np.random.default_rng(seed)
-    # without a student the expert drives; the robots' planners only compose position messages,
-    # but from the observation a learned robot would see (built before receiving)
-    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: _ExpertDriven())
+    # without a student the expert drives and the robots' planners only send positions
+    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: GreedyPlanner())
     n = n_robots or cfg.robots
     ep = Episode(gmap, factory, EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m) if label else None
     samples: list[dict] = []
+    prev: dict[int, tuple] = {}
 
     def choose(ep, obs, latest) -> dict[int, int]:
         """Record the step (the observations the messages were computed from, the expert's labels)
@@ -122,7 +103,11 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
         samples.append({"feats": [obs[i].features for i in alive],
                         "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
                         "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive],
-                        "intent": intent})
+                        "intent": intent,
+                        # what each robot's message this step was computed from: its last decision's
+                        # observation (None before its first decision: it sent no vector)
+                        "msg": [prev.get(i) for i in alive]})
+        prev.update({i: (obs[i].features, obs[i].neighbours.astype(np.int16), obs[i].current) for i in alive})
         if net is not None and rng.random() >= beta:
             return {}
         return {i: int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]]) for i in alive}
@@ -154,23 +139,32 @@ class RolloutWorker:
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
               rng: np.random.Generator | None, with_mu: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
-    mates' freshly computed messages (each link kept with probability ``keep_p``; None = all
-    kept, 0 = all lost), and the expert labels."""
-    items, team_ids, labels = [], [], []
+    mates' messages recomputed from the observations they were computed from in deployment (each
+    sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
+    all lost), and the expert labels. Gradients flow through the messages into the senders."""
+    items, team_ids, labels, msg_items, has_msg = [], [], [], [], []
     for t, s in enumerate(teams):
-        for f, nb, c, y in zip(s["feats"], s["neigh"], s["current"], s["label"]):
+        msgs = s.get("msg") or [(f, nb, c) for f, nb, c in zip(s["feats"], s["neigh"], s["current"])]  # old data
+        for f, nb, c, y, m in zip(s["feats"], s["neigh"], s["current"], s["label"], msgs):
             items.append((f, nb.astype(np.int64), c))
             team_ids.append(t)
             labels.append(y)
+            has_msg.append(m is not None)
+            if m is not None:
+                msg_items.append((m[0], m[1].astype(np.int64), m[2]))
     dev = next(net.parameters()).device
     g = collate(items).to(dev)
     h, mu = net.encode(g)
     b = len(items)
-    keep = None
+    sent = torch.zeros(b, mu.shape[1], device=dev)
+    has = torch.tensor(has_msg, device=dev)
+    if msg_items:
+        sent[has] = net.encode(collate(msg_items).to(dev))[1]
+    keep = has[None, :].expand(b, b).clone()  # a robot before its first decision sent no vector
     if keep_p is not None and keep_p < 1:
-        keep = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
-        keep = keep.to(dev)
-    rec, mask = team_messages(mu.detach() if detach else mu, torch.tensor(team_ids, device=dev), keep)
+        drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
+        keep &= drop.to(dev)
+    rec, mask = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep)
     logp = net.decide(g, h, mu, rec, mask)
     y = torch.tensor(labels, device=dev)
     if with_mu:

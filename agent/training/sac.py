@@ -121,11 +121,14 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
         step.update(student=s_items, truth=t_items, action=actions, alive=sorted(obs))
         return targets
 
+    prev_student: list | None = None  # what this step's messages were computed from (last decisions)
     while not ep.done:
         rec = ep.step(choose)
         rew = reward.after_move(w, rec)
         pending = {"student": step["student"], "truth": step["truth"], "action": step["action"],
-                   "reward": [float(rew[i]) for i in step["alive"]], "done": bool(w.done)}
+                   "reward": [float(rew[i]) for i in step["alive"]], "done": bool(w.done),
+                   "msg_student": prev_student}
+        prev_student = step["student"]
     if pending is not None:
         pending["next_student"], pending["next_truth"] = pending["student"], pending["truth"]
         out.append(pending)
@@ -200,47 +203,57 @@ class SACLearner:
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
 
     def _batch(self, teams: list[dict], which: str):
-        s_items, t_items, team = [], [], []
+        """Student graphs, critic graphs, team ids, and the observations each robot's received
+        message was computed from (deployment: the sender's previous decision; None: no vector)."""
+        s_items, t_items, team, msgs = [], [], [], []
         for k, tr in enumerate(teams):
             key_s, key_t = ("student", "truth") if which == "now" else ("next_student", "next_truth")
-            for s, t in zip(tr[key_s], tr[key_t]):
+            sent = (tr.get("msg_student") if "msg_student" in tr else tr["student"]) if which == "now" else tr["student"]
+            for j, (s, t) in enumerate(zip(tr[key_s], tr[key_t])):
                 s_items.append((s[0], s[1].astype(np.int64), s[2]))
                 t_items.append(t)
                 team.append(k)
+                m = sent[j] if sent is not None and j < len(sent) else None
+                msgs.append(None if m is None else (m[0], m[1].astype(np.int64), m[2]))
         g = collate(s_items)
-        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team)
+        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team), msgs
 
-    def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool) -> torch.Tensor:
+    def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool, msgs: list) -> torch.Tensor:
         h, mu = self.actor.encode(g)
-        rec, mask = team_messages(mu.detach() if detach else mu, team)
+        has = torch.tensor([m is not None for m in msgs])
+        sent = torch.zeros_like(mu)
+        if has.any():
+            sent[has] = self.actor.encode(collate([m for m in msgs if m is not None]))[1]
+        keep = has[None, :].expand(len(msgs), len(msgs))
+        rec, mask = team_messages(sent.detach() if detach else sent, team, keep)
         return self.actor.decide(g, h, mu, rec, mask)
 
     def _critic_terms(self, teams: list[dict]):
         """Q(s, a) of both critics and the soft Bellman target y (no gradient through y)."""
-        g, gt, team = self._batch(teams, "now")
-        g2, gt2, team2 = self._batch(teams, "next")
+        g, gt, team, msgs = self._batch(teams, "now")
+        g2, gt2, team2, msgs2 = self._batch(teams, "next")
         a = torch.tensor([x for tr in teams for x in tr["action"]])
         r = torch.tensor([x for tr in teams for x in tr["reward"]], dtype=torch.float32)
         d = torch.tensor([float(tr["done"]) for tr in teams for _ in tr["action"]])
         with torch.no_grad():
             alpha = self.log_alpha.exp()
-            logp2 = self._policy(g2, team2, True)
+            logp2 = self._policy(g2, team2, True, msgs2)
             qt = torch.min(self.q1_t(gt2), self.q2_t(gt2))
             v2 = (logp2.exp() * (qt - alpha * torch.nan_to_num(logp2, neginf=0.0))).sum(-1)
             y = r + self.cfg.gamma * (1 - d) * v2
         q1 = self.q1(gt).gather(1, a[:, None]).squeeze(1)
         q2 = self.q2(gt).gather(1, a[:, None]).squeeze(1)
-        return q1, q2, y, (g, gt, team)
+        return q1, q2, y, (g, gt, team, msgs)
 
     def update(self, teams: list[dict]) -> dict:
         cfg = self.cfg
-        q1, q2, y, (g, gt, team) = self._critic_terms(teams)
+        q1, q2, y, (g, gt, team, msgs) = self._critic_terms(teams)
         loss_q = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         self.opt_q.zero_grad()
         loss_q.backward()
         self.opt_q.step()
         alpha = self.log_alpha.exp().detach()
-        logp = self._policy(g, team, cfg.detach_messages)
+        logp = self._policy(g, team, cfg.detach_messages, msgs)
         p = logp.exp()
         with torch.no_grad():
             qmin = torch.min(self.q1(gt), self.q2(gt))
