@@ -31,6 +31,7 @@ The run's settings go into an MCAP metadata record ``bwexplore``.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import struct
@@ -408,8 +409,12 @@ def export_mcap(rrd: Path, out: Path, *, compression: str = "zstd", cell_size_m:
         if cs is None:
             raise RecordingError(f"{rrd}: the recording does not hold the map's resolution (recorded by an older "
                                  "bwexplore); record it again or give the cell size in metres")
-        text = _col(static, "/settings:TextDocument:text")
-        settings = _settings(text[0].values[0].as_py() if text is not None and text[0].is_valid else "")
+        raw = _col(static, "/settings:settings_json")
+        if raw is not None and raw[0].is_valid:  # the run's settings as logged (JSON), else the older bullet list
+            settings = {k: str(v) for k, v in json.loads(raw[0].values[0].as_py()).items()}
+        else:
+            text = _col(static, "/settings:TextDocument:text")
+            settings = _settings(text[0].values[0].as_py() if text is not None and text[0].is_valid else "")
         names = _col(static, "/channel/drops:SeriesLines:names")
         if names is not None and names[0].is_valid:
             causes = [str(c) for c in names[0].values.to_pylist()]
