@@ -84,6 +84,21 @@ def _image(cell, fmt) -> np.ndarray:
     return np.frombuffer(bytes(cell[0]), np.uint8).reshape(fmt["height"], fmt["width"], -1)
 
 
+def _legend(img: np.ndarray, n: int, dim_colour: tuple) -> None:
+    """A legend in the bottom-left corner: each robot's colour, and what the dimmed area means."""
+    h = img.shape[0]
+    rows = [(tuple(int(t) for t in robot_colour(i)), f"robot {i}") for i in range(n)] + [(None, "dimmed: unexplored")]
+    y0 = h - 10 - 18 * len(rows)
+    cv2.rectangle(img, (4, y0 - 6), (190, h - 4), (255, 255, 255), -1)
+    for k, (col, text) in enumerate(rows):
+        y = y0 + 18 * k + 8
+        if col is not None:
+            cv2.circle(img, (16, y - 4), 6, col, -1, cv2.LINE_AA)
+        else:
+            cv2.rectangle(img, (10, y - 10), (22, y + 2), (110, 110, 110), -1)
+        cv2.putText(img, text, (30, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA)
+
+
 def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> int:
     """Draw a recording's world view (map with the unexplored part dimmed, trajectories, robots)
     to MP4 or GIF, in the viewer's colours. Returns the number of frames (one per step)."""
@@ -125,6 +140,7 @@ def render(path: str | Path, out: str | Path, fps: int = 8, scale: int = 3) -> i
             if trails[i]:
                 cv2.circle(img, trails[i][-1], 3 * scale, col, -1, cv2.LINE_AA)
         cv2.putText(img, f"step {step}", (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (200, 30, 30), 2, cv2.LINE_AA)
+        _legend(img, n, tuple(int(c) for c in dim[0, 0]) if dim.size else (90, 90, 90))
         frames.append(img)
     out = Path(out)
     if out.suffix.lower() == ".gif":
