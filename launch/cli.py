@@ -206,6 +206,9 @@ def print_summary(summary: dict) -> None:
                   f"{summary['download_bytes'][i]:,}", "-" if drops[i] is None else str(drops[i]),
                   f"{summary['planning_time_s_per_robot'][i] * 1e3:.2f}", str(missed[i]))
     console.print(t)
+    if summary["steps"] == 0 and summary["success"]:
+        console.print(f"[yellow]warning:[/] the {summary['robots']} robots' first scans already cover theta: start "
+                      "positions spread over most of this map (too many robots for its start area); use fewer robots")
     if any(summary.get("outages") or []):
         console.print(f"outages (lost, then rejoined) per robot: {summary['outages']}")
     if any(missed):
