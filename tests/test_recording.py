@@ -92,3 +92,20 @@ def test_distributed_recording_merges_all_processes_and_survives_a_kill(tmp_path
 def test_bad_record_path_is_a_clear_error():
     r = bw("sim", "--record", "out.txt", timeout=60)
     assert r.returncode == 2 and ".rrd" in r.stderr
+
+
+def test_run_record_works_without_the_venv_on_path(tmp_path):
+    """The Rerun CLI used to merge and verify is the binary bundled with rerun-sdk, not one found on
+    PATH: `.venv/bin/bwexplore run --record` works without an activated venv."""
+    import os
+    from pathlib import Path
+
+    exe = Path(sys.executable).with_name("bwexplore")
+    if not exe.exists():
+        pytest.skip("no bwexplore console script next to this interpreter")
+    out = tmp_path / "r.rrd"
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PATH")} | {"PATH": "/usr/bin:/bin"}
+    r = subprocess.run([str(exe), "run", "--robots", "2", "--planner", "greedy", "--generate", "1", "--max-steps", "3",
+                        "--record", str(out)], capture_output=True, text=True, timeout=180, env=env)
+    assert r.returncode == 0, r.stderr[-1500:]
+    assert out.exists() and verify(out)[0]
