@@ -3,10 +3,10 @@ and SAC rollouts and the benchmarks all drive (the world server runs the same wo
 from ``world.core`` with robots behind Zenoh).
 
 One decision step (see ``world.core`` for the world's side and ``agent.robot`` for the robot's):
-  1. every live robot composes its message from this step's observation (built once, here);
+  1. every live robot composes its message (from what it knew before this step's messages);
   2. the channel carries the messages (link model, simulated time), each decoded once;
-  3. robots receive, then decide on the same observation -- or a ``choose`` hook decides for them
-     (an expert, a DAgger mix, a PettingZoo user's actions);
+  3. robots receive, build the step's one observation, and decide on it -- or a ``choose`` hook
+     decides for them (an expert, a DAgger mix, a PettingZoo user's actions);
   4. the world moves robots; every live robot senses at its new node; ``on_step`` hooks run.
 """
 
