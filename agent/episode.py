@@ -91,7 +91,7 @@ class Episode:
         chosen = choose(self, {i: self.robots[i].observe() for i in alive}, latest) if choose else {}
         targets: list[int | None] = [None] * self.world.n_robots
         for i in alive:
-            targets[i] = int(chosen[i]) if i in chosen else self.robots[i].decide(latest[i])
+            targets[i] = self.robots[i].follow(chosen[i]) if i in chosen else self.robots[i].decide(latest[i])
         rec, scans = self.core.move(targets)
         self._sense(scans)
         self.history.append(rec)

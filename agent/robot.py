@@ -18,7 +18,7 @@ import numpy as np
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
 from agent.planners.base import Planner, RobotView
-from comms.schema import MAP_KINDS, RobotMessage
+from comms.schema import MAP_KINDS, MessageError, RobotMessage
 from world.lattice import Lattice, LatticeSpec
 from world.sensing import Scan
 
@@ -103,7 +103,11 @@ class RobotAgent:
                 self.others[s] = m.node
                 self.visited[m.node] = True
             if m.kind in MAP_KINDS:
-                self.graph.update(self.belief.grid, self.belief.merge(m.belief()))
+                try:
+                    shared = m.belief()
+                except (MessageError, ValueError):
+                    continue  # a map that does not fit this robot's map: its position still counts
+                self.graph.update(self.belief.grid, self.belief.merge(shared))
         return [latest[s] for s in sorted(latest)]
 
     def decide(self, latest: list[RobotMessage]) -> int:
@@ -113,6 +117,15 @@ class RobotAgent:
         self.planning_time_s += time.perf_counter() - t0
         self.decisions += 1
         return target
+
+    def follow(self, target: int) -> int:
+        """Someone else chose this step's waypoint (an expert, a PettingZoo user): the planner still
+        sees the step's observation, so what it sends next (the learned planner's last state vector)
+        is what it would send had it decided."""
+        note = getattr(self.planner, "note_observation", None)
+        if note is not None:
+            note(self.observe())
+        return int(target)
 
     def mean_planning_time_s(self) -> float:
         return self.planning_time_s / max(self.decisions, 1)

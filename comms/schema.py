@@ -128,6 +128,8 @@ class RobotMessage:
         if self.kind in _COMPACT_CODES:
             if not (0 <= self.sender < 256 and 0 <= self.node < 65536):
                 raise MessageError("the compact format holds senders < 256 and nodes < 65536")
+            if not (abs(self.x) <= 65504 and abs(self.y) <= 65504):
+                raise MessageError("the compact format holds positions within +-65504 m")
             return _COMPACT.pack(COMPACT_MAGIC, _COMPACT_CODES[self.kind], self.sender, self.step & 0xFFFF, self.node,
                                  self.x, self.y) + bytes(self.payload)
         return msgpack.packb(
@@ -179,7 +181,10 @@ class RobotMessage:
 
 
 def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
-    """Decode and validate; raises MessageError naming what was wrong."""
+    """Decode and validate; raises MessageError naming what was wrong (and nothing else)."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MessageError(f"a message is bytes, got {type(data).__name__}")
+    data = bytes(data)
     if max_bytes is not None and len(data) > max_bytes:
         raise MessageError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte cap")
     if data[:1] == bytes([COMPACT_MAGIC]):
@@ -209,11 +214,25 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
         raise MessageError(f"goal payload must be 4 bytes, got {len(payload)}")
     if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(s, int) and s >= 0 for s in shape)):
         raise MessageError("shape must be two non-negative integers")
+    if kind in QUANTISED:
+        raise MessageError(f"{kind} travels in the compact format only")
     msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload, (shape[0], shape[1]))
     if kind == KIND_MAP_LEARNED and len(payload) < LEARNED_BYTES:
         raise MessageError(f"map_learned payload must start with {LEARNED_BYTES} vector bytes")
     if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
+    if kind in MAP_KINDS:
+        h, w = shape
+        if kind == KIND_MAP_Z:
+            try:
+                d = zlib.decompressobj()
+                raw = d.decompress(payload, h * w + 1)  # never more than the map can hold
+            except zlib.error as exc:
+                raise MessageError(f"map_z payload does not decompress: {exc}") from None
+        else:
+            raw = payload[LEARNED_BYTES:] if kind == KIND_MAP_LEARNED else payload
+        if len(raw) != h * w:
+            raise MessageError(f"map payload of {len(raw)} bytes does not match shape {shape}")
     return msg
 
 
@@ -303,6 +322,7 @@ def decode_inbox(data: bytes) -> tuple[int, list[bytes]]:
         ver, tag, step, msgs = msgpack.unpackb(data, raw=False)
     except Exception as exc:
         raise MessageError(f"malformed inbox: {exc}") from None
-    if ver != SCHEMA_VERSION or tag != "i":
+    if ver != SCHEMA_VERSION or tag != "i" or not isinstance(step, int) or not isinstance(msgs, list) \
+            or not all(isinstance(m, bytes) for m in msgs):
         raise MessageError("malformed inbox")
     return step, msgs

@@ -164,9 +164,12 @@ def mcap_recording(record: Optional[Path], mcap: Optional[Path]) -> tuple[Option
     check_mcap_output(mcap)
     if record is not None:
         return record, None
+    import atexit
+    import shutil
     import tempfile
 
     tmp = Path(tempfile.mkdtemp(prefix="bwexplore-mcap-"))
+    atexit.register(shutil.rmtree, tmp, True)  # also when the run fails: nothing left behind
     return tmp / "run.rrd", tmp
 
 

@@ -170,6 +170,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
 
     old_term = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _interrupt)
+    watcher = None
     try:
         world = group.start(lambda: serve_world(s, [endpoint], None, users_file, rec_cfg(0), summary_path, gmap),
                             "bwexplore world", tmp / "world.log")
@@ -193,8 +194,6 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                     raise RuntimeError(f"robot {i} crashed (exit {p.returncode}): {_last_line(tmp / f'robot{i}.log')} "
                                        f"(logs in {tmp})")
             time.sleep(0.05)
-        if watcher:
-            watcher.close()
         if world.returncode != 0 or not summary_path.exists():
             raise RuntimeError(f"world server failed (exit {world.returncode}): {_last_line(tmp / 'world.log')} "
                                f"(logs in {tmp})")
@@ -208,10 +207,12 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         if record:
             note = salvage_recording(parts, record)
             if isinstance(exc, (RuntimeError, TimeoutError)):
-                raise type(exc)(f"{exc}; {note}") from None
+                raise RuntimeError(f"{exc}; {note}") from None
             print(note, file=sys.stderr, flush=True)
         raise
     finally:
+        if watcher is not None:
+            watcher.close()  # its session and any pending --stall resume
         group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
         signal.signal(signal.SIGTERM, old_term)
         if users_file is not None:
@@ -219,10 +220,16 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     if record:
         from launch.recording import merge, verify
 
-        merge([p for p in parts if p.exists()], record)
-        ok, msg = verify(record)
-        if not ok:
-            raise RuntimeError(f"{record}: merged recording does not verify: {msg[-300:]} (logs in {tmp})")
+        try:
+            merge([p for p in parts if p.exists()], record)
+            ok, msg = verify(record)
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            ok, msg = False, str(exc)
+        if not ok:  # a part cut off (a killed robot) spoils the plain merge: keep the parts that verify
+            note = salvage_recording(parts, record)
+            if not note.startswith("partial recording written"):
+                raise RuntimeError(f"{record}: {note} (merge: {msg[-200:]}; logs in {tmp})")
+            summary["recording_note"] = note
         summary["recording"] = str(record)
     if workdir is None:  # a run that succeeded leaves nothing behind; a failed one keeps its logs (path in the error)
         shutil.rmtree(tmp, ignore_errors=True)
@@ -281,6 +288,7 @@ class _FaultWatcher:
         conf = client_auth(Z.make_config("client", connect=[endpoint]), OPERATOR if password else None, password)
         self.session = self._stack.enter_context(Z.open_session(conf))
         self.done: set[tuple[str, int]] = set()
+        self.timers: list[threading.Timer] = []
         self._warned = False
         self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)  # last: it may fire at once
 
@@ -317,9 +325,16 @@ class _FaultWatcher:
             if step >= at and ("stall", i) not in self.done:
                 self.done.add(("stall", i))
                 _signal_group(self.robots[i].pid, signal.SIGSTOP)
-                threading.Timer(secs, _signal_group, (self.robots[i].pid, signal.SIGCONT)).start()
+                timer = threading.Timer(secs, _signal_group, (self.robots[i].pid, signal.SIGCONT))
+                timer.daemon = True  # never keeps the launcher alive
+                self.timers.append(timer)
+                timer.start()
 
     def close(self) -> None:
+        for t in self.timers:  # a stalled robot is resumed (and then stopped with the group), never left frozen
+            if t.is_alive():
+                t.cancel()
+                t.function(*t.args)
         self.sub.undeclare()
         self._stack.close()
 

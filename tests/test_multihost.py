@@ -231,7 +231,7 @@ def test_fault_injector_ignores_malformed_control_messages():
         w = object.__new__(_FaultWatcher)  # the callback alone: no session needed
         logged: list[str] = []
         w.robots, w.faults, w.log, w.done, w._warned = [victim], Faults(kill={0: 3}), logged.append, set(), False
-        w.progress = None
+        w.progress, w.timers = None, []
         step1 = msgpack.packb(["step", 1])
         for data in (step1 + b"\x00", step1 + step1, b"\xc1", b"", b"\x92", msgpack.packb(5), msgpack.packb(["step"]),
                      msgpack.packb(["step", "x"]), msgpack.packb(["step", True]), msgpack.packb({"step": 3}),

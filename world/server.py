@@ -226,7 +226,7 @@ class WorldServer:
         message of an earlier step (a stalled robot catching up) is stale and ignored."""
         try:
             msg = decode_message(data)
-        except MessageError:
+        except Exception:  # MessageError, and a second guard: no robot's bytes may crash the world
             msg = None
         if msg is None or msg.sender != i:
             self.channel.send(i, data, self.world.clock_s)

@@ -117,6 +117,13 @@ class LearnedPlanner:
         return Payload.vector(self._last_mu, self.message_format)
 
     @torch.inference_mode()
+    def note_observation(self, obs) -> None:
+        """The step's waypoint was chosen for this robot: keep the state vector for the next message."""
+        if self._cache is None or self._cache[0] is not obs:
+            self._encode(obs)
+        self._last_mu = self._cache[3][0].numpy().copy()
+
+    @torch.inference_mode()
     def decide(self, obs, inbox, view) -> int:
         if self._cache is None or self._cache[0] is not obs:
             self._encode(obs)  # decide without compose (e.g. a caller that drives decide alone)

@@ -118,17 +118,19 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
         if pending is not None:  # the previous transition's next state is this state
             pending["next_student"], pending["next_truth"] = s_items, t_items
             out.append(pending)
-        step.update(student=s_items, truth=t_items, action=actions, alive=sorted(obs))
+        step.update(student=s_items, truth=t_items, action=actions, alive=sorted(obs),
+                    by_robot=dict(zip(sorted(obs), s_items)))
         return targets
 
-    prev_student: list | None = None  # what this step's messages were computed from (last decisions)
+    prev_student: dict | None = None  # robot -> what this step's message was computed from (last decision)
     while not ep.done:
         rec = ep.step(choose)
         rew = reward.after_move(w, rec)
         pending = {"student": step["student"], "truth": step["truth"], "action": step["action"],
                    "reward": [float(rew[i]) for i in step["alive"]], "done": bool(w.done),
-                   "msg_student": prev_student}
-        prev_student = step["student"]
+                   # per robot (in this step's order): the observation its message came from, or None
+                   "msg_student": [prev_student.get(i) for i in step["alive"]] if prev_student else None}
+        prev_student = step["by_robot"]
     if pending is not None:
         pending["next_student"], pending["next_truth"] = pending["student"], pending["truth"]
         out.append(pending)
