@@ -188,3 +188,25 @@ def test_receivers_cope_with_mixed_message_formats():
     for bad in (bytes([0xC1, 9]) + bytes(20), bytes([0xC1, 2, 0, 0, 0]), bytes([0xC1, 2]) + bytes(9) + bytes(10)):
         with pytest.raises(MessageError):
             decode_message(bad)
+
+
+def test_hostile_bytes_raise_only_message_errors():
+    """No input makes decoding raise anything but MessageError (the world and robots drop and count)."""
+    import zlib
+
+    import msgpack
+
+    from comms.schema import decode_inbox
+
+    head = [2, "m", 1, 0, 0.0, 0.0, 0]
+    bad = [msgpack.packb(head + ["learned_q8", b"", [0, 0]]), msgpack.packb(head + ["learned_f16", b"abc", [0, 0]]),
+           msgpack.packb(head + ["map_z", b"garbage", [2, 2]]), msgpack.packb(head + ["map", b"abc", [2, 2]]),
+           msgpack.packb(head + ["map_z", zlib.compress(bytes(10_000)), [2, 2]]), 5, None, b"\xc1", b"\xc1\x07" + bytes(20)]
+    for data in bad:
+        with pytest.raises(MessageError):
+            decode_message(data)
+    for data in (msgpack.packb([2, "i", 0, [1, 2]]), msgpack.packb([2, "i", "x", []]), b"\x00"):
+        with pytest.raises(MessageError):
+            decode_inbox(data)
+    ok = decode_message(msgpack.packb(head + ["map_z", zlib.compress(bytes(4)), [2, 2]]))
+    assert ok.belief().shape == (2, 2)
