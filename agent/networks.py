@@ -214,6 +214,18 @@ class QNet(_GraphStateNet):
         return q.masked_fill(~g.slot_mask, 0.0)
 
 
+def sent_vectors(net: "PolicyNet", sources: list[tuple | None], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """For training: each robot's message recomputed from the observation deployment computed it
+    from (its previous decision; None: it sent no vector yet). Returns the vectors (B, 64) and the
+    (B, B) receiver x sender mask of who sent one (for ``team_messages``' ``keep``)."""
+    b = len(sources)
+    has = torch.tensor([m is not None for m in sources], device=device)
+    sent = torch.zeros(b, MESSAGE_DIM, device=device)
+    if has.any():
+        sent[has] = net.encode(collate([m for m in sources if m is not None]).to(device))[1]
+    return sent, has[None, :].expand(b, b).clone()
+
+
 def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """For a batch of robots grouped into teams (``team`` (B,) long, equal id = same team step),
     the messages each robot receives from its team mates: (B, M, 64) and mask (B, M), M = max team

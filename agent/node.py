@@ -36,6 +36,15 @@ class RobotProcessConfig:
     lease_ms: int | None = None  # the Zenoh lease (as the world's)
 
 
+def _decoded(data: bytes):
+    """A delivered message, or None for bytes that do not decode (the channel validated what it
+    delivered; a robot never crashes on bytes)."""
+    try:
+        return decode_message(data)
+    except MessageError:
+        return None
+
+
 def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
     """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made."""
     q: queue.Queue = queue.Queue()
@@ -81,12 +90,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                     s.put(Z.key_outbox(robot), agent.compose().encode())
                 elif tag == "inbox" and agent is not None:
                     step, raw = decode_inbox(data)
-                    msgs = []
-                    for b in raw:
-                        try:
-                            msgs.append(decode_message(b))
-                        except MessageError:
-                            pass  # the channel validated what it delivered; a robot never crashes on bytes
+                    msgs = [m for m in map(_decoded, raw) if m is not None]
                     target = agent.decide(agent.receive(msgs))
                     s.put(Z.key_action(robot), encode_action(robot, step, target, agent.mean_planning_time_s()))
             except MessageError as exc:

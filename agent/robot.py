@@ -18,7 +18,7 @@ import numpy as np
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
 from agent.planners.base import Planner, RobotView
-from comms.schema import MAP_KINDS, MessageError, RobotMessage
+from comms.schema import MAP_KINDS, RobotMessage
 from world.lattice import Lattice, LatticeSpec
 from world.sensing import Scan
 
@@ -104,10 +104,10 @@ class RobotAgent:
                 self.visited[m.node] = True
             if m.kind in MAP_KINDS:
                 try:
-                    shared = m.belief()
-                except (MessageError, ValueError):
-                    continue  # a map that does not fit this robot's map: its position still counts
-                self.graph.update(self.belief.grid, self.belief.merge(shared))
+                    bbox = self.belief.merge(m.belief())
+                except ValueError:  # a map of another shape than this robot's: its position still counts
+                    continue
+                self.graph.update(self.belief.grid, bbox)
         return [latest[s] for s in sorted(latest)]
 
     def decide(self, latest: list[RobotMessage]) -> int:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from agent.planners import LEARNED
 from comms.link import LinkConfig
 
 # DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
@@ -33,7 +34,6 @@ PAPER = {
     ("learned", 4): {"D": (205.7, 64.6), "UV": 5.7, "DV": 17.2},
     ("learned", 8): {"D": (168.9, 84.5), "UV": 4.5, "DV": 32.0},
 }
-LEARNED_NAMES = ("learned", "learned-global")  # (agent.planners.LEARNED, without importing torch-side code)
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
               "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines"]
@@ -70,8 +70,6 @@ def checkpoint_hash(path: str | None) -> str:
 
 def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: int, ck_hash: str | None) -> dict:
     """Every setting that decides an episode's numbers (its identity for resuming)."""
-    from agent.planners import LEARNED
-
     return {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
@@ -89,7 +87,7 @@ def episode_key(settings: dict) -> str:
 def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dict:
     """One episode; the record holds the worst robot's numbers (the paper's convention)."""
     from agent.episode import Episode, EpisodeConfig
-    from agent.planners import LEARNED, make_planner
+    from agent.planners import make_planner
     from comms.schema import MAP_KINDS, Payload, RobotMessage
     from world.maps import generate_dungeon, load_map
     from world.world import WorldConfig
@@ -141,24 +139,26 @@ def _worker(args: tuple) -> tuple[str, dict]:
     return str(path), rec
 
 
+def _read_record(path: Path) -> dict | None:
+    """A finished episode's record, or None when there is none or it is damaged (then it runs again)."""
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
 def run_bench(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = True) -> list[dict]:
     ep_dir = out / "episodes"
     ep_dir.mkdir(parents=True, exist_ok=True)
     todo, records = [], []
-    from agent.planners import LEARNED
-
     ck_hash = checkpoint_hash(spec.checkpoint) if any(p in LEARNED for p in spec.planners) else None
     for k, m, p, n in spec.tasks():
         settings = episode_settings(spec, k, m, p, n, ck_hash)
         path = ep_dir / f"{episode_key(settings)}.json"
-        if path.exists():
-            try:
-                rec = json.loads(path.read_text())
-                if rec.get("settings") == settings:
-                    records.append(rec)
-                    continue
-            except json.JSONDecodeError:
-                pass  # damaged record (or settings that do not match): run it again
+        rec = _read_record(path)
+        if rec is not None and rec.get("settings") == settings:
+            records.append(rec)
+            continue
         todo.append((spec, k, m, p, n, path, settings))
     bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo)
     if workers <= 1:
@@ -227,7 +227,7 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         pb = f"{paper['UV']} / {paper['DV']}" if paper else "-"
         T = np.mean([r["T_ms"] for r in rs])
         succ = np.mean([r["success"] for r in rs]) * 100
-        name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED_NAMES else p
+        name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED else p
         name += f" [{spec.message_format}]" if spec.message_format != "f32" and p == "learned" else ""
         half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
         lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "

@@ -65,17 +65,12 @@ def write_summary(summary: dict, path: Optional[Path]) -> None:
 
 def message_fit_warning(planner: str, link, gmap, message_format: str = "f32") -> str | None:
     """A warning when the planner's messages cannot fit the link's per-message cap (every one of them
-    would be dropped), computed from a real encoded message of that planner on this map."""
+    would be dropped), from a real encoded message of that planner on this map."""
     if link.max_message_bytes is None:
         return None
-    import numpy as np
+    from agent.planners import message_bytes
 
-    from comms.schema import Payload, RobotMessage
-
-    belief = np.zeros(gmap.shape, np.int8)
-    payload = {"learned": Payload.vector(np.zeros(64), message_format), "learned-global": Payload.map_and_vector(belief, np.zeros(64)),
-               "mtsp": Payload.map(belief), "frontier": Payload.goal(0)}.get(planner, Payload())
-    size = len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
+    size = message_bytes(planner, gmap.shape, message_format)
     if size <= link.max_message_bytes:
         return None
     fmt = f" ({message_format})" if planner == "learned" else ""
@@ -108,24 +103,9 @@ def check_memory(planner: str, robots: int) -> None:
         err_console.print(f"[yellow]warning:[/] {robots} robot processes need ~{need:,} MB of the {avail:,} MB available")
 
 
-def progress_line(ep, quiet: bool):
-    """A live one-line progress report on a terminal (step, explored, messages, drops); nothing
-    when quiet or when stderr is not a terminal (logs, pipes, CI)."""
-    if quiet or not sys.stderr.isatty():
-        return None
-
-    def show(step: int) -> None:
-        m = ep.channel.summary()
-        end = "\n" if ep.done else ""
-        sys.stderr.write(f"\rstep {step:4d}/{ep.world.config.max_steps}  explored {ep.world.explored_rate * 100:5.1f}%  "
-                         f"delivered {m['delivered']:6d}  dropped {sum(m['dropped'].values()):6d}  missed deadlines 0{end}")
-        sys.stderr.flush()
-
-    return show
-
-
-def run_progress_line(max_steps: int, quiet: bool):
-    """The live progress line of a distributed run, fed by the world's step announcements."""
+def progress_line(max_steps: int, quiet: bool):
+    """A live one-line progress report on a terminal, ``show(step, world.core.progress(...))``;
+    None when quiet or when stderr is not a terminal (logs, pipes, CI)."""
     if quiet or not sys.stderr.isatty():
         return None
 
@@ -266,8 +246,10 @@ def sim(
     s = settings_from(locals())
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import check_planner, make_planner
+    from world.core import progress
 
-    check_planner(s.team.planner, s.team.checkpoint)
+    check_planner(s.team.planner, s.team.checkpoint, message_ablation=s.team.message_ablation,
+                  message_format=s.team.message_format)
     gmap = s.map.load()
     record, tmp_rrd = mcap_recording(record, mcap)
     rcfg = O.recorder_config(record, viewer)
@@ -275,7 +257,6 @@ def sim(
         O.check_output(image, "--image")
     print_header("sim", s, gmap)
     t0 = time.perf_counter()
-    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format)  # a wrong combination fails before the run
     ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format),
                  EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
     recorder = None
@@ -284,7 +265,10 @@ def sim(
 
         recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", **s.describe()})
     try:
-        summary = ep.run(progress=progress_line(ep, quiet))
+        line = progress_line(s.world.max_steps, quiet)
+        summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)
+        if line:
+            sys.stderr.write("\n")
     finally:
         if recorder is not None:
             recorder.close()
@@ -348,7 +332,7 @@ def bench(
 ) -> None:
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume
     (an episode is reused only when every setting that made it matches)."""
-    from agent.planners import check_planner, planner_names
+    from agent.planners import check_options, check_planner, planner_names
     from launch.bench import BenchError, BenchSpec, list_maps, run_bench
 
     if (maps is None) == (generate is None):
@@ -373,12 +357,9 @@ def bench(
         raise UsageError(str(exc)) from None
     if not names:
         raise UsageError("--generate must be >= 1")
-    if message_ablation not in (None, "zero", "shuffle"):
-        raise UsageError(f"--message-ablation must be zero or shuffle, got {message_ablation!r}")
-    if message_format not in ("f32", "f16", "q8", "q4"):
-        raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
-    if message_format != "f32" and ps != ["learned"] and "learned" not in ps:
-        raise UsageError("--message-format applies to the learned planner; add it to --planners")
+    if message_ablation is not None or message_format != "f32":  # they apply to the learned planners of the list
+        check_options(next((p for p in ("learned", "learned-global") if p in ps), ps[0]), message_ablation,
+                      message_format)
     if link.max_message_bytes is not None:
         from world.maps import generate_dungeon, load_map
 
@@ -554,12 +535,12 @@ def run(
     By default every process gets its own credentials and the world's router lets robot i publish
     only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
     s = settings_from(locals())
-    from agent.planners import check_planner, make_planner
+    from agent.planners import check_planner
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch
 
-    check_planner(s.team.planner, s.team.checkpoint, load=True)
-    make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format)  # a wrong combination fails here
+    check_planner(s.team.planner, s.team.checkpoint, load=True, message_ablation=s.team.message_ablation,
+                  message_format=s.team.message_format)
     gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
     faults = _faults(kill, stall, s.team.robots)
     check_memory(s.team.planner, s.team.robots)
@@ -576,9 +557,9 @@ def run(
     print_header("run", s, gmap)
     t0 = time.perf_counter()
     try:
-        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap,
-                         progress=run_progress_line(s.world.max_steps, quiet))
-        if run_progress_line(s.world.max_steps, quiet):
+        line = progress_line(s.world.max_steps, quiet)
+        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap, progress=line)
+        if line:
             sys.stderr.write("\n")
     except KeyboardInterrupt:
         err_console.print("interrupted: all processes stopped")

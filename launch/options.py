@@ -93,10 +93,4 @@ MessageFormatOpt = typer.Option("f32", "--message-format", help="Learned planner
 QuietOpt = typer.Option(False, "--quiet", help="No live progress line (it is also off when stderr is not a terminal).")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 
-def _recording_error():
-    from launch.ros2_export import RecordingError  # (the exporter imports mcap lazily)
-
-    return RecordingError
-
-
-USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, _recording_error())
+USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)

@@ -39,14 +39,16 @@ from pathlib import Path
 
 import numpy as np
 
+from launch.settings import UsageError
+
 FRAME = "map"
 COMPRESSIONS = ("zstd", "lz4", "none")  # chunk compression; zstd: the smallest files
 CHUNK_SIZE = 4 * 1024 * 1024  # bigger chunks: successive grids compress against each other
 STEP_WINDOW = 128  # steps of robot data (beliefs) read from the recording at a time (bounded memory)
 
 
-class RecordingError(ValueError):
-    """The input is not a bwexplore recording (or lacks what the export needs)."""
+class RecordingError(UsageError):
+    """The input is not a bwexplore recording (or lacks what the export needs): a user error."""
 
 
 # --- message definitions (ros2msg text; field layouts of ROS 2 Humble / Jazzy) ---------------------

@@ -188,11 +188,7 @@ def settings_from(p: dict) -> RunSettings:
         raise UsageError(f"--lease must be > 0 seconds, got {lease}")
     ck = p.get("checkpoint")
     ablation = p.get("message_ablation")
-    fmt = p.get("message_format") or "f32"
-    if fmt not in ("f32", "f16", "q8", "q4"):
-        raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {fmt!r}")
-    if ablation not in (None, "zero", "shuffle"):
-        raise UsageError(f"--message-ablation must be zero or shuffle, got {ablation!r}")
+    fmt = p.get("message_format") or "f32"  # (values and combinations: agent.planners.check_options)
     return RunSettings(
         map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size")),
         team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation, fmt),

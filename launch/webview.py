@@ -218,10 +218,9 @@ class WebViewer:
         old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
         t_end = None if seconds is None else time.monotonic() + seconds
         try:
-            while self.running and (t_end is None or time.monotonic() < t_end):
-                time.sleep(0.1)
-        except KeyboardInterrupt:
-            pass
+            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C ends the lingering, not the program
+                while self.running and (t_end is None or time.monotonic() < t_end):
+                    time.sleep(0.1)
         finally:
             for s, h in old.items():
                 signal.signal(s, h)

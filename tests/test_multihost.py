@@ -6,6 +6,7 @@ and the fault injector's tolerance of malformed control messages.
 The namespaces' addresses (10.231.7.0/30) exist only inside them; nothing is sent anywhere else.
 """
 
+import contextlib
 import json
 import os
 import shutil
@@ -105,10 +106,8 @@ class Procs:
 
 
 def _group(pid: int, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(pid, sig)
-    except ProcessLookupError:
-        pass
 
 
 def _tcp(pid: int) -> list[tuple[str, str, str]]:

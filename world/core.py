@@ -116,6 +116,13 @@ class WorldStep:
         return self.world.done
 
 
+def progress(core: WorldStep, missed_deadlines: int = 0) -> dict:
+    """The few numbers a live progress line shows (the world server sends them with each step)."""
+    m = core.channel.summary()
+    return {"explored": round(core.world.explored_rate, 4), "delivered": m["delivered"],
+            "dropped": sum(m["dropped"].values()), "missed": missed_deadlines}
+
+
 def summarize(core: WorldStep, planning_time_s_per_robot: list[float], **extra: object) -> dict:
     """The one run summary: world metrics, traffic per robot, trajectories, the link settings."""
     w, ch = core.world, core.channel

@@ -33,7 +33,7 @@ from comms import zenoh_io as Z
 from comms.link import LinkConfig
 from comms.security import secure_router
 from comms.schema import MessageError, decode_action, decode_message, encode_inbox, encode_scan
-from world.core import WorldStep, summarize
+from world.core import WorldStep, progress, summarize
 from world.maps import GridMap
 from world.world import World, WorldConfig
 
@@ -129,10 +129,8 @@ class WorldServer:
         acts = self.collect(actions, self._parse_action)
         rec, scans = self.core.move([acts.get(i) for i in range(self.n)])
         self.link_events = rec.channel_events
-        m = self.channel.summary()
-        s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count, {  # the step, and progress for the launcher
-            "explored": round(w.explored_rate, 4), "delivered": m["delivered"], "dropped": sum(m["dropped"].values()),
-            "missed": sum(self.missed)}]))
+        # the step, and its progress for the launcher's live line
+        s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count, progress(self.core, sum(self.missed))]))
         if not w.done:
             self.send_scans(scans)
         self.log_step()
@@ -226,7 +224,7 @@ class WorldServer:
         message of an earlier step (a stalled robot catching up) is stale and ignored."""
         try:
             msg = decode_message(data)
-        except Exception:  # MessageError, and a second guard: no robot's bytes may crash the world
+        except MessageError:  # decode_message raises nothing else, whatever the bytes
             msg = None
         if msg is None or msg.sender != i:
             self.channel.send(i, data, self.world.clock_s)

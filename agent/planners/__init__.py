@@ -57,32 +57,59 @@ class CheckpointError(ValueError):
 
 
 LEARNED = ("learned", "learned-global")
+MESSAGE_ABLATIONS = ("zero", "shuffle")  # what learned receivers hear of team mates' vectors
+MESSAGE_FORMATS = ("f32", "f16", "q8", "q4")  # how the learned planner's vector travels (comms.schema)
+
+
+def check_options(name: str, message_ablation: str | None = None, message_format: str = "f32") -> None:
+    """The one check of a planner's name and of the options only the learned planners take."""
+    if name not in REGISTRY:
+        raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
+    if message_ablation is not None:
+        if message_ablation not in MESSAGE_ABLATIONS:
+            raise UnknownPlannerError(f"--message-ablation must be zero or shuffle, got {message_ablation!r}")
+        if name not in LEARNED:
+            raise UnknownPlannerError(f"--message-ablation applies to the learned planners, not {name!r}")
+    if message_format not in MESSAGE_FORMATS:
+        raise UnknownPlannerError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
+    if message_format != "f32" and name != "learned":
+        raise UnknownPlannerError(f"--message-format applies to the learned planner, not {name!r}")
 
 
 def make_planner(name: str, checkpoint: str | None = None, message_ablation: str | None = None,
                  message_format: str = "f32", **options: object) -> Planner:
     """A planner by name; ``checkpoint`` selects the policy of the learned planners (default: shipped),
     ``message_ablation`` ('zero' or 'shuffle') what they hear of their team mates' vectors."""
-    if name not in REGISTRY:
-        raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
+    check_options(name, message_ablation, message_format)
     if name in LEARNED and checkpoint is not None:
         options["checkpoint"] = checkpoint
     if message_ablation is not None:
-        if name not in LEARNED:
-            raise UnknownPlannerError(f"--message-ablation applies to the learned planners, not {name!r}")
         options["message_ablation"] = message_ablation
     if message_format != "f32":
-        if name != "learned":
-            raise UnknownPlannerError(f"--message-format applies to the learned planner, not {name!r}")
         options["message_format"] = message_format
     return REGISTRY[name](**options)
 
 
-def check_planner(name: str, checkpoint: str | None = None, load: bool = False) -> None:
-    """Fail early, with a clear message, on an unknown name or a missing policy checkpoint; with
-    ``load``, also load the policy (a corrupt file fails here, not inside N robot processes)."""
-    if name not in REGISTRY:
-        raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
+def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "f32") -> int:
+    """The size of a planner's typical encoded message on a map of ``map_shape`` (header included):
+    what a link's per-message cap is checked against before a run."""
+    import numpy as np
+
+    from comms.schema import Payload, RobotMessage
+
+    belief = np.zeros(map_shape, np.int8)
+    payload = {"learned": lambda: Payload.vector(np.zeros(64), message_format),
+               "learned-global": lambda: Payload.map_and_vector(belief, np.zeros(64)),
+               "mtsp": lambda: Payload.map(belief), "frontier": lambda: Payload.goal(0)}.get(name, Payload)()
+    return len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
+
+
+def check_planner(name: str, checkpoint: str | None = None, load: bool = False, message_ablation: str | None = None,
+                  message_format: str = "f32") -> None:
+    """Fail early, with a clear message, on an unknown name, a wrong option or a missing policy
+    checkpoint; with ``load``, also load the policy (a corrupt file fails here, not inside N robot
+    processes)."""
+    check_options(name, message_ablation, message_format)
     if name in LEARNED:
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not path.exists():

@@ -13,10 +13,9 @@ import numpy as np
 import torch
 
 from agent.networks import MESSAGE_DIM, GraphBatch, PolicyNet, collate, obs_item
-from agent.planners import DEFAULT_CHECKPOINT, CheckpointError
-from comms.schema import MESSAGE_FORMATS, VECTOR_KINDS, Payload
+from agent.planners import DEFAULT_CHECKPOINT, MESSAGE_ABLATIONS, MESSAGE_FORMATS, CheckpointError
+from comms.schema import VECTOR_KINDS, Payload
 
-MESSAGE_ABLATIONS = (None, "zero", "shuffle")
 
 
 def load_policy(path: str | Path | None = None) -> PolicyNet:
@@ -54,12 +53,12 @@ class LearnedPlanner:
 
     def __init__(self, net: PolicyNet | None = None, checkpoint: str | Path | None = None, sample: bool = False,
                  share_map: bool = False, message_ablation: str | None = None, message_format: str = "f32"):
-        if message_ablation not in MESSAGE_ABLATIONS:
+        if message_ablation not in (None, *MESSAGE_ABLATIONS):
             raise ValueError(f"message ablation must be one of {MESSAGE_ABLATIONS}, got {message_ablation!r}")
         self.net = net if net is not None else shared_policy(checkpoint)
         self.sample = sample
         self.message_ablation = message_ablation
-        if message_format not in MESSAGE_FORMATS:
+        if message_format not in MESSAGE_FORMATS:  # (checked by name in agent.planners.check_options)
             raise ValueError(f"message format must be one of {', '.join(MESSAGE_FORMATS)}, got {message_format!r}")
         self.message_format = message_format  # how the vector travels: f32, or quantised f16 / q8 / q4
         self.shares_map = share_map

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M
-from agent.networks import NetConfig, PolicyNet, collate, team_messages
+from agent.networks import NetConfig, PolicyNet, collate, sent_vectors, team_messages
 
 
 @dataclass
@@ -142,25 +142,19 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
     all lost), and the expert labels. Gradients flow through the messages into the senders."""
-    items, team_ids, labels, msg_items, has_msg = [], [], [], [], []
+    items, team_ids, labels, sources = [], [], [], []
     for t, s in enumerate(teams):
         msgs = s.get("msg") or [(f, nb, c) for f, nb, c in zip(s["feats"], s["neigh"], s["current"])]  # old data
         for f, nb, c, y, m in zip(s["feats"], s["neigh"], s["current"], s["label"], msgs):
             items.append((f, nb.astype(np.int64), c))
             team_ids.append(t)
             labels.append(y)
-            has_msg.append(m is not None)
-            if m is not None:
-                msg_items.append((m[0], m[1].astype(np.int64), m[2]))
+            sources.append(None if m is None else (m[0], m[1].astype(np.int64), m[2]))
     dev = next(net.parameters()).device
     g = collate(items).to(dev)
     h, mu = net.encode(g)
     b = len(items)
-    sent = torch.zeros(b, mu.shape[1], device=dev)
-    has = torch.tensor(has_msg, device=dev)
-    if msg_items:
-        sent[has] = net.encode(collate(msg_items).to(dev))[1]
-    keep = has[None, :].expand(b, b).clone()  # a robot before its first decision sent no vector
+    sent, keep = sent_vectors(net, sources, dev)
     if keep_p is not None and keep_p < 1:
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent.networks import GraphBatch, NetConfig, PolicyNet, QNet, collate, team_messages
+from agent.networks import GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages
 
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
 
@@ -210,7 +210,8 @@ class SACLearner:
         s_items, t_items, team, msgs = [], [], [], []
         for k, tr in enumerate(teams):
             key_s, key_t = ("student", "truth") if which == "now" else ("next_student", "next_truth")
-            sent = (tr.get("msg_student") if "msg_student" in tr else tr["student"]) if which == "now" else tr["student"]
+            # now: the previous decisions' observations; next: this step's (older transitions: this step's)
+            sent = tr.get("msg_student", tr["student"]) if which == "now" else tr["student"]
             for j, (s, t) in enumerate(zip(tr[key_s], tr[key_t])):
                 s_items.append((s[0], s[1].astype(np.int64), s[2]))
                 t_items.append(t)
@@ -222,11 +223,7 @@ class SACLearner:
 
     def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool, msgs: list) -> torch.Tensor:
         h, mu = self.actor.encode(g)
-        has = torch.tensor([m is not None for m in msgs])
-        sent = torch.zeros_like(mu)
-        if has.any():
-            sent[has] = self.actor.encode(collate([m for m in msgs if m is not None]))[1]
-        keep = has[None, :].expand(len(msgs), len(msgs))
+        sent, keep = sent_vectors(self.actor, msgs)
         rec, mask = team_messages(sent.detach() if detach else sent, team, keep)
         return self.actor.decide(g, h, mu, rec, mask)
 
