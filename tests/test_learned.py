@@ -100,9 +100,9 @@ def test_checkpoint_round_trip_and_planner(tmp_path, dungeon):
     net = PolicyNet(SMALL)
     path = tmp_path / "p.pt"
     torch.save({"policy": net.state_dict(), "net_config": SMALL.to_dict()}, path)
-    back = load_policy(path)
-    for (k, v), (_, w) in zip(net.state_dict().items(), back.state_dict().items()):
-        assert torch.equal(v, w), k
+    back = load_policy(path)  # the NumPy policy every planner runs (weights read with torch once)
+    assert back.config == SMALL.to_dict()
+    assert np.array_equal(back.embed.w, net.encoder.embed.weight.detach().numpy().T)
     ep = Episode(dungeon, lambda i: LearnedPlanner(back), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=5)))
     s = ep.run()
     one = len(RobotMessage.learned(0, 0, 0.0, 0.0, 0, np.zeros(64)).encode())
@@ -221,7 +221,7 @@ def test_message_ablation_zeroes_or_swaps_what_the_receiver_hears():
 
 
 def test_one_batched_team_pass_gives_the_same_decisions(dungeon):
-    """In-process, the team's encoders run as one padded forward; decisions equal the per-robot path
+    """In-process, the team's encoders run as one packed forward; decisions equal the per-robot path
     (the distributed runtime's), for fixed seeds."""
     for seed in (0, 1):
         runs = []

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M
+from agent.inference import export_npz
 from agent.networks import NetConfig, PolicyNet, collate, sent_vectors, team_messages
 
 
@@ -334,6 +335,7 @@ class ImitationTrainer:
                            self.out / "best.pt")
                 if self.cfg.ship_to:
                     shutil.copy(self.out / "best.pt", self.cfg.ship_to)
+                    export_npz(Path(self.cfg.ship_to))  # the NumPy weights planners load without torch
             snap = self.out / "policies"
             snap.mkdir(exist_ok=True)
             torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,

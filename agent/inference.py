@@ -1,0 +1,285 @@
+"""The policy's forward pass in NumPy, for deployment: no torch in a planning process.
+
+Why: importing torch costs about 2.4 s and 150 MB per process, more than a whole short episode, and
+the network (agent/networks.py ``PolicyNet``) is small enough that its inference is a handful of
+matrix products. Training keeps torch; every decision at deployment runs here, on the same weights
+(tested against ``PolicyNet``: same actions, log-probabilities equal to float32 rounding).
+
+Two things make it faster than the padded torch batch, not just lighter:
+- a team's graphs are *packed*, not padded: the linear layers and feed-forwards run once on all
+  robots' nodes stacked (sum of graph sizes, not robots x the largest graph);
+- graph attention is sparse (a compiled kernel over each node's neighbour list, about 26 keys),
+  not a dense n x n score matrix masked to the neighbours.
+
+Weights come from a ``.npz`` sidecar of the checkpoint (``export_npz``), which records the SHA-256
+of the ``.pt`` it was made from; a sidecar that does not match its checkpoint is never used.
+Without one, the checkpoint is read with torch once and the sidecar is written to a user cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+EPS = 1e-5  # torch.nn.LayerNorm's default
+
+
+def single_thread_blas() -> None:
+    """One BLAS thread in this process. The policy's products are tiny (hundreds of rows by 64):
+    OpenBLAS's worker threads only spin against the other robots and the world on a small machine
+    (measured on the 2-core machine: a (300, 64) x (64, 512) product takes 0.18 ms on one thread,
+    4-16 ms with two while other processes run)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def sidecar_path(checkpoint: Path) -> Path:
+    return checkpoint.with_suffix(".npz")
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bwexplore" / "policies"
+
+
+def export_npz(checkpoint: Path, out: Path | None = None) -> Path:
+    """Write the NumPy weights of a torch policy checkpoint (needs torch), tagged with its hash."""
+    import torch
+
+    checkpoint = Path(checkpoint)
+    blob = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in blob["policy"].items()}
+    meta = {"net_config": blob["net_config"], "source_sha256": _sha256(checkpoint)}
+    out = Path(out) if out is not None else sidecar_path(checkpoint)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.npz")
+    np.savez(tmp, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+    os.replace(tmp, out)
+    return out
+
+
+def _read_npz(path: Path, sha: str) -> tuple[dict, dict] | None:
+    try:
+        with np.load(path) as z:
+            meta = json.loads(bytes(z["__meta__"]).decode())
+            if meta.get("source_sha256") != sha:
+                return None
+            return {k: z[k] for k in z.files if k != "__meta__"}, meta["net_config"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def load_weights(checkpoint: Path) -> tuple[dict, dict]:
+    """(state dict as float32 arrays, net config) of a checkpoint, from a matching sidecar if any."""
+    checkpoint = Path(checkpoint)
+    sha = _sha256(checkpoint)
+    for cand in (sidecar_path(checkpoint), _cache_dir() / f"{sha}.npz"):
+        if cand.exists() and (got := _read_npz(cand, sha)) is not None:
+            return got
+    path = export_npz(checkpoint, _cache_dir() / f"{sha}.npz")
+    got = _read_npz(path, sha)
+    assert got is not None
+    return got
+
+
+@nb.njit(cache=True, nogil=True)
+def _key_lists(nbr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per packed node, the nodes it attends to: itself first, then its neighbours (global packed
+    indices; -1 entries and a repeat of itself dropped, as the dense mask counts each once)."""
+    n, kk = nbr.shape
+    idx = np.empty((n, kk + 1), np.int64)
+    cnt = np.empty(n, np.int64)
+    for i in range(n):
+        m = 1
+        idx[i, 0] = i
+        for j in range(kk):
+            t = nbr[i, j]
+            if t >= 0 and t != i:
+                idx[i, m] = t
+                m += 1
+        cnt[i] = m
+    return idx, cnt
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True)
+def _neighbour_attention(q, kv, idx, cnt, heads, out):
+    """Graph self-attention on packed nodes: node i attends to ``idx[i, :cnt[i]]``, per head
+    softmax(q.k / sqrt(dh)) over those keys, weighted sum of their values. kv = [k | v] (n, 2d).
+    Sparse: about 26 keys per node instead of every node of its graph masked down to those."""
+    n, d = q.shape
+    dh = d // heads
+    scale = np.float32(1.0 / np.sqrt(dh))
+    s = np.empty(idx.shape[1], np.float32)
+    acc = np.empty(dh, np.float32)
+    for i in range(n):
+        m = cnt[i]
+        for hh in range(heads):
+            o = hh * dh
+            mx = np.float32(-np.inf)
+            for a in range(m):
+                r = idx[i, a]
+                dot = np.float32(0.0)
+                for c in range(dh):
+                    dot += q[i, o + c] * kv[r, o + c]
+                dot *= scale
+                s[a] = dot
+                if dot > mx:
+                    mx = dot
+            tot = np.float32(0.0)
+            for a in range(m):
+                s[a] = np.exp(s[a] - mx)
+                tot += s[a]
+            acc[:] = 0.0
+            for a in range(m):
+                r = idx[i, a]
+                w = s[a]
+                for c in range(dh):
+                    acc[c] += w * kv[r, d + o + c]
+            for c in range(dh):
+                out[i, o + c] = acc[c] / tot
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True)
+def _layer_norm(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """torch.nn.LayerNorm over the last axis of a (n, d) array (biased variance, eps 1e-5)."""
+    n, d = x.shape
+    out = np.empty_like(x)
+    for i in range(n):
+        mu = np.float32(0.0)
+        for c in range(d):
+            mu += x[i, c]
+        mu /= d
+        var = np.float32(0.0)
+        for c in range(d):
+            t = x[i, c] - mu
+            var += t * t
+        inv = np.float32(1.0) / np.sqrt(var / d + np.float32(EPS))
+        for c in range(d):
+            out[i, c] = (x[i, c] - mu) * inv * w[c] + b[c]
+    return out
+
+
+def _softmax_rows(s: np.ndarray) -> np.ndarray:
+    s = s - s.max(-1, keepdims=True)
+    np.exp(s, out=s)
+    s /= s.sum(-1, keepdims=True)
+    return s
+
+
+@dataclass(frozen=True)
+class _Linear:
+    w: np.ndarray  # (in, out), contiguous
+    b: np.ndarray
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        y = x @ self.w
+        y += self.b
+        return y
+
+
+class _Block:
+    """networks.Block: pre-LN attention (queries x, keys/values mem) + feed-forward, residuals."""
+
+    def __init__(self, sd: dict, p: str, heads: int):
+        lin = lambda name: _Linear(np.ascontiguousarray(sd[f"{p}{name}.weight"].T), sd[f"{p}{name}.bias"])
+        self.ln_q = (sd[f"{p}ln_q.weight"], sd[f"{p}ln_q.bias"])
+        self.ln_kv = (sd[f"{p}ln_kv.weight"], sd[f"{p}ln_kv.bias"])
+        self.ln_ff = (sd[f"{p}ln_ff.weight"], sd[f"{p}ln_ff.bias"])
+        self.q, self.kv, self.o = lin("att.q"), lin("att.kv"), lin("att.o")
+        self.ff1, self.ff2 = lin("ff.0"), lin("ff.2")
+        self.h = heads
+
+    def feed_forward(self, x: np.ndarray) -> np.ndarray:
+        y = self.ff1(_layer_norm(x, *self.ln_ff))
+        np.maximum(y, 0, out=y)
+        return x + self.ff2(y)
+
+    def attend(self, q: np.ndarray, k: np.ndarray, v: np.ndarray, bias: np.ndarray | None) -> np.ndarray:
+        """q (nq, d), k, v (nk, d); bias (nq, nk) additive (0 or -inf) -> (nq, d)."""
+        nq, d = q.shape
+        dh = d // self.h
+        qh = q.reshape(nq, self.h, dh).transpose(1, 0, 2)
+        kh = k.reshape(-1, self.h, dh).transpose(1, 2, 0)
+        vh = v.reshape(-1, self.h, dh).transpose(1, 0, 2)
+        s = qh @ kh
+        s *= 1.0 / np.sqrt(dh)
+        if bias is not None:
+            s += bias
+        return (_softmax_rows(s) @ vh).transpose(1, 0, 2).reshape(nq, d)
+
+
+class NumpyPolicy:
+    """PolicyNet.encode / decide for greedy or sampled deployment, on packed team batches."""
+
+    def __init__(self, sd: dict, config: dict):
+        self.config = dict(config)
+        c = self.config
+        self.d, self.heads, self.clip = c["d"], c["heads"], float(c["clip"])
+        lin = lambda name: _Linear(np.ascontiguousarray(sd[f"{name}.weight"].T), sd[f"{name}.bias"])
+        self.embed = lin("encoder.embed")
+        self.blocks = [_Block(sd, f"encoder.blocks.{i}.", c["heads"]) for i in range(c["layers"])]
+        self.ln = (sd["encoder.ln.weight"], sd["encoder.ln.bias"])
+        self.state_dec = _Block(sd, "state_dec.", c["heads"])
+        self.msg_proj, self.coop_in = lin("msg_proj"), lin("coop_in")
+        self.coop_dec = _Block(sd, "coop_dec.", c["heads"])
+        self.null_msg = sd["null_msg"].reshape(1, -1)
+        self.ptr_q, self.ptr_k = lin("ptr_q"), lin("ptr_k")
+
+    @classmethod
+    def load(cls, checkpoint: str | Path) -> "NumpyPolicy":
+        single_thread_blas()
+        return cls(*load_weights(Path(checkpoint)))
+
+    def encode(self, items: list[tuple[np.ndarray, np.ndarray, int]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """items: (features (n, 5), neighbours (n, K) with -1 padding, current index), one per robot.
+        Returns per item (node features (n, d), message mu (64,)), as PolicyNet.encode."""
+        sizes = [len(f) for f, _, _ in items]
+        starts = np.cumsum([0] + sizes)
+        x = self.embed(np.concatenate([f for f, _, _ in items]).astype(np.float32, copy=False))
+        idx, cnt = _key_lists(np.concatenate([np.where(nb >= 0, nb + a, -1) for (_, nb, _), a in zip(items, starts)]))
+        att = np.empty_like(x)
+        for blk in self.blocks:
+            q = blk.q(_layer_norm(x, *blk.ln_q))
+            kv = blk.kv(_layer_norm(x, *blk.ln_kv))
+            _neighbour_attention(q, kv, idx, cnt, self.heads, att)
+            x = blk.feed_forward(x + blk.o(att))
+        h = _layer_norm(x, *self.ln)
+        cur = h[starts[:-1] + np.array([c for _, _, c in items])]  # (B, d)
+        blk = self.state_dec
+        q = blk.q(_layer_norm(cur, *blk.ln_q))
+        kv = blk.kv(_layer_norm(h, *blk.ln_kv))
+        att = np.empty_like(cur)
+        for g in range(len(items)):
+            a, b = starts[g], starts[g + 1]
+            att[g:g + 1] = blk.attend(q[g:g + 1], kv[a:b, :self.d], kv[a:b, self.d:], None)
+        dec = blk.feed_forward(cur + blk.o(att))
+        mu = self.msg_proj(np.concatenate([dec, cur], -1))
+        return [(h[starts[g]:starts[g + 1]], mu[g]) for g in range(len(items))]
+
+    def decide(self, h: np.ndarray, mu: np.ndarray, slots: np.ndarray, received: np.ndarray) -> np.ndarray:
+        """Log-probabilities over the K action slots (-inf where ``slots`` is -1), as PolicyNet.decide.
+        h (n, d) one robot's node features, mu (64,), slots (K,) node index per slot, received (M, 64)."""
+        blk = self.coop_dec
+        q0 = self.coop_in(mu[None])
+        keys = np.concatenate([self.null_msg, self.coop_in(received.astype(np.float32, copy=False))]) \
+            if len(received) else self.null_msg
+        kv = blk.kv(_layer_norm(keys, *blk.ln_kv))
+        att = blk.attend(blk.q(_layer_norm(q0, *blk.ln_q)), kv[:, :self.d], kv[:, self.d:], None)
+        f_co = blk.feed_forward(q0 + blk.o(att))  # (1, d)
+        valid = slots >= 0
+        k = self.ptr_k(h[np.where(valid, slots, 0)])  # (K, d)
+        logits = (k @ self.ptr_q(f_co)[0]) / np.sqrt(k.shape[-1])
+        logits = self.clip * np.tanh(logits)
+        logits = np.where(valid, logits, -np.inf)
+        m = logits.max()
+        return logits - (m + np.log(np.exp(logits - m).sum()))

@@ -1,0 +1,110 @@
+"""The NumPy forward pass every planner runs equals the torch PolicyNet that training updates."""
+
+import numpy as np
+import pytest
+import torch
+
+from agent.episode import Episode, EpisodeConfig
+from agent.inference import NumpyPolicy, export_npz, load_weights, sidecar_path
+from agent.networks import NetConfig, PolicyNet, collate, obs_item
+from agent.planners import DEFAULT_CHECKPOINT
+from agent.planners.greedy import GreedyPlanner
+from agent.planners.learned import LearnedPlanner, _numpy_of, _slots, load_policy
+from world.world import WorldConfig
+
+
+@pytest.fixture(scope="module")
+def team_steps(dungeon):
+    """Observations of 4-robot team steps (graphs of different sizes)."""
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=4, seed=3, world=WorldConfig(max_steps=12)))
+    steps = []
+    for _ in range(8):
+        ep.step()
+        steps.append([r.observe() for r in ep.robots])
+    return steps
+
+
+def _torch_team(net, obs, received):
+    with torch.no_grad():
+        g = collate([obs_item(o) for o in obs])
+        h, mu = net.encode(g)
+        rec = torch.from_numpy(received).expand(len(obs), -1, -1)
+        logp = net.decide(g, h, mu, rec, torch.ones(rec.shape[:2], dtype=torch.bool))
+    return h.numpy(), mu.numpy(), logp.numpy()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numpy_policy_equals_torch(team_steps, seed):
+    torch.manual_seed(seed)
+    net = PolicyNet(NetConfig()).eval()  # the shipped architecture, random weights
+    pol = _numpy_of(net)
+    received = np.random.default_rng(seed).normal(size=(3, 64)).astype(np.float32)
+    for obs in team_steps:
+        h, mu, logp = _torch_team(net, obs, received)
+        packed = pol.encode([obs_item(o) for o in obs])
+        for j, (o, (hn, mun)) in enumerate(zip(obs, packed)):
+            n = len(o.features)
+            assert np.allclose(hn, h[j, :n], atol=1e-4) and np.allclose(mun, mu[j], atol=1e-4)
+            alone_h, alone_mu = pol.encode([obs_item(o)])[0]  # packing does not change a robot's result
+            assert np.allclose(alone_h, hn, atol=1e-5) and np.allclose(alone_mu, mun, atol=1e-5)
+            lp = pol.decide(hn, mun, _slots(o), received)
+            fin = np.isfinite(logp[j])
+            assert np.array_equal(np.isfinite(lp), fin)  # masked slots stay masked
+            assert np.allclose(lp[fin], logp[j][fin], atol=1e-4)
+            assert lp.argmax() == logp[j].argmax()
+        none = np.zeros((0, 64), np.float32)  # no messages heard: only the learned null key
+        alone = pol.decide(packed[0][0], packed[0][1], _slots(obs[0]), none)
+        ref = _torch_team(net, obs[:1], none)[2][0]
+        assert np.allclose(alone[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
+
+
+def test_weights_follow_training_updates():
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=1))
+    a = _numpy_of(net)
+    assert _numpy_of(net) is a  # unchanged weights: converted once
+    opt = torch.optim.SGD(net.parameters(), 0.1)
+    net.msg_proj.bias.sum().backward()
+    opt.step()
+    b = _numpy_of(net)
+    assert b is not a and np.allclose(b.msg_proj.b, net.msg_proj.bias.detach().numpy())
+
+
+def test_sidecar_must_match_its_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=1))
+    path = tmp_path / "p.pt"
+    torch.save({"policy": net.state_dict(), "net_config": net.config.to_dict()}, path)
+    export_npz(path)
+    sd, _ = load_weights(path)
+    assert np.array_equal(sd["msg_proj.bias"], net.msg_proj.bias.detach().numpy())
+    with torch.no_grad():  # the checkpoint changes; its old sidecar must not be used
+        net.msg_proj.bias += 1.0
+    torch.save({"policy": net.state_dict(), "net_config": net.config.to_dict()}, path)
+    sd, _ = load_weights(path)
+    assert np.array_equal(sd["msg_proj.bias"], net.msg_proj.bias.detach().numpy())
+
+
+def test_shipped_sidecar_matches_and_deploys_without_torch(dungeon):
+    """The shipped checkpoint's sidecar is current (re-export after shipping a new policy), and a
+    learned episode in a fresh process never imports torch."""
+    import subprocess
+    import sys
+
+    assert sidecar_path(DEFAULT_CHECKPOINT).exists()
+    sd, cfg = load_weights(DEFAULT_CHECKPOINT)
+    from agent.inference import _read_npz, _sha256
+
+    assert _read_npz(sidecar_path(DEFAULT_CHECKPOINT), _sha256(DEFAULT_CHECKPOINT)) is not None, \
+        "agent/checkpoints/learned.npz is stale: python -c 'from agent.inference import export_npz; ...'"
+    code = ("import sys; from world.maps import generate_dungeon; from agent.episode import Episode, EpisodeConfig;"
+            "from agent.planners import make_planner; from world.world import WorldConfig;"
+            "Episode(generate_dungeon(1), lambda i: make_planner('learned'), EpisodeConfig(n_robots=2, seed=0,"
+            " world=WorldConfig(max_steps=3))).run(); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"
+    assert isinstance(load_policy(), NumpyPolicy)
+    p = LearnedPlanner()
+    assert isinstance(p.net, NumpyPolicy)
