@@ -377,6 +377,109 @@ def bench(
     console.print(f"wall time {time.perf_counter() - t0:.1f} s; results in {out}/")
 
 
+def _sweep_values(text: str, flag: str, parse) -> list:
+    vals = [v for v in text.replace(";", ",").split(",") if v.strip()] if flag != "--gilbert" else \
+        [v for v in text.split(";") if v.strip()]
+    if not vals:
+        raise UsageError(f"{flag} needs at least one value")
+    out = []
+    for v in vals:
+        try:
+            out.append(parse(v.strip()))
+        except ValueError:
+            raise UsageError(f"{flag}: cannot use {v.strip()!r}") from None
+    return out
+
+
+@app.command()
+@user_errors
+def sweep(
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files (the paper's PNG format)."),
+    count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order."),
+    generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
+    seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
+    robots: str = typer.Option("4", "--robots", help="Robot counts, space or comma separated."),
+    planners: str = typer.Option("learned mtsp frontier", "--planners",
+                                 help="Planners, space or comma separated; learned:f16|q8|q4 adds a quantised message format as its own variant."),
+    bandwidth: str = typer.Option("unlimited,100kbps,9.6kbps,1.2kbps", "--bandwidth",
+                                  help="Bandwidths to sweep (bits per second): unlimited, 1Mbps, 100kbps, 9.6kbps, ..."),
+    loss: str = typer.Option("0,0.1,0.3,0.5", "--loss", help="Loss probabilities per message copy to sweep, 0 to 1."),
+    latency: str = typer.Option("0", "--latency", help="One-way latencies to sweep (ms)."),
+    gilbert: str = typer.Option("none", "--gilbert", help="Gilbert-Elliott burst settings to sweep: 'none' or P_GB,P_BG per value, values separated by spaces or ';'."),
+    range_m: str = typer.Option("none", "--range", help="Radio ranges to sweep (m), or none (unlimited)."),
+    jitter: float = O.JitterOpt,
+    burst: int = O.BurstOpt,
+    max_message_bytes: Optional[int] = O.MaxMsgOpt,
+    queue: Optional[int] = O.QueueOpt,
+    threshold: float = O.ThresholdOpt,
+    max_steps: int = O.MaxStepsOpt,
+    checkpoint: Optional[Path] = O.CheckpointOpt,
+    workers: int = typer.Option(max(1, (os.cpu_count() or 1)), "--workers", help="Parallel local worker processes."),
+    address: Optional[str] = typer.Option(None, "--address", help="Run the episodes as tasks on this Ray cluster (e.g. ray://head:10001 or auto) instead of local workers."),
+    out: Path = typer.Option(Path("runs/sweep"), "--out", help="Output folder (episodes/*.json, sweep.csv, summary.csv, table.md, plots)."),
+) -> None:
+    """Exploration quality against link quality and bytes: every (link cell, planner, N, map)
+    episode, resumable (an episode is reused only when every setting that made it matches); one
+    CSV, a table and plots (the D-vs-bytes Pareto front, D and success vs loss and vs bandwidth)."""
+    from agent.planners import check_options, check_planner
+    from comms.link import parse_rate
+    from launch.bench import BenchError, list_maps
+    from launch.settings import parse_gilbert
+    from launch.sweep import SweepSpec, Variant, link_grid, run_sweep
+
+    if (maps is None) == (generate is None):
+        raise UsageError("give exactly one of --maps DIR or --generate K")
+    ns = _int_list(robots, "--robots")
+    variants = [Variant.parse(v) for v in planners.replace(",", " ").split()]
+    if not variants:
+        raise UsageError("--planners needs at least one planner")
+    for v in variants:
+        check_options(v.planner, None, v.message_format)
+        check_planner(v.planner, str(checkpoint) if checkpoint else None)
+    for n in ns:
+        check_episode(n, threshold, max_steps)
+    if workers < 1:
+        raise UsageError(f"--workers must be >= 1, got {workers}")
+    none_or = lambda f: (lambda v: None if v.lower() in ("none", "unlimited", "inf", "off") else f(v))  # noqa: E731
+    bands = _sweep_values(bandwidth, "--bandwidth", lambda v: parse_rate(v))
+    losses = _sweep_values(loss, "--loss", float)
+    lats = [v / 1e3 for v in _sweep_values(latency, "--latency", float)]
+    gils = _sweep_values(gilbert, "--gilbert", parse_gilbert)
+    ranges = _sweep_values(range_m, "--range", none_or(float))
+    base = link_from({"burst": burst, "jitter": jitter, "max_message_bytes": max_message_bytes, "queue": queue})
+    try:
+        links = link_grid(base, bands, losses, lats, gils, ranges)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        names = list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(max(generate, 0))]
+    except BenchError as exc:
+        raise UsageError(str(exc)) from None
+    if not names:
+        raise UsageError("--generate must be >= 1")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise UsageError(f"--out {out}: not writable")
+    if max_message_bytes is not None:
+        from world.maps import generate_dungeon, load_map
+
+        first = generate_dungeon(int(names[0].split(":")[1])) if names[0].startswith("generated:") else load_map(names[0])
+        for v in variants:
+            warn = message_fit_warning(v.planner, base, first, v.message_format)
+            if warn:
+                err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
+    spec = SweepSpec(names, variants, ns, links, threshold, max_steps, seed,
+                     checkpoint=str(checkpoint) if checkpoint else None, paper_maps=maps is not None)
+    n_eps = len(spec.tasks())
+    err_console.print(f"sweep: {len(links)} link cells x {len(variants)} planners x {len(ns)} team sizes x "
+                      f"{len(names)} maps = {n_eps} episodes -> {out}/", highlight=False)
+    t0 = time.perf_counter()
+    run_sweep(spec, out, workers, address)
+    print((out / "table.md").read_text())
+    console.print(f"wall time {time.perf_counter() - t0:.1f} s; results in {out}/ (sweep.csv, summary.csv, table.md, "
+                  "pareto.png, loss.png, bandwidth.png)")
+
+
 def _faults(kill: list[str], stall: list[str], n: int):
     from launch.run import Faults
 
@@ -770,6 +873,7 @@ def view(
 
 
 LIST_FLAGS = {"--robots", "--planners"}
+SWEEP_LIST_FLAGS = LIST_FLAGS | {"--bandwidth", "--loss", "--latency", "--gilbert", "--range"}
 
 
 def _join_list_flags(argv: list[str]) -> list[str]:
@@ -781,12 +885,13 @@ def _join_list_flags(argv: list[str]) -> list[str]:
         a = argv[i]
         out.append(a)
         i += 1
-        if a in LIST_FLAGS and "bench" in argv:
+        sweeping = "sweep" in argv
+        if (a in LIST_FLAGS and "bench" in argv) or (a in SWEEP_LIST_FLAGS and sweeping):
             vals = []
             while i < len(argv) and not argv[i].startswith("-"):
                 vals.append(argv[i])
                 i += 1
-            out.append(",".join(vals))
+            out.append((";" if a == "--gilbert" else ",").join(vals))
     return out
 
 
