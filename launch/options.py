@@ -63,7 +63,7 @@ def check_output(path: Path, flag: str) -> None:
 def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id: str = "bwexplore"):
     if record is None and viewer is None:
         return None  # (rerun is imported only when something is recorded)
-    from world.viz import RecorderConfig
+    from world.recorder_config import RecorderConfig
 
     if record is not None and record.suffix != ".rrd":
         raise UsageError(f"--record {record}: the file must end in .rrd")

@@ -6,16 +6,24 @@ does not forward signals to the real binary)."""
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing as mp
 import os
+import queue
+import signal
 import subprocess
+import threading
+import traceback
+from copy import copy
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from agent.viz import log_robot
+from agent.view_frame import robot_frame
+from launch.settings import UsageError
 from world.images import robot_colour
-from world.viz import Recorder, RecorderConfig, WorldViz
+from world.recorder_config import RecorderConfig
 
 
 def _bundled_rerun() -> Path:
@@ -27,15 +35,73 @@ def _bundled_rerun() -> Path:
 RERUN_BIN = _bundled_rerun()
 
 
+class RecorderError(UsageError):
+    """The recorder process failed (its error is in the message)."""
+
+
+def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int, cell_size: float,
+                      occupied: np.ndarray, settings: dict) -> None:
+    """The recorder: imports Rerun, logs every frame the simulation sends, closes the file when told
+    or when the simulation is gone (end of its pipe: a killed simulation loses nothing logged)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    for end in parent_ends:  # only the simulation holds the sending end: its death is our end of file
+        end.close()
+    rec = None
+    try:
+        from agent.viz import log_robot_frame
+        from world.viz import Recorder, WorldViz
+
+        rec = Recorder(cfg, n)
+        wviz = WorldViz(rec, cell_size, n)
+        wviz.static(occupied, settings)
+        while True:
+            try:
+                item = frames.recv()
+            except (EOFError, OSError):  # the simulation died (a frame cut short counts as none)
+                break
+            if item is None:
+                break
+            world, robots = item
+            wviz.step(*world)
+            for f in robots:
+                log_robot_frame(rec, f)
+        rec.close()
+        results.send(("ok", ""))
+    except BaseException:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
+        if rec is not None:
+            with contextlib.suppress(Exception):
+                rec.close()
+        with contextlib.suppress(OSError):
+            results.send(("error", traceback.format_exc()))
+
+
 class EpisodeRecorder:
-    """Hooks an Episode: logs step 0 now and every step after (world, channel, every robot)."""
+    """Hooks an Episode: logs step 0 now and every step after (world, channel, every robot).
+
+    The simulation only extracts plain arrays per step (``agent.view_frame``) and queues them; a
+    sender thread pickles them into a pipe to a recorder process (forked here, before anything of
+    Rerun is imported), which encodes and writes them. So recording costs the step path a copy,
+    and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
+    waits for the recorder and raises its error if it failed: a broken recording never passes
+    silently, and a recorder that dies mid-run stops the run at the next step."""
 
     def __init__(self, cfg: RecorderConfig, episode, settings: dict):
-        self.rec = Recorder(cfg, episode.config.n_robots)
-        self.rec.close_on_signals()
+        ctx = mp.get_context("fork")
+        frames_in, self._frames = ctx.Pipe(duplex=False)
+        self._results, results_out = ctx.Pipe(duplex=False)
         w = episode.world
-        self.wviz = WorldViz(self.rec, w.gmap.cell_size, w.n_robots)
-        self.wviz.static(w.gmap.occupied, settings)
+        self._proc = ctx.Process(target=_recorder_process, name="bwexplore-recorder", daemon=True,
+                                 args=(frames_in, results_out, (self._frames, self._results), cfg, w.n_robots,
+                                       w.gmap.cell_size, w.gmap.occupied, settings))
+        self._proc.start()
+        frames_in.close()
+        results_out.close()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_all, name="recording-sender", daemon=True)
+        self._sender.start()
+        self.closed = False
+        _sigterm_exits()
         hook = lambda ep, rec: self.log(ep, rec.channel_events)  # noqa: E731
         if isinstance(episode.on_step, list):
             episode.on_step.append(hook)
@@ -43,16 +109,55 @@ class EpisodeRecorder:
             episode.on_step = hook
         self.log(episode, [])
 
-    def log(self, ep, events: list[dict]) -> None:
-        w = ep.world
-        self.wviz.step(w.step_count, w.clock_s, w.node_xy[w.nodes], w.alive, w.explored, w.explored_rate, events,
-                       ep.channel.counters)
-        for r in ep.robots:
-            if w.alive[r.robot]:
-                log_robot(self.rec, r, w.step_count, w.clock_s)
+    def _send_all(self) -> None:
+        """Pickle and write queued frames (off the step path; a full pipe blocks only this thread)."""
+        while True:
+            item = self._queue.get()
+            try:
+                self._frames.send(item)
+            except OSError:  # the recorder is gone; close() reports why
+                return
+            if item is None:
+                return
 
-    def close(self) -> None:
-        self.rec.close()
+    def log(self, ep, events: list[dict]) -> None:
+        if not self._proc.is_alive():  # it failed: stop the run now, with its error, not at the end
+            self.close()
+        w = ep.world
+        world = (w.step_count, w.clock_s, w.node_xy[w.nodes].copy(), w.alive.copy(), w.explored.copy(),
+                 float(w.explored_rate), list(events), [copy(c) for c in ep.channel.counters])
+        self._queue.put((world, [robot_frame(r, w.step_count, w.clock_s) for r in ep.robots if w.alive[r.robot]]))
+
+    def close(self, timeout_s: float = 300.0) -> None:
+        """Flush every queued frame to the recording, wait for the recorder, raise its error."""
+        if self.closed:
+            return
+        self.closed = True
+        self._queue.put(None)
+        status, detail = "error", "the recorder process exited without a word"
+        if self._results.poll(timeout_s):
+            with contextlib.suppress(EOFError, OSError):
+                status, detail = self._results.recv()
+        elif self._proc.is_alive():
+            detail = f"the recorder process did not finish within {timeout_s:.0f} s"
+        self._proc.join(timeout=10)
+        if self._proc.is_alive():
+            self._proc.kill()
+        self._frames.close()
+        self._results.close()
+        if status != "ok":
+            last = detail.strip().splitlines()[-1] if detail.strip() else detail
+            raise RecorderError(f"recording failed: {last}")
+
+
+def _sigterm_exits() -> None:
+    """SIGTERM ends the simulation through its ``finally`` blocks (which close the recording), as
+    Ctrl-C does; without this, the default action would skip them."""
+    def exit_now(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, exit_now)
 
 
 def rerun_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -109,3 +109,72 @@ def test_run_record_works_without_the_venv_on_path(tmp_path):
                         "--record", str(out)], capture_output=True, text=True, timeout=180, env=env)
     assert r.returncode == 0, r.stderr[-1500:]
     assert out.exists() and verify(out)[0]
+
+
+RECORDING_PRODUCER = """
+import sys
+from agent.episode import Episode, EpisodeConfig
+from agent.planners.greedy import GreedyPlanner
+from launch.recording import EpisodeRecorder
+from world.maps import generate_dungeon
+from world.recorder_config import RecorderConfig
+
+ep = Episode(generate_dungeon(1), lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=0))
+rec = EpisodeRecorder(RecorderConfig(path=sys.argv[1]), ep, {})
+try:
+    ep.run()
+    while True:  # keep producing frames (of the finished episode) until a signal ends us
+        rec.log(ep, [])
+finally:
+    rec.close()
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM", "SIGKILL"])
+def test_interrupted_recording_still_verifies(tmp_path, sig):
+    """The recorder process logs beside the simulation; Ctrl-C or SIGTERM in mid-run flushes what
+    was queued and closes the file (through the simulation's finally blocks), and when the
+    simulation is killed outright the recorder notices its parent is gone and closes the file
+    itself. (Checked to fail for SIGKILL: with the recorder keeping its own copy of the pipe's sending
+    end, it never sees the end of file and the recording is never closed.)"""
+    import signal
+
+    from tests.waiting import wait_for
+
+    rrd = tmp_path / "cut.rrd"
+    p = subprocess.Popen([sys.executable, "-c", RECORDING_PRODUCER, str(rrd)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: rrd.exists() and rrd.stat().st_size > 200_000, 120, "the recording to grow")
+    p.send_signal(getattr(signal, sig))
+    p.communicate(timeout=60)
+    assert p.returncode != 0
+    wait_for(lambda: verify(rrd)[0], 60, "the recording to be closed")
+    assert len(read_columns(rrd, ["/world/robots"])) > 3
+
+
+def test_a_failing_recorder_fails_the_run(tmp_path, dungeon):
+    """A recorder that cannot write fails the run with its error (checked to fail: with the status
+    check in EpisodeRecorder.close removed, this passes silently)."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners.greedy import GreedyPlanner
+    from launch.recording import EpisodeRecorder, RecorderError
+    from world.recorder_config import RecorderConfig
+    from world.world import WorldConfig
+
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=3)))
+    rec = EpisodeRecorder(RecorderConfig(path=str(tmp_path / "no" / "such" / "dir" / "x.rrd")), ep, {})
+    with pytest.raises(RecorderError, match="No such file"):
+        try:
+            ep.run()  # the recorder's death stops the run at the next step ...
+        finally:
+            rec.close()  # ... or, at the latest, here
+    assert ep.world.step_count < 3 or rec.closed
+
+
+def test_sim_without_recording_never_imports_rerun():
+    code = ("import sys; from launch.cli import main; sys.argv = ['bwexplore', 'sim', '--generate', '1', '--robots', '2',"
+            " '--max-steps', '3', '--planner', 'learned', '--quiet']\ntry:\n    main()\nexcept SystemExit:\n    pass\n"
+            "print('RERUN' if 'rerun' in sys.modules else 'NO-RERUN', 'TORCH' if 'torch' in sys.modules else 'NO-TORCH')")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-1000:]
+    assert r.stdout.strip().splitlines()[-1] == "NO-RERUN NO-TORCH"

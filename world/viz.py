@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import json
 import signal
-from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from world.images import COLOURS, robot_colour, robot_colour_name
+from world.recorder_config import RecorderConfig  # noqa: F401  (where callers look for it)
 
 APP_ID = "bwexplore"
 DEAD = (90, 90, 90)
@@ -90,12 +90,6 @@ def blueprint(n: int) -> rrb.Blueprint:
     )
 
 
-@dataclass
-class RecorderConfig:
-    path: str | None = None  # write an .rrd here
-    viewer_url: str | None = None  # stream to a viewer at this gRPC url
-    spawn: bool = False  # spawn a local viewer
-    recording_id: str = "bwexplore"
 
 
 class Recorder:

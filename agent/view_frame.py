@@ -1,0 +1,32 @@
+"""What a recording shows of one robot at one step, as plain arrays (no Rerun here).
+
+The simulation process builds these frames and hands them to a recorder process, which turns them
+into Rerun archetypes (``agent.viz.log_robot_frame``): encoding stays off the step path, and a
+process that only simulates never imports the Rerun SDK. Parts that change only when a scan adds
+something (belief, frontiers, graph edges) are included only then; the viewer shows the latest.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
+    """The robot's belief, frontiers, graph of its last decision and goal at ``step``."""
+    changed = agent.belief_changed or step == 0
+    obs = agent.observe()  # the step's one observation (cached: the message and the decision use it too)
+    cs = agent.lattice.cell_size
+    frame = {"robot": agent.robot, "step": int(step), "sim_time_s": sim_time_s, "changed": bool(changed),
+             "node_px": obs.xy / cs, "utility": obs.utility.astype(float), "guidepost": obs.features[:, 3] > 0,
+             "current": int(obs.current), "cell_size": cs}
+    if changed:
+        frame["belief"] = agent.belief.grid.copy()
+        frame["frontiers"] = np.argwhere(agent.graph.frontier)
+        rows, cols = np.nonzero(obs.neighbours[:, 1:] >= 0)
+        dst = obs.neighbours[rows, cols + 1]
+        keep = rows < dst  # each undirected edge once
+        frame["edges"] = (rows[keep], dst[keep])
+    goal = getattr(agent.planner, "goal", None)
+    if isinstance(goal, (int, np.integer)):  # planners that keep a goal (a lattice node id, -1 for none)
+        frame["goal_px"] = agent.node_xy[goal] / cs if 0 <= goal < len(agent.node_xy) else None
+    return frame
