@@ -102,7 +102,10 @@ class RobotAgent:
             if 0 <= m.node < self.lattice.n_nodes:
                 self.others[s] = m.node
                 self.visited[m.node] = True
-            if m.kind in MAP_KINDS:
+        # every shared map in the inbox, not only each sender's newest: under queueing an older map
+        # (or map delta) can arrive with a newer one, and merging only adds knowledge (order-free)
+        for m in inbox:
+            if m.kind in MAP_KINDS and m.sender != self.robot and 0 <= m.sender < self.n_robots:
                 try:
                     bbox = self.belief.merge(m.belief())
                 except ValueError:  # a map of another shape than this robot's: its position still counts

@@ -25,13 +25,16 @@ KIND_GOAL = "goal"  # int32 goal node (frontier baseline)
 KIND_MAP = "map"  # belief, int8 per cell
 KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
 KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
+KIND_MAP_DELTA = "map_delta"  # a key frame (whole belief) or the cells changed since the last broadcast, deflated
 # the learned vector quantised, sent in the compact wire format (below): 64 x float16 (128 B), int8
 # with a per-message float16 scale (66 B), 4-bit with a float16 scale (34 B)
 KIND_F16, KIND_Q8, KIND_Q4 = "learned_f16", "learned_q8", "learned_q4"
 QUANTISED = {KIND_F16: 2 * LEARNED_DIM, KIND_Q8: 2 + LEARNED_DIM, KIND_Q4: 2 + LEARNED_DIM // 2}  # payload bytes
 MESSAGE_FORMATS = {"f32": KIND_LEARNED, "f16": KIND_F16, "q8": KIND_Q8, "q4": KIND_Q4}
-KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
-MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED)
+KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4,
+         KIND_MAP_DELTA)
+# kinds whose ``belief()`` a receiver merges (a map_delta's is the changed cells on an unknown map)
+MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA)
 VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
 
 # Compact wire format of the quantised kinds, so a whole message fits one small radio frame (a q4
@@ -73,6 +76,152 @@ class MessageError(ValueError):
     """A message that does not decode or breaks the schema."""
 
 
+# ---- map deltas (the mtsp-delta planner): a key frame or the cells changed since the last broadcast
+# Payload layout (integers are unsigned LEB128 varints of at most 5 bytes; "deflate" is raw DEFLATE,
+# no zlib header or checksum: the schema checks every length and value):
+#   flags u8 (bit 0: key frame; the other bits 0) | seq (the sender's broadcast counter) | then
+#   key frame: deflate(the whole belief, int8 row-major, H*W bytes)
+#   delta:     r0 | c0 | rows | cols (the box around the changed cells; rows = cols = 0 when nothing
+#              changed, and no body follows) | deflate(the box, row-major, a byte a cell: 0 = nothing
+#              to merge, 1 = free, 2 = occupied, i.e. belief + 1 with unknown as "no information").
+#              The encoder fills the box with the changed cells only, or with the sender's whole belief
+#              there, whichever deflates smaller; a receiver writes every known cell either way.
+MAX_DELTA_CELLS = 1 << 24  # a map_delta's map may hold at most this many cells (its receiver allocates H*W)
+_VARINT_MAX = 5  # bytes: values below 2**35
+FLAG_KEY = 1
+
+
+def _varints(values) -> bytes:
+    """LEB128 of non-negative integers below 2**35."""
+    out = bytearray()
+    for v in values:
+        v = int(v)
+        if not 0 <= v < 1 << (7 * _VARINT_MAX):
+            raise MessageError(f"varint {v} out of range")
+        while v >= 0x80:
+            out.append((v & 0x7F) | 0x80)
+            v >>= 7
+        out.append(v)
+    return bytes(out)
+
+
+def _read_varint(data: bytes, pos: int) -> tuple[int, int]:
+    value = 0
+    for k in range(_VARINT_MAX):
+        if pos + k >= len(data):
+            raise MessageError("map_delta header is truncated")
+        b = data[pos + k]
+        value |= (b & 0x7F) << (7 * k)
+        if b < 0x80:
+            return value, pos + k + 1
+    raise MessageError(f"map_delta varint longer than {_VARINT_MAX} bytes")
+
+
+def _deflate(raw: bytes) -> bytes:
+    c = zlib.compressobj(9, zlib.DEFLATED, -15, 9)
+    return c.compress(raw) + c.flush()
+
+
+def _inflate(body: bytes, size: int, what: str) -> bytes:
+    """Exactly ``size`` bytes from a raw DEFLATE stream, never more (bounded like map_z), or MessageError."""
+    try:
+        d = zlib.decompressobj(-15)
+        raw = d.decompress(body, size + 1)
+    except zlib.error as exc:
+        raise MessageError(f"{what} does not decompress: {exc}") from None
+    if len(raw) != size or not d.eof or d.unused_data:
+        raise MessageError(f"{what} does not decompress to its {size} bytes")
+    return raw
+
+
+@dataclass(frozen=True)
+class MapDelta:
+    """A decoded map_delta payload: a key frame (``values`` the whole belief) or a box of the map
+    (``box`` = r0, c0, r1, c1; ``values`` its cells, -1 where the delta says nothing)."""
+
+    key: bool
+    seq: int
+    shape: tuple[int, int]
+    box: tuple[int, int, int, int]
+    values: np.ndarray  # int8, (r1 - r0, c1 - c0)
+
+    @property
+    def empty(self) -> bool:
+        return not self.key and self.values.size == 0
+
+    def apply(self, grid: np.ndarray) -> None:
+        """Write into a copy of the sender's map: a key frame replaces it, a delta writes its known cells."""
+        if self.key:
+            grid[...] = self.values
+            return
+        r0, c0, r1, c1 = self.box
+        sub = grid[r0:r1, c0:c1]
+        known = self.values != -1
+        sub[known] = self.values[known]
+
+    def dense(self) -> np.ndarray:
+        """The belief this payload carries: the whole map for a key frame, else the delta's cells on
+        an unknown (-1) map, which a receiver merges like any shared map (it fills unknown cells)."""
+        if self.key:
+            return self.values
+        out = np.full(self.shape, -1, np.int8)
+        self.apply(out)
+        return out
+
+
+def encode_map_delta(belief: np.ndarray, previous: np.ndarray | None, seq: int) -> bytes:
+    """The map_delta payload: a key frame when ``previous`` is None, else belief's changes from it."""
+    b = np.ascontiguousarray(belief, np.int8)
+    head = _varints([seq])
+    if previous is None:
+        return bytes([FLAG_KEY]) + head + _deflate(b.tobytes())
+    if previous.shape != b.shape:
+        raise MessageError(f"map_delta base of shape {previous.shape} does not match {b.shape}")
+    changed = b != previous
+    rows, cols = np.flatnonzero(changed.any(1)), np.flatnonzero(changed.any(0))
+    if rows.size == 0:
+        return bytes([0]) + head + _varints([0, 0, 0, 0])
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    whole = b[r0:r1, c0:c1] + np.int8(1)
+    only = np.where(changed[r0:r1, c0:c1], whole, np.int8(0))
+    body = min(_deflate(only.tobytes()), _deflate(whole.tobytes()), key=len)
+    return bytes([0]) + head + _varints([r0, c0, r1 - r0, c1 - c0]) + body
+
+
+def decode_map_delta(payload: bytes, shape: tuple[int, int]) -> MapDelta:
+    """Decode and validate a map_delta payload against its map shape; raises only MessageError."""
+    h, w = shape
+    if h * w > MAX_DELTA_CELLS:
+        raise MessageError(f"map_delta map of {h * w} cells exceeds {MAX_DELTA_CELLS}")
+    if len(payload) < 2:
+        raise MessageError("map_delta payload is shorter than its header")
+    flags = payload[0]
+    if flags & ~FLAG_KEY:
+        raise MessageError(f"unknown map_delta flags {flags:#x}")
+    seq, pos = _read_varint(payload, 1)
+    if flags & FLAG_KEY:
+        raw = _inflate(payload[pos:], h * w, "map_delta key frame")
+        values = np.frombuffer(raw, np.int8).reshape(h, w)
+        if ((values < -1) | (values > 1)).any():
+            raise MessageError("map_delta key frame cells must be -1, 0 or 1")
+        return MapDelta(True, seq, (h, w), (0, 0, h, w), values)
+    box = []
+    for _ in range(4):
+        v, pos = _read_varint(payload, pos)
+        box.append(v)
+    r0, c0, nr, nc = box
+    if nr * nc == 0:
+        if (r0, c0, nr, nc) != (0, 0, 0, 0) or pos != len(payload):
+            raise MessageError("an empty map_delta carries a box or a body")
+        return MapDelta(False, seq, (h, w), (0, 0, 0, 0), np.zeros((0, 0), np.int8))
+    if r0 + nr > h or c0 + nc > w:
+        raise MessageError(f"map_delta box {box} reaches past the map's shape {shape}")
+    raw = np.frombuffer(_inflate(payload[pos:], nr * nc, "map_delta box"), np.uint8)
+    if (raw > 2).any():
+        raise MessageError("map_delta box cells must be 0, 1 or 2")
+    return MapDelta(False, seq, (h, w), (r0, c0, r0 + nr, c0 + nc), (raw.astype(np.int8) - 1).reshape(nr, nc))
+
+
 @dataclass(frozen=True)
 class Payload:
     """What a planner adds to its robot's message; the robot owns the header (sender, step, pose)."""
@@ -103,6 +252,11 @@ class Payload:
         v = cls.vector(vec).data
         raw = np.ascontiguousarray(belief, np.int8).tobytes()
         return cls(KIND_MAP_LEARNED, v + raw, tuple(belief.shape))
+
+    @classmethod
+    def map_delta(cls, belief: np.ndarray, previous: np.ndarray | None = None, seq: int = 0) -> "Payload":
+        """A key frame of ``belief`` (``previous`` None) or its cells changed since ``previous``."""
+        return cls(KIND_MAP_DELTA, encode_map_delta(belief, previous, seq), tuple(belief.shape))
 
     @classmethod
     def goal(cls, node: int) -> "Payload":
@@ -163,6 +317,8 @@ class RobotMessage:
     def belief(self) -> np.ndarray:
         if self.kind not in MAP_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map")
+        if self.kind == KIND_MAP_DELTA:
+            return self.map_delta().dense()
         if self.kind == KIND_MAP_Z:
             raw = zlib.decompress(self.payload)
         elif self.kind == KIND_MAP_LEARNED:
@@ -173,6 +329,12 @@ class RobotMessage:
         if len(raw) != h * w:
             raise MessageError(f"map payload of {len(raw)} bytes does not match shape {self.shape}")
         return np.frombuffer(raw, np.int8).reshape(h, w)
+
+    def map_delta(self) -> MapDelta:
+        """The key frame or delta of a map_delta message (flags, sequence number, cells)."""
+        if self.kind != KIND_MAP_DELTA:
+            raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map delta")
+        return decode_map_delta(self.payload, self.shape)
 
     def goal(self) -> int:
         if self.kind != KIND_GOAL:
@@ -221,7 +383,9 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
         raise MessageError(f"map_learned payload must start with {LEARNED_BYTES} vector bytes")
     if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
-    if kind in MAP_KINDS:
+    if kind == KIND_MAP_DELTA:
+        decode_map_delta(payload, msg.shape)
+    elif kind in MAP_KINDS:
         h, w = shape
         if kind == KIND_MAP_Z:
             try:

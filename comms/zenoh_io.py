@@ -8,6 +8,7 @@ context managers: a session with callback subscribers left open hangs the interp
 from __future__ import annotations
 
 import json
+import os
 import queue
 import socket
 import time
@@ -62,6 +63,9 @@ def make_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # With no multicast scouting there is nothing to wait for: Zenoh's default 500 ms scouting
+    # delay would only hold up a router's (and a peer's) open; connect endpoints are dialled anyway.
+    conf.insert_json5("scouting/delay", "0")
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
@@ -82,7 +86,7 @@ def open_session(conf: zenoh.Config, retry_s: float = 30.0) -> Iterator[zenoh.Se
         except zenoh.ZError:
             if time.monotonic() > t_end:
                 raise
-            time.sleep(0.2)
+            time.sleep(0.02)  # a refused connect fails in about a millisecond: poll the router briskly
     try:
         yield session
     finally:
@@ -90,14 +94,56 @@ def open_session(conf: zenoh.Config, retry_s: float = 30.0) -> Iterator[zenoh.Se
 
 
 class Inbox:
-    """A subscriber whose samples land in a thread-safe queue, read from the main thread."""
+    """A subscriber whose samples land in a thread-safe queue, read from the main thread. With
+    ``stamp``, each item also carries the wall-clock time it arrived (``time.perf_counter()`` in
+    the subscriber's thread), for the debug timeline."""
 
-    def __init__(self, session: zenoh.Session, key: str):
-        self.q: queue.Queue = queue.Queue()
-        self.sub = session.declare_subscriber(key, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
+    def __init__(self, session: zenoh.Session, key: str, stamp: bool = False):
+        self.q: queue.SimpleQueue = queue.SimpleQueue()  # the C queue: about 15 us less per sample than Queue
+        self.stamp = stamp
+        put = self.q.put
+        if stamp:
+            cb = lambda s: put((str(s.key_expr), s.payload.to_bytes(), time.perf_counter()))  # noqa: E731
+        else:
+            cb = lambda s: put((str(s.key_expr), s.payload.to_bytes()))  # noqa: E731
+        self.sub = session.declare_subscriber(key, cb)
 
-    def get(self, timeout: float | None) -> tuple[str, bytes] | None:
+    def get(self, timeout: float | None) -> tuple | None:
+        """(key, bytes), or (key, bytes, arrival time) with ``stamp``; None when nothing came."""
         try:
             return self.q.get(timeout=timeout)
         except queue.Empty:
             return None
+
+
+TIMING_ENV = "BWEXPLORE_TIMING_DIR"
+
+
+class Timeline:
+    """Debug timestamps of one process (``tools/bench_runtime.py`` reads them): events
+    ``(label, step, robot, t)`` with ``t = time.perf_counter()`` (CLOCK_MONOTONIC on Linux, so the
+    processes of one machine share the clock), written to ``DIR/NAME.json`` by ``dump``. Made
+    only when the environment variable ``BWEXPLORE_TIMING_DIR`` names a folder (``timeline``), so a
+    normal run pays one ``is not None`` test per mark site."""
+
+    def __init__(self, name: str, directory: str):
+        self.path = os.path.join(directory, f"{name}.json")
+        self.events: list[tuple[str, int, int, float]] = []
+
+    def mark(self, label: str, step: int = -1, robot: int = -1, t: float | None = None) -> None:
+        self.events.append((label, step, robot, time.perf_counter() if t is None else t))
+
+    def mark_cpu(self, label: str, robot: int = -1) -> None:
+        """``("cpu:LABEL", -1, robot, CPU seconds of this process so far, all threads)``."""
+        self.events.append((f"cpu:{label}", -1, robot, time.process_time()))
+
+    def dump(self) -> None:
+        """Write the events, the last one ``("cpu:end", -1, -1, CPU seconds of this process)``."""
+        self.mark_cpu("end")
+        with open(self.path, "w") as f:
+            json.dump(self.events, f)
+
+
+def timeline(name: str) -> Timeline | None:
+    d = os.environ.get(TIMING_ENV)
+    return Timeline(name, d) if d else None

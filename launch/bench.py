@@ -4,7 +4,10 @@ Each finished episode is one JSON file under ``OUT/episodes/``, named and keyed 
 that made it (map, planner, N, episode seed, threshold, max steps, the whole link model, and the
 checkpoint's content hash for the learned planners); a rerun reuses an episode only when all of
 them match, so an interrupted benchmark continues where it stopped and a changed setting never
-mixes old numbers in. Aggregates: ``episodes.csv``, ``table.md`` (the paper's layout, its numbers
+mixes old numbers in. With ``BenchSpec.oracle`` every record also gets the oracle reference of its
+map (``agent.oracle``: a viewpoint cover and min-max routes on the known true map), computed once
+per (map, N, seed) and cached under ``OUT/oracle/`` keyed the same way by every setting that made
+it. Aggregates: ``episodes.csv``, ``table.md`` (the paper's layout, its numbers
 beside ours, its header written from the episodes' own settings), ``distance.png``, ``bytes.png``.
 """
 
@@ -36,7 +39,9 @@ PAPER = {
 }
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
-              "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines"]
+              "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines",
+              "D_oracle_m", "D_over_oracle"]
+ORACLE_FIELDS = ("D_oracle_m", "D_over_oracle")  # empty in the CSV when the oracle is off
 
 
 class BenchError(ValueError):
@@ -56,6 +61,7 @@ class BenchSpec:
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
     message_ablation: str | None = None  # learned planners: 'zero' / 'shuffle' the received vectors
     message_format: str = "f32"  # learned planner: f32 / f16 / q8 / q4
+    oracle: bool = True  # also compute each map's oracle reference D (agent.oracle) and D / D_oracle
 
     def tasks(self) -> list[tuple[int, str, str, int]]:
         return [(k, m, p, n) for k, m in enumerate(self.maps) for n in self.robots for p in self.planners]
@@ -84,15 +90,54 @@ def episode_key(settings: dict) -> str:
     return f"{stem}__{settings['planner']}__N{settings['robots']}__{digest}"
 
 
+def _load_map(map_name: str):
+    from world.maps import generate_dungeon, load_map
+
+    return generate_dungeon(int(map_name.split(":")[1])) if map_name.startswith("generated:") else load_map(map_name)
+
+
+def _map_label(map_name: str) -> str:
+    """The map's name in records and tables."""
+    return map_name if map_name.startswith("generated:") else Path(map_name).stem
+
+
+def oracle_settings(spec: BenchSpec, k: int, map_name: str, n: int) -> dict:
+    """Every setting that decides an oracle result (its identity in the cache): the map, N, the
+    episode seed (it places the robots), the threshold, the world's sensing and lattice, the search
+    and the algorithm's version. Planner, link and step limit play no part."""
+    from agent.oracle import ORACLE_VERSION, OracleSearch
+    from world.world import WorldConfig
+
+    w = WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps)
+    return {"map": map_name, "planner": "oracle", "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
+            "sensor_range_m": w.sensor_range_m, "node_spacing_m": w.node_spacing_m,
+            "search": OracleSearch().describe(), "oracle_version": ORACLE_VERSION}
+
+
+def _oracle_worker(args: tuple) -> tuple[tuple[str, int, int], dict]:
+    from agent.oracle import OracleSearch, oracle_distance
+    from world.world import WorldConfig
+
+    map_name, path, settings = args
+    world = WorldConfig(sensor_range_m=settings["sensor_range_m"], node_spacing_m=settings["node_spacing_m"],
+                        threshold=settings["threshold"])
+    res = oracle_distance(_load_map(map_name), settings["robots"], settings["seed"], world,
+                          OracleSearch(**settings["search"]))
+    rec = res.to_dict() | {"settings": settings}
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(rec))
+    os.replace(tmp, path)
+    return (_map_label(map_name), settings["robots"], settings["seed"]), rec
+
+
 def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dict:
     """One episode; the record holds the worst robot's numbers (the paper's convention)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
-    from comms.schema import MAP_KINDS, Payload, RobotMessage
-    from world.maps import generate_dungeon, load_map
+    from comms.schema import KIND_MAP_DELTA, MAP_KINDS, Payload, RobotMessage
     from world.world import WorldConfig
 
-    gmap = generate_dungeon(int(map_name.split(":")[1])) if map_name.startswith("generated:") else load_map(map_name)
+    gmap = _load_map(map_name)
     seed = spec.seed + k
     cfg = EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps),
                         link=spec.link)
@@ -102,6 +147,9 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
         for r in ep.robots:
             m = r.sent
             if m is not None and m.kind in MAP_KINDS and m.step == rec.step - 1:
+                if m.kind == KIND_MAP_DELTA:  # already compressed: its real size
+                    zup[r.robot] += len(m.encode())
+                    continue
                 z = Payload.map(m.belief(), compress=True)
                 zup[r.robot] += len(RobotMessage.of(m.sender, m.step, m.x, m.y, m.node, z).encode())
 
@@ -120,7 +168,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
     else:
         zup, zdown = uv, dv
     return {
-        "map": Path(map_name).stem if not map_name.startswith("generated:") else map_name,
+        "map": _map_label(map_name),
         "planner": planner, "robots": n, "seed": seed, "success": s["success"],
         "explored_rate": s["explored_rate"], "steps": s["steps"], "D_m": s["distance_max_m"], "worst_robot": worst,
         "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
@@ -147,6 +195,52 @@ def _read_record(path: Path) -> dict | None:
         return None
 
 
+def _run_all(fn, todo: list, workers: int, desc: str, progress: bool) -> list:
+    out = []
+    bar = tqdm(total=len(todo), desc=desc, unit=desc[:2], disable=not progress or not todo)
+    if workers <= 1:
+        for t in todo:
+            out.append(fn(t))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futs = [pool.submit(fn, t) for t in todo]
+            for f in as_completed(futs):
+                out.append(f.result())
+                bar.update()
+    bar.close()
+    return out
+
+
+def run_oracles(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = True) -> dict:
+    """The oracle result of every (map, N, seed) of the spec, from ``OUT/oracle/`` where a cached one
+    has exactly these settings, else computed (and cached). Keyed by (map label, N, seed)."""
+    or_dir = out / "oracle"
+    or_dir.mkdir(parents=True, exist_ok=True)
+    found, todo = {}, []
+    for k, m in enumerate(spec.maps):
+        for n in spec.robots:
+            settings = oracle_settings(spec, k, m, n)
+            path = or_dir / f"{episode_key(settings)}.json"
+            rec = _read_record(path)
+            if rec is not None and rec.get("settings") == settings:
+                found[(_map_label(m), n, settings["seed"])] = rec
+            else:
+                todo.append((m, path, settings))
+    found.update(_run_all(_oracle_worker, todo, workers, "oracle", progress))
+    return found
+
+
+def attach_oracle(records: list[dict], oracles: dict) -> None:
+    """Adds D_oracle_m and D_over_oracle (this episode's D / its map's D_oracle) to each record."""
+    for r in records:
+        o = oracles.get((r["map"], r["robots"], r["seed"]))
+        if o is None:
+            continue
+        r["D_oracle_m"] = o["d_oracle_m"]
+        r["D_over_oracle"] = round(r["D_m"] / o["d_oracle_m"], 4) if o["d_oracle_m"] > 0 else None
+
+
 def run_bench(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = True) -> list[dict]:
     ep_dir = out / "episodes"
     ep_dir.mkdir(parents=True, exist_ok=True)
@@ -160,20 +254,14 @@ def run_bench(spec: BenchSpec, out: Path, workers: int = 1, progress: bool = Tru
             records.append(rec)
             continue
         todo.append((spec, k, m, p, n, path, settings))
-    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo)
-    if workers <= 1:
-        for t in todo:
-            records.append(_worker(t)[1])
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            futs = [pool.submit(_worker, t) for t in todo]
-            for f in as_completed(futs):
-                records.append(f.result()[1])
-                bar.update()
-    bar.close()
-    order = {(m if m.startswith("generated:") else Path(m).stem, p, n): i for i, (_, m, p, n) in enumerate(spec.tasks())}
+    records += [rec for _, rec in _run_all(_worker, todo, workers, "episodes", progress)]
+    order = {(_map_label(m), p, n): i for i, (_, m, p, n) in enumerate(spec.tasks())}
     records.sort(key=lambda r: order.get((r["map"], r["planner"], r["robots"]), 1 << 30))
+    for r in records:  # the oracle columns are never part of an episode's cached record
+        for key in ORACLE_FIELDS:
+            r.pop(key, None)
+    if spec.oracle:
+        attach_oracle(records, run_oracles(spec, out, workers, progress))
     write_outputs(records, spec, out)
     return records
 
@@ -183,7 +271,7 @@ def write_outputs(records: list[dict], spec: BenchSpec, out: Path) -> None:
         w = csv.DictWriter(f, CSV_FIELDS)
         w.writeheader()
         for r in records:
-            w.writerow({k: r.get(k, 0) for k in CSV_FIELDS})
+            w.writerow({k: r.get(k, "" if k in ORACLE_FIELDS else 0) for k in CSV_FIELDS})
     (out / "table.md").write_text(table_markdown(records, spec))
     plot(records, spec, out)
 
@@ -213,10 +301,13 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         f"theta = {' / '.join(map(str, theta))}, max {' / '.join(map(str, steps))} steps, link: {'; '.join(links)}, "
         f"{n_maps} maps; D = worst robot's travel "
         "distance; UV/DV = that robot's upload/download in MB (raw msgpack bytes; z = map payloads zlib-compressed); "
-        "T = planning time per robot per step.",
+        "T = planning time per robot per step; D_oracle = worst robot's route of a plan made on the known true map "
+        "(viewpoint cover, min-max OR-tools routes, local search; agent.oracle): a reference, an upper bound on "
+        "the best D a planner knowing the map could reach; D / oracle = mean over maps of D / D_oracle.",
         "",
-        "| planner | N | success | D (m) | D 95% CI (m) | UV (MB) | DV (MB) | UV z (MB) | DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| planner | N | success | D (m) | D 95% CI (m) | D_oracle (m) | D / oracle | UV (MB) | DV (MB) | UV z (MB) | "
+        "DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p, n, rs in _groups(records, spec):
         D = np.array([r["D_m"] for r in rs])
@@ -230,8 +321,12 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED else p
         name += f" [{spec.message_format}]" if spec.message_format != "f32" and p == "learned" else ""
         half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
+        dor = [r["D_oracle_m"] for r in rs if r.get("D_oracle_m") is not None]
+        ratio = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]
+        dor_s = f"{np.mean(dor):.1f}" if dor else "-"
+        ratio_s = f"{np.mean(ratio):.2f}" if ratio else "-"
         lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "
-                     f"{D.mean() + half:.1f} | {m('UV_bytes')} | {m('DV_bytes')} | "
+                     f"{D.mean() + half:.1f} | {dor_s} | {ratio_s} | {m('UV_bytes')} | {m('DV_bytes')} | "
                      f"{m('UV_z_bytes')} | {m('DV_z_bytes')} | {T:.2f} | {pd} | {pb} |")
     if not spec.paper_maps:
         lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]

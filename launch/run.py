@@ -42,9 +42,11 @@ class ForkedChild:
     five fresh interpreters on two cores cost seconds before the first step. The child gets its own
     session (process group), its own log file, its own environment and its own name in ``ps``
     (e.g. ``bwexplore robot 2``), and it receives its settings as objects, not as argv to parse.
+    With ``cpu``, the child runs on that CPU only (see ``cpu_plan``).
     """
 
-    def __init__(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str]):
+    def __init__(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str],
+                 cpu: int | None = None):
         self.title = title
         self.pid = os.fork()
         if self.pid == 0:  # child
@@ -63,6 +65,9 @@ class ForkedChild:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 os.environ.update(env)
                 setproctitle.setproctitle(title)
+                if cpu is not None:
+                    with contextlib.suppress(OSError):  # a container may forbid it: then the OS places us
+                        os.sched_setaffinity(0, {cpu})
                 try:
                     target()
                     code = 0
@@ -100,8 +105,9 @@ class ProcessGroup:
     def __init__(self) -> None:
         self.procs: list[ForkedChild] = []
 
-    def start(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str] | None = None) -> ForkedChild:
-        p = ForkedChild(target, title, log_path, env or {})
+    def start(self, target: Callable[[], None], title: str, log_path: Path, env: dict[str, str] | None = None,
+              cpu: int | None = None) -> ForkedChild:
+        p = ForkedChild(target, title, log_path, env or {}, cpu)
         self.procs.append(p)
         return p
 
@@ -119,22 +125,67 @@ class ProcessGroup:
                 p.wait()
 
 
-def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
-                recorder, summary_path: Path | None, gmap=None) -> dict:
-    """The world server process's main: the settings tree in (and the map, when the launcher has
-    already loaded it), the summary out."""
+def world_server(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
+                 recorder, gmap=None):
+    """The world server of these settings, built but not yet serving (no session, no recorder)."""
     from world.server import ServerConfig, WorldServer
 
     scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
                         lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
                         users_file=users, recorder=recorder, settings={"command": "run", **s.describe()})
-    return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg).serve(summary_path)
+    return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg)
+
+
+def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
+                recorder, summary_path: Path | None, gmap=None) -> dict:
+    """The world server process's main: the settings tree in (and the map, when the launcher has
+    already loaded it), the summary out."""
+    return world_server(s, listen, connect, users, recorder, gmap).serve(summary_path)
+
+
+def cpu_plan(n_procs: int) -> list[int | None]:
+    """The CPU for each of a run's processes (the world first, then robot i): when they outnumber
+    the CPUs this process may use, each is pinned to one of them, round-robin; otherwise none is
+    (the OS places them). On an oversubscribed machine (5 processes on 2 cores) the scheduler
+    otherwise keeps moving the robots between cores, and a robot that wakes on a cold core pays
+    for it every phase of every step: pinned, the step loop measured 10-25 % faster
+    (tools/bench_runtime.py, N = 4 and 16 on 2 cores), with the same results (placement changes
+    no decision)."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return [None] * n_procs
+    if len(allowed) >= n_procs:
+        return [None] * n_procs
+    return [allowed[k % len(allowed)] for k in range(n_procs)]
+
+
+def warm_robot_code(server) -> None:
+    """Sense, compose and decide once with a throwaway greedy robot on the world's start, in this
+    process, before the robots are forked from it: the numba kernels of beliefs and graphs are
+    then loaded, and pure caches (ray tables) filled, once for all robots instead of once in each
+    (on two cores, sixteen robots loading them cost a noticeable step 0). Nothing of it is kept but
+    those caches: the greedy planner draws no random numbers, the world is only read (a scan of
+    the true map at robot 0's start node, not the world's sensing, which would grow its explored
+    area), and the run's own planner is not loaded here (its libraries stay out of this process)."""
+    from agent.planners import make_planner
+    from agent.robot import RobotAgent
+    from world.lattice import Lattice
+
+    w, g, spec = server.world, server.gmap, server.spec
+    agent = RobotAgent(0, server.n, Lattice(g.shape, g.cell_size, spec.spacing_m), make_planner("greedy"), spec)
+    agent.sense(w.sensor.scan(g.occupied, w.cell_of(0)), int(w.nodes[0]), 0)
+    agent.compose().encode()
+    agent.decide(agent.receive([]))
 
 
 def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
            log=print, secure: bool = True, gmap=None, progress: Callable[[int, dict], None] | None = None) -> dict:
     """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
     loaded it already (the forked world inherits it instead of loading it again)."""
+    tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
+    if tl is not None:
+        tl.mark("launch")
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
     from agent.node import RobotProcessConfig, run_robot
     from launch.options import recorder_config
@@ -172,15 +223,25 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     signal.signal(signal.SIGTERM, _interrupt)
     watcher = None
     try:
-        world = group.start(lambda: serve_world(s, [endpoint], None, users_file, rec_cfg(0), summary_path, gmap),
-                            "bwexplore world", tmp / "world.log")
+        # The world (true map, ground-truth graph, ray tables) is built here, before forking: the
+        # world child starts serving at once, and numba's start-up and kernel loads happen once, in
+        # this process, for all children (each forked robot would otherwise pay ~0.5 s of CPU for
+        # them at step 0).
+        server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap)
+        warm_robot_code(server)
+        if tl is not None:
+            tl.mark("world_built")
+        cpus = cpu_plan(n + 1)
+        world = group.start(lambda: server.serve(summary_path), "bwexplore world", tmp / "world.log", cpu=cpus[0])
         robots = [group.start(
             lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
                                                      recorder=rec_cfg(i + 1),
                                                      message_ablation=s.team.message_ablation,
                                                      message_format=s.team.message_format,
                                                      lease_ms=int(s.lease_s * 1000) if s.lease_s else None)),
-            f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i))) for i in range(n)]
+            f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
+        if tl is not None:
+            tl.mark("forked")
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
               + f" (logs in {tmp})", file=sys.stderr, flush=True)
         watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR), progress)
@@ -193,13 +254,17 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                 if p.poll() not in (None, 0) and not (watcher and ("kill", i) in watcher.done):
                     raise RuntimeError(f"robot {i} crashed (exit {p.returncode}): {_last_line(tmp / f'robot{i}.log')} "
                                        f"(logs in {tmp})")
-            time.sleep(0.05)
+            time.sleep(0.01)  # the run's end is noticed within 10 ms (polling costs next to nothing)
+        if tl is not None:
+            tl.mark("world_exit")
         if world.returncode != 0 or not summary_path.exists():
             raise RuntimeError(f"world server failed (exit {world.returncode}): {_last_line(tmp / 'world.log')} "
                                f"(logs in {tmp})")
         for p in robots:  # robots leave on the world's 'done'; give them a moment
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
+        if tl is not None:
+            tl.mark("robots_exit")
         summary = json.loads(summary_path.read_text())
     except BaseException as exc:
         # a failed or interrupted run still keeps what was recorded: merge the parts that exist
@@ -236,6 +301,9 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         summary["logs"] = None
     else:
         summary["logs"] = str(tmp)
+    if tl is not None:
+        tl.mark("end")
+        tl.dump()
     return summary
 
 

@@ -87,6 +87,36 @@ def test_distributed_equals_in_process(tmp_path, planner, steps):
     assert sum(d["messages"]["dropped"].values()) > 0  # the lossy link really dropped (and both drivers agree)
 
 
+def test_debug_timeline_orders_every_phase_of_every_step(tmp_path):
+    """With BWEXPLORE_TIMING_DIR (tools/bench_runtime.py), the launcher, the world and each robot
+    write their timestamps, and on their one shared clock every step's phases come in protocol
+    order across the processes: world puts a scan -> robot receives it -> robot puts its outbox ->
+    world has it -> world has all -> world puts the inbox -> robot receives it -> robot puts its
+    action -> world has it -> world has all -> world moves."""
+    tl, out = tmp_path / "tl", tmp_path / "t.json"
+    tl.mkdir()
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--robots", "2", "--planner", "greedy", "--generate", "3",
+                        "--max-steps", "6", "--summary-json", str(out)], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, Z.TIMING_ENV: str(tl)})
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tl.iterdir()) == ["launcher.json", "robot0.json", "robot1.json", "world.json"]
+    ev = {}
+    for p in tl.iterdir():
+        for label, step, robot, t in json.loads(p.read_text()):
+            ev.setdefault((p.stem, label, step, robot), t)
+    steps = json.loads(out.read_text())["steps"]
+    assert steps == 6
+    for k in range(steps):
+        for i in range(2):
+            chain = [("world", "scan_put", k, i), (f"robot{i}", "scan_rx", k, i), (f"robot{i}", "outbox_put", k, i),
+                     ("world", "outbox_rx", k, i), ("world", "outbox_all", k, -1), ("world", "inbox_put", k, i),
+                     (f"robot{i}", "inbox_rx", k, i), (f"robot{i}", "action_put", k, i), ("world", "action_rx", k, i),
+                     ("world", "action_all", k, -1), ("world", "moved", k, -1)]
+            ts = [ev[c] for c in chain]
+            assert ts == sorted(ts), (k, i, list(zip(chain, ts)))
+    assert ev[("launcher", "launch", -1, -1)] < ev[("world", "up", -1, -1)] < ev[("world", "scans", 0, -1)]
+
+
 def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
     out = tmp_path / "k.json"
     r = bw("run", "--robots", "4", "--planner", "greedy", "--generate", "7", "--loss", "0.3", "--kill", "2@5", "--summary-json", str(out))

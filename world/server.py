@@ -74,40 +74,55 @@ class WorldServer:
         self.outages = [0] * n  # times a robot was lost (liveliness lapsed) and came back
         self._scanned_at: dict[int, int] = {}  # robot -> step of the last scan it was sent
         self.lost: list[int] = []
-        self.events: queue.Queue = queue.Queue()
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.link_events: list[dict] = []
-        self.viz = None
-        if scfg.recorder is not None:
-            from world.viz import Recorder, WorldViz
-
-            rec = Recorder(scfg.recorder, n)
-            rec.close_on_signals()
-            self.viz = WorldViz(rec, gmap.cell_size, n)
-            self.viz.static(gmap.occupied, scfg.settings or {})
+        self.viz = None  # the recorder starts in ``serve`` (its threads belong to the serving process)
+        self.tl = None
 
     # ------------------------------------------------------------------ run
     def serve(self, summary_path: Path | None = None) -> dict:
+        """Serve the run; the server may have been built in another process (the launcher builds
+        it before forking, so the world's set-up overlaps nothing and is done once)."""
+        self.tl = Z.timeline("world")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
+        if self.scfg.recorder is not None:
+            from world.viz import Recorder, WorldViz
+
+            rec = Recorder(self.scfg.recorder, self.n)
+            rec.close_on_signals()
+            self.viz = WorldViz(rec, self.gmap.cell_size, self.n)
+            self.viz.static(self.gmap.occupied, self.scfg.settings or {})
         conf = Z.make_config("router", listen=list(self.scfg.listen),
                              connect=list(self.scfg.connect) if self.scfg.connect else None, lease_ms=self.scfg.lease_ms)
         if self.scfg.users_file is not None:
             secure_router(conf, self.n, self.scfg.users_file)
+        tl = self.tl
+        if tl is not None:
+            tl.mark("start")
         with Z.open_session(conf) as s:
             self.session = s
-            outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox")
-            actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action")
+            if tl is not None:
+                tl.mark("session")
+            outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox", stamp=tl is not None)
+            actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action", stamp=tl is not None)
             live_sub = s.liveliness().declare_subscriber(f"{Z.PREFIX}/alive/robot/*", self._on_alive, history=True)
             self.wait_for_robots()
             wall0 = time.perf_counter()
+            if tl is not None:
+                tl.mark("up", t=wall0)
             s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
             self.send_scans(self.core.scans())
             self.log_step()
             while not self.world.done:
                 self.step(outbox, actions)
+            if tl is not None:
+                tl.mark_cpu("loop_end")
             self.send_done()
             wall = time.perf_counter() - wall0
             self.log(f"world: {self.world.step_count} steps in {wall:.2f} s "
                      f"({wall / max(self.world.step_count, 1) * 1e3:.1f} ms/step)")
             live_sub.undeclare()
+        if tl is not None:
+            tl.mark("closed")
         if self.viz is not None:
             self.viz.rec.close()
         summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3), missed_deadlines=self.missed,
@@ -117,17 +132,27 @@ class WorldServer:
                      "on this machine's load")
         if summary_path is not None:
             summary_path.write_text(json.dumps(summary, indent=2))
+        if tl is not None:
+            tl.mark("summary")
+            tl.dump()
         return summary
 
     def step(self, outbox: "Z.Inbox", actions: "Z.Inbox") -> None:
-        w, s = self.world, self.session
+        w, s, tl = self.world, self.session, self.tl
         step = w.step_count
-        msgs = self.collect(outbox, self._parse_outbox)
+        msgs = self.collect(outbox, self._parse_outbox, "outbox")
         delivered = self.core.deliver(msgs)
+        if tl is not None:
+            tl.mark("delivered", step)
         for i in self.core.alive_robots():
-            s.put(Z.key_inbox(i), encode_inbox(step, [d.data for d in delivered.get(i, [])]))
-        acts = self.collect(actions, self._parse_action)
+            data = encode_inbox(step, [d.data for d in delivered.get(i, [])])
+            if tl is not None:
+                tl.mark("inbox_put", step, i)  # as the put starts: its receiver may run before it returns
+            s.put(Z.key_inbox(i), data)
+        acts = self.collect(actions, self._parse_action, "action")
         rec, scans = self.core.move([acts.get(i) for i in range(self.n)])
+        if tl is not None:
+            tl.mark("moved", step)
         self.link_events = rec.channel_events
         # the step, and its progress for the launcher's live line
         s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count, progress(self.core, sum(self.missed))]))
@@ -173,13 +198,19 @@ class WorldServer:
                     self.send_scans({i: self.world.sense(i)})
 
     def send_scans(self, scans: dict) -> None:
-        w, g = self.world, self.gmap
+        w, g, tl = self.world, self.gmap, self.tl
+        if tl is not None:
+            tl.mark("scans", w.step_count)
+            if w.step_count == 1:
+                tl.mark_cpu("step1")  # the step loop's CPU, start-up (step 0) left out
         for i, sc in scans.items():
             self._scanned_at[i] = w.step_count
             if w.alive[i]:
-                self.session.put(Z.key_scan(i), encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window,
-                                                            g.shape, g.cell_size, spacing_m=self.spec.spacing_m,
-                                                            utility_radius_m=self.spec.utility_radius_m))
+                data = encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window, g.shape, g.cell_size,
+                                   spacing_m=self.spec.spacing_m, utility_radius_m=self.spec.utility_radius_m)
+                if tl is not None:
+                    tl.mark("scan_put", w.step_count, i)  # as the put starts: its receiver may run before it returns
+                self.session.put(Z.key_scan(i), data)
 
     def send_done(self) -> None:
         w, g = self.world, self.gmap
@@ -190,7 +221,7 @@ class WorldServer:
                                                         utility_radius_m=self.spec.utility_radius_m))
         self.session.put(Z.KEY_CONTROL, msgpack.packb(["done", w.step_count]))
 
-    def collect(self, box: "Z.Inbox", parse) -> dict[int, object]:
+    def collect(self, box: "Z.Inbox", parse, phase: str = "") -> dict[int, object]:
         """Each live robot's first valid answer of this phase, until the deadline. The first step
         waits up to the start-up timeout instead: a robot's first decision includes its start-up
         (imports, policy load), which is not a missed deadline."""
@@ -198,25 +229,33 @@ class WorldServer:
         first = self.world.step_count == 0
         deadline = time.monotonic() + (max(self.scfg.deadline_s, self.scfg.startup_timeout_s) if first
                                        else self.scfg.deadline_s)
+        tl = self.tl
         while True:
             self.check_liveliness()
             want = set(self.core.alive_robots())
             if want <= set(got):
+                if tl is not None:
+                    tl.mark(f"{phase}_all", self.world.step_count)
                 return got
             left = deadline - time.monotonic()
             if left <= 0:
                 for i in want - set(got):
                     self.missed[i] += 1
+                if tl is not None:
+                    tl.mark(f"{phase}_all", self.world.step_count)
                 return got
             item = box.get(timeout=min(left, 0.05))
             if item is None:
                 continue
-            key, data = item
+            key, data = item[0], item[1]
             i = _robot_of(key)
             if i in want and i not in got:
                 val = parse(i, data)
                 if val is not None:
                     got[i] = val
+                    if tl is not None:
+                        tl.mark(f"{phase}_rx", self.world.step_count, i, item[2])
+                        tl.mark(f"{phase}_got", self.world.step_count, i)
 
     def _parse_outbox(self, i: int, data: bytes):
         """The first valid message of this step from robot i's outbox, as (bytes, decoded). Garbage

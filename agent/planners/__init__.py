@@ -28,6 +28,12 @@ def _mtsp(**kw: object) -> Planner:
     return MTSPPlanner(**kw)
 
 
+def _mtsp_delta(**kw: object) -> Planner:
+    from agent.planners.mtsp_delta import MTSPDeltaPlanner
+
+    return MTSPDeltaPlanner(**kw)
+
+
 def _learned(**kw: object) -> Planner:
     from agent.planners.learned import LearnedPlanner
 
@@ -41,7 +47,8 @@ def _learned_global(**kw: object) -> Planner:
 
 
 REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _frontier, "mtsp": _mtsp,
-                                               "learned": _learned, "learned-global": _learned_global}
+                                               "mtsp-delta": _mtsp_delta, "learned": _learned,
+                                               "learned-global": _learned_global}
 
 
 def planner_names() -> list[str]:
@@ -98,9 +105,13 @@ def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "
     from comms.schema import Payload, RobotMessage
 
     belief = np.zeros(map_shape, np.int8)
+    # mtsp-delta: its first message, a key frame of an empty belief; later key frames grow with the
+    # explored map (about 0.5 kB on the 250 x 250 training maps) and deltas stay smaller
     payload = {"learned": lambda: Payload.vector(np.zeros(64), message_format),
                "learned-global": lambda: Payload.map_and_vector(belief, np.zeros(64)),
-               "mtsp": lambda: Payload.map(belief), "frontier": lambda: Payload.goal(0)}.get(name, Payload)()
+               "mtsp": lambda: Payload.map(belief), "frontier": lambda: Payload.goal(0),
+               "mtsp-delta": lambda: Payload.map_delta(np.full(map_shape, -1, np.int8)),
+               }.get(name, Payload)()
     return len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
 
 

@@ -25,6 +25,9 @@ from comms.schema import Payload
 from world.geometry import segment_free
 
 ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
+# The greedy descent stops at its local optimum; the wall-clock limit is only a safety net, set far
+# above any solve seen (tens of ms), so a loaded machine never cuts a search short and changes a route.
+SAFETY_LIMIT_S = 30.0
 
 
 @nb.njit(cache=True, nogil=True)
@@ -80,7 +83,7 @@ def cover_viewpoints(belief: np.ndarray, frontier: np.ndarray, node_cells: np.nd
     return chosen, cover, fr
 
 
-def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float = 1.0) -> list[list[int]]:
+def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float = SAFETY_LIMIT_S) -> list[list[int]]:
     """Open multi-vehicle routes over ``cost`` (metres): nodes 0..V-1 are the vehicles' starts,
     the rest are places to visit; every place is visited once; the longest route is minimised.
 
@@ -94,12 +97,7 @@ def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float 
     big[end, :] = 0
     manager = pywrapcp.RoutingIndexManager(n + 1, n_vehicles, list(range(n_vehicles)), [end] * n_vehicles)
     routing = pywrapcp.RoutingModel(manager)
-    mat = big.tolist()
-
-    def dist_cb(i: int, j: int) -> int:
-        return mat[manager.IndexToNode(i)][manager.IndexToNode(j)]
-
-    cb = routing.RegisterTransitCallback(dist_cb)
+    cb = routing.RegisterTransitMatrix(big.tolist())  # evaluated in C++: no Python call per arc
     routing.SetArcCostEvaluatorOfAllVehicles(cb)
     routing.AddDimension(cb, 0, int(big.max()) * (n + 1) + 1, True, "distance")
     dim = routing.GetDimensionOrDie("distance")
@@ -128,7 +126,7 @@ class TeamPlan:
 
 
 def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], max_viewpoints: int = 40,
-              time_limit_s: float = 1.0) -> TeamPlan:
+              time_limit_s: float = SAFETY_LIMIT_S) -> TeamPlan:
     """Viewpoint cover + min-max mTSP on one graph, for every robot of ``team`` (robot -> lattice
     node) standing in it. Used by each mTSP robot on its shared map, and by the imitation expert."""
     real = obs.node_ids >= 0
@@ -154,7 +152,7 @@ class MTSPPlanner:
     name = "mtsp"
     shares_map = True
 
-    def __init__(self, compress: bool = False, max_viewpoints: int = 40, time_limit_s: float = 1.0):
+    def __init__(self, compress: bool = False, max_viewpoints: int = 40, time_limit_s: float = SAFETY_LIMIT_S):
         self.compress = compress
         self.max_viewpoints = max_viewpoints
         self.time_limit_s = time_limit_s
