@@ -171,7 +171,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
         "map": _map_label(map_name),
         "planner": planner, "robots": n, "seed": seed, "success": s["success"],
         "explored_rate": s["explored_rate"], "steps": s["steps"], "D_m": s["distance_max_m"], "worst_robot": worst,
-        "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
+        "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_total_bytes": int(sum(uv)), "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
         "T_ms": round(float(np.mean(s["planning_time_s_per_robot"])) * 1e3, 4),
         "sim_time_s": s["sim_time_s"], "wall_s": round(wall, 3),
         "missed_deadlines": int(sum(s["missed_deadlines"])),  # 0 in-process; kept so CSVs of runs line up

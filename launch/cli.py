@@ -78,7 +78,7 @@ def message_fit_warning(planner: str, link, gmap, message_format: str = "f32") -
             "message: every message will be dropped for size (the robots explore without hearing each other)")
 
 
-ROBOT_PROCESS_MB = {"greedy": 55, "frontier": 55, "mtsp": 80, "learned": 110, "learned-global": 115}  # PSS, measured
+ROBOT_PROCESS_MB = {"greedy": 35, "frontier": 35, "mtsp": 80, "mtsp-delta": 80, "learned": 50, "learned-global": 55}  # PSS, measured
 WORLD_PROCESS_MB = 150
 
 
@@ -213,7 +213,7 @@ def print_summary(summary: dict) -> None:
 def sim(
     ctx: typer.Context,
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, learned, learned-global."),
+    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, mtsp-delta, learned, learned-global."),
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
@@ -329,6 +329,7 @@ def bench(
     checkpoint: Optional[Path] = O.CheckpointOpt,
     message_ablation: Optional[str] = O.MessageAblationOpt,
     message_format: str = O.MessageFormatOpt,
+    oracle: bool = typer.Option(True, "--oracle/--no-oracle", help="Also compute each map's oracle reference (a plan on the known true map; cached per map, N and seed) and report D / D_oracle."),
 ) -> None:
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume
     (an episode is reused only when every setting that made it matches)."""
@@ -370,7 +371,7 @@ def bench(
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
                      checkpoint=str(checkpoint) if checkpoint else None, message_ablation=message_ablation,
-                     message_format=message_format)
+                     message_format=message_format, oracle=oracle)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)
     print((out / "table.md").read_text())
@@ -417,6 +418,7 @@ def sweep(
     workers: int = typer.Option(max(1, (os.cpu_count() or 1)), "--workers", help="Parallel local worker processes."),
     address: Optional[str] = typer.Option(None, "--address", help="Run the episodes as tasks on this Ray cluster (e.g. ray://head:10001 or auto) instead of local workers."),
     out: Path = typer.Option(Path("runs/sweep"), "--out", help="Output folder (episodes/*.json, sweep.csv, summary.csv, table.md, plots)."),
+    oracle: bool = typer.Option(True, "--oracle/--no-oracle", help="Also compute each map's oracle reference (a plan on the known true map; cached per map, N and seed) and report D / D_oracle."),
 ) -> None:
     """Exploration quality against link quality and bytes: every (link cell, planner, N, map)
     episode, resumable (an episode is reused only when every setting that made it matches); one
@@ -469,7 +471,7 @@ def sweep(
             if warn:
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = SweepSpec(names, variants, ns, links, threshold, max_steps, seed,
-                     checkpoint=str(checkpoint) if checkpoint else None, paper_maps=maps is not None)
+                     checkpoint=str(checkpoint) if checkpoint else None, paper_maps=maps is not None, oracle=oracle)
     n_eps = len(spec.tasks())
     err_console.print(f"sweep: {len(links)} link cells x {len(variants)} planners x {len(ns)} team sizes x "
                       f"{len(names)} maps = {n_eps} episodes -> {out}/", highlight=False)
@@ -567,7 +569,7 @@ def world(
 def robot(
     id: int = typer.Option(..., "--id", help="This robot's index, 0..N-1."),
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner name."),
+    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, mtsp-delta, learned, learned-global."),
     seed: int = O.SeedOpt,
     connect: str = typer.Option("tcp/127.0.0.1:7447", "--connect", help="Zenoh endpoint of the world's router (or a zenohd)."),
     record: Optional[Path] = O.RecordOpt,
@@ -598,7 +600,7 @@ def robot(
 def run(
     ctx: typer.Context,
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), learned-global, mtsp, frontier, greedy."),
+    planner: str = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), learned-global, mtsp, mtsp-delta, frontier, greedy."),
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,

@@ -30,10 +30,12 @@ from tqdm import tqdm
 
 from agent.planners import LEARNED
 from comms.link import LinkConfig
-from launch.bench import BenchSpec, _read_record, checkpoint_hash, episode_key, episode_settings, run_one
+from launch.bench import (BenchSpec, _read_record, attach_oracle, checkpoint_hash, episode_key, episode_settings,
+                          run_one, run_oracles)
 
 FIELDS = ["map", "planner", "format", "robots", "seed", "bandwidth_bps", "loss", "latency_ms", "gilbert", "range_m",
-          "success", "explored_rate", "steps", "D_m", "bytes_per_robot_step", "UV_bytes", "DV_bytes", "wall_s"]
+          "success", "explored_rate", "steps", "D_m", "D_oracle_m", "D_over_oracle", "bytes_per_robot_step", "UV_bytes",
+          "DV_bytes", "wall_s"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,7 @@ class SweepSpec:
     seed: int = 0
     checkpoint: str | None = None
     paper_maps: bool = False
+    oracle: bool = True  # each map's oracle reference (launch.bench.run_oracles, cached) and D / D_oracle
 
     def bench_spec(self, v: Variant, link: LinkConfig) -> BenchSpec:
         return BenchSpec(self.maps, [v.planner], self.robots, self.threshold, self.max_steps, self.seed, link,
@@ -140,6 +143,8 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, address: str | None 
                               spec.robots.index(rs[1]["robots"]),
                               variants.get((rs[1]["planner"], rs[1]["message_format"]), 1 << 30), rs[1]["seed"]))
     rows = [_row(rec, s) for rec, s in done]
+    if spec.oracle:  # one per (map, N, seed), whatever the link or planner
+        attach_oracle(rows, run_oracles(spec.bench_spec(spec.variants[0], spec.links[0]), out, workers, progress))
     write_outputs(rows, out)
     return rows
 
@@ -197,10 +202,12 @@ def summarize(rows: list[dict]) -> list[dict]:
         wins = sum(r["success"] for r in rs)
         lo, hi = wilson(wins, len(rs))
         b, b_ci = mean_ci([r["bytes_per_robot_step"] for r in rs])
+        ratios = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]
         out.append({"bandwidth_bps": key[0], "loss": key[1], "latency_ms": key[2], "gilbert": key[3],
                     "range_m": key[4], "robots": key[5], "planner": key[6], "format": key[7], "maps": len(rs),
                     "success": wins / len(rs), "success_lo": lo, "success_hi": hi, "D_m": d, "D_ci95_m": d_ci,
                     "explored": float(np.mean([r["explored_rate"] for r in rs])),
+                    "D_over_oracle": float(np.mean(ratios)) if ratios else None,
                     "bytes_per_robot_step": b, "bytes_ci95": b_ci})
     return out
 
@@ -235,17 +242,23 @@ def write_outputs(rows: list[dict], out: Path) -> None:
 
 
 def table_markdown(summary: list[dict]) -> str:
-    head = ("| bandwidth | loss | latency (ms) | N | planner | maps | success (95% CI) | D (m) +- 95% CI | explored "
-            "| bytes / robot / step |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
+    head = ("| bandwidth | loss | latency (ms) | N | planner | maps | success (95% CI) | D (m) +- 95% CI | D / oracle "
+            "| explored | bytes / robot / step |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
     lines = [f"| {rate_text(s['bandwidth_bps'])} | {s['loss']:g} | {s['latency_ms']:g} | {s['robots']} | {label(s)} "
              f"| {s['maps']} | {100 * s['success']:.0f}% ({100 * s['success_lo']:.0f}-{100 * s['success_hi']:.0f}) "
-             f"| {s['D_m']:.1f} +- {s['D_ci95_m']:.1f} | {100 * s['explored']:.1f}% | {s['bytes_per_robot_step']:.4g} |"
+             f"| {s['D_m']:.1f} +- {s['D_ci95_m']:.1f} | {_ratio(s['D_over_oracle'])} | {100 * s['explored']:.1f}% "
+             f"| {s['bytes_per_robot_step']:.4g} |"
              for s in summary]
     extra = [f"{k} {v}" for k, v in (("gilbert", {s['gilbert'] for s in summary}),
                                       ("range_m", {s['range_m'] for s in summary})) if v != {None} and v != {"None"}]
     note = ("\nD: the worst robot's travel distance (the paper's convention), mean over maps, failed episodes "
-            "included at their final D; bytes: upload per robot per step." + (f" Also swept: {'; '.join(extra)}." if extra else ""))
+            "included at their final D; D / oracle: mean over maps of D over the map's oracle reference (a plan made "
+            "knowing the true map; agent.oracle); bytes: upload per robot per step." + (f" Also swept: {'; '.join(extra)}." if extra else ""))
     return head + "\n".join(lines) + "\n" + note + "\n"
+
+
+def _ratio(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
 
 
 def pareto_front(points: list[tuple[float, float]]) -> list[int]:
