@@ -214,6 +214,25 @@ class QNet(_GraphStateNet):
         return q.masked_fill(~g.slot_mask, 0.0)
 
 
+QUANT_LEVELS = {"q8": 127, "q4": 7}  # comms.schema's int8 and 4-bit codes: v ~ scale * round(v / scale)
+
+
+def fake_quantise(mu: torch.Tensor, fmt: str) -> torch.Tensor:
+    """What a receiver decodes of vectors sent in format ``fmt`` (comms.schema.quantise then
+    dequantise: float16, or a per-message float16 scale max|v| / levels and rounded codes), with a
+    straight-through gradient: the forward pass sees the quantisation error, the backward pass
+    treats it as the identity, so quantisation-aware training still trains the senders."""
+    if fmt == "f32":
+        return mu
+    if fmt == "f16":
+        q = mu.half().float()
+    else:
+        levels = QUANT_LEVELS[fmt]
+        scale = (mu.detach().abs().amax(-1, keepdim=True) / levels).clamp_min(6.2e-5).half().float()
+        q = torch.clamp(torch.round(mu / scale), -levels, levels) * scale
+    return mu + (q - mu).detach()
+
+
 def sent_vectors(net: "PolicyNet", sources: list[tuple | None], device=None) -> tuple[torch.Tensor, torch.Tensor]:
     """For training: each robot's message recomputed from the observation deployment computed it
     from (its previous decision; None: it sent no vector yet). Returns the vectors (B, 64) and the

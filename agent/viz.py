@@ -12,7 +12,7 @@ import rerun as rr
 
 from agent.view_frame import robot_frame
 from world.images import robot_colour
-from world.viz import Z_GOAL, Recorder, gray, grid_image
+from world.viz import Z_GOAL, Recorder, gray, grid_image, segments
 
 GOAL_HALF_SIZE = 4.0  # cells
 
@@ -42,8 +42,7 @@ def log_robot_frame(rec: Recorder, f: dict) -> None:
     rec.log(f"{base}/graph/nodes", rr.Points2D(pts, colors=_utility_colours(f["utility"]), radii=radii))
     if f["changed"]:
         a, b = f["edges"]
-        rec.log(f"{base}/graph/edges", rr.LineStrips2D(np.stack([pts[a], pts[b]], 1),
-                                                         colors=[(120, 160, 255)], radii=[0.15]))
+        rec.log(f"{base}/graph/edges", rr.LineStrips2D(segments(pts[a], pts[b]), colors=[(120, 160, 255)], radii=[0.15]))
     if "goal_px" not in f:
         return  # this planner keeps no goal (it picks the next waypoint each step)
     if f["goal_px"] is not None:

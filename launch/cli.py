@@ -257,14 +257,17 @@ def sim(
         O.check_output(image, "--image")
     print_header("sim", s, gmap)
     t0 = time.perf_counter()
-    ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation, s.team.message_format),
-                 EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
     recorder = None
-    if rcfg is not None:
+    if rcfg is not None:  # started first: it imports Rerun while the episode is built
         from launch.recording import EpisodeRecorder
 
-        recorder = EpisodeRecorder(rcfg, ep, {"command": "sim", **s.describe()})
+        recorder = EpisodeRecorder(rcfg, s.team.robots)
     try:
+        ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation,
+                                                  s.team.message_format),
+                     EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
+        if recorder is not None:
+            recorder.attach(ep, {"command": "sim", **s.describe()})
         line = progress_line(s.world.max_steps, quiet)
         summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)
         if line:
@@ -691,6 +694,7 @@ def train(
     robots: int = typer.Option(4, "--robots", help="Robots per training episode (the smallest, with --robots-max)."),
     robots_max: Optional[int] = typer.Option(None, "--robots-max", help="Draw each episode's team size from --robots..this (e.g. 3..8: one policy for N = 4 and 8)."),
     device: str = typer.Option("cpu", "--device", help="The learner's torch device: cpu or cuda (rollouts always run on CPU cores)."),
+    message_format: str = typer.Option("f32", "--message-format", help="Quantisation-aware training (imitation): receivers hear the team's vectors as f16, q8 or q4 decodes them (straight-through gradients), as deployed with the same --message-format."),
     intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
@@ -730,6 +734,8 @@ def train(
         raise UsageError(f"--robots-max must be >= --robots ({robots}), got {robots_max}")
     if intent_weight < 0:
         raise UsageError(f"--intent-weight must be >= 0, got {intent_weight}")
+    if message_format not in ("f32", "f16", "q8", "q4"):
+        raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
         raise UsageError(f"--device must be cpu or cuda, got {device!r}")
     if device.startswith("cuda"):
@@ -756,7 +762,7 @@ def train(
                           batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
-                          init=str(init) if init else None, device=device,
+                          init=str(init) if init else None, device=device, message_format=message_format,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 

@@ -39,8 +39,7 @@ class RecorderError(UsageError):
     """The recorder process failed (its error is in the message)."""
 
 
-def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int, cell_size: float,
-                      occupied: np.ndarray, settings: dict) -> None:
+def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int) -> None:
     """The recorder: imports Rerun, logs every frame the simulation sends, closes the file when told
     or when the simulation is gone (end of its pipe: a killed simulation loses nothing logged)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
@@ -52,9 +51,8 @@ def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int,
         from agent.viz import log_robot_frame
         from world.viz import Recorder, WorldViz
 
-        rec = Recorder(cfg, n)
-        wviz = WorldViz(rec, cell_size, n)
-        wviz.static(occupied, settings)
+        rec = Recorder(cfg, n)  # (imports and the blueprint happen while the simulation builds its world)
+        wviz = None
         while True:
             try:
                 item = frames.recv()
@@ -62,6 +60,11 @@ def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int,
                 break
             if item is None:
                 break
+            if item[0] == "static":  # the episode's map and settings, once, before its first frame
+                _, cell_size, occupied, settings = item
+                wviz = WorldViz(rec, cell_size, n)
+                wviz.static(occupied, settings)
+                continue
             world, robots = item
             wviz.step(*world)
             for f in robots:
@@ -86,14 +89,14 @@ class EpisodeRecorder:
     waits for the recorder and raises its error if it failed: a broken recording never passes
     silently, and a recorder that dies mid-run stops the run at the next step."""
 
-    def __init__(self, cfg: RecorderConfig, episode, settings: dict):
+    def __init__(self, cfg: RecorderConfig, n_robots: int):
+        """Start the recorder now (it imports Rerun and sends the blueprint while the caller builds
+        its episode); ``attach`` then hooks the episode."""
         ctx = mp.get_context("fork")
         frames_in, self._frames = ctx.Pipe(duplex=False)
         self._results, results_out = ctx.Pipe(duplex=False)
-        w = episode.world
         self._proc = ctx.Process(target=_recorder_process, name="bwexplore-recorder", daemon=True,
-                                 args=(frames_in, results_out, (self._frames, self._results), cfg, w.n_robots,
-                                       w.gmap.cell_size, w.gmap.occupied, settings))
+                                 args=(frames_in, results_out, (self._frames, self._results), cfg, n_robots))
         self._proc.start()
         frames_in.close()
         results_out.close()
@@ -102,12 +105,18 @@ class EpisodeRecorder:
         self._sender.start()
         self.closed = False
         _sigterm_exits()
+
+    def attach(self, episode, settings: dict) -> "EpisodeRecorder":
+        """Log the episode's map and settings, its step 0 now, and every step after."""
+        w = episode.world
+        self._queue.put(("static", w.gmap.cell_size, w.gmap.occupied, settings))
         hook = lambda ep, rec: self.log(ep, rec.channel_events)  # noqa: E731
         if isinstance(episode.on_step, list):
             episode.on_step.append(hook)
         else:
             episode.on_step = hook
         self.log(episode, [])
+        return self
 
     def _send_all(self) -> None:
         """Pickle and write queued frames (off the step path; a full pipe blocks only this thread)."""

@@ -267,3 +267,20 @@ def test_q4_learned_run_fits_a_51_byte_frame(tmp_path):
     assert q4["sent"] > 0 and q4["delivered"] == q4["sent"] and out["q4"]["success"]
     f32 = out["f32"]["messages"]
     assert f32["delivered"] == 3 * 2 and f32["dropped"]["size"] > 0  # only step 0's position-only messages fit
+
+
+@pytest.mark.parametrize("fmt", ["f16", "q8", "q4"])
+def test_quantisation_aware_training_hears_what_the_wire_carries(fmt):
+    """fake_quantise equals the wire format's decode (comms.schema) and passes gradients through."""
+    from agent.networks import fake_quantise
+    from comms.schema import MESSAGE_FORMATS, dequantise, quantise
+
+    torch.manual_seed(0)
+    mu = (torch.randn(5, 64) * 3).requires_grad_(True)
+    q = fake_quantise(mu, fmt)
+    kind = MESSAGE_FORMATS[fmt]
+    wire = np.stack([dequantise(quantise(v, kind), kind) for v in mu.detach().numpy()])
+    assert np.allclose(q.detach().numpy(), wire, atol=1e-5 * 3)
+    assert not torch.allclose(q, mu)  # the error is really there in the forward pass
+    q.sum().backward()
+    assert torch.equal(mu.grad, torch.ones_like(mu))  # straight through

@@ -120,7 +120,7 @@ from world.maps import generate_dungeon
 from world.recorder_config import RecorderConfig
 
 ep = Episode(generate_dungeon(1), lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=0))
-rec = EpisodeRecorder(RecorderConfig(path=sys.argv[1]), ep, {})
+rec = EpisodeRecorder(RecorderConfig(path=sys.argv[1]), 3).attach(ep, {})
 try:
     ep.run()
     while True:  # keep producing frames (of the finished episode) until a signal ends us
@@ -162,7 +162,7 @@ def test_a_failing_recorder_fails_the_run(tmp_path, dungeon):
     from world.world import WorldConfig
 
     ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=3)))
-    rec = EpisodeRecorder(RecorderConfig(path=str(tmp_path / "no" / "such" / "dir" / "x.rrd")), ep, {})
+    rec = EpisodeRecorder(RecorderConfig(path=str(tmp_path / "no" / "such" / "dir" / "x.rrd")), 2).attach(ep, {})
     with pytest.raises(RecorderError, match="No such file"):
         try:
             ep.run()  # the recorder's death stops the run at the next step ...

@@ -143,6 +143,26 @@ class Recorder:
         signal.signal(signal.SIGINT, handler)
 
 
+def strips(points: np.ndarray, lengths: np.ndarray | list[int]) -> "pa.ListArray":
+    """Line strips as one Arrow list array, built with NumPy: ``points`` (P, 2) all strips' points
+    in order, ``lengths`` the points per strip. Rerun's own converter walks the strips in Python
+    (a graph's few hundred edges cost more than the rest of a robot's frame); an array of the
+    component's type is taken as is."""
+    import pyarrow as pa
+
+    dtype = rr.components.LineStrip2DBatch._ARROW_DATATYPE
+    pts = np.ascontiguousarray(points, np.float32).reshape(-1)
+    offsets = np.zeros(len(lengths) + 1, np.int32)
+    np.cumsum(np.asarray(lengths, np.int32), out=offsets[1:])
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(pts, pa.float32()), 2)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner.cast(dtype.value_type), type=dtype)
+
+
+def segments(a: np.ndarray, b: np.ndarray) -> "pa.ListArray":
+    """Two-point strips a[k] -> b[k] (graph edges), as :func:`strips`."""
+    return strips(np.stack([a, b], 1).reshape(-1, 2), np.full(len(a), 2, np.int32))
+
+
 def grid_image(grid: np.ndarray) -> np.ndarray:
     """int8 belief (-1/0/1) or bool occupancy -> one-channel image: wall 40, unknown 140, free 245
     (true map: free 235).
@@ -232,7 +252,8 @@ class WorldViz:
             self.trails[i].append(pts[i])
         r.log("world/robots", rr.Points2D(pts, colors=cols, radii=ROBOT_RADIUS, labels=[f"robot {i}" for i in range(self.n)],
                                           show_labels=False, draw_order=Z_ROBOT))  # colours name them; hover for the label
-        r.log("world/trajectories", rr.LineStrips2D([np.asarray(t) for t in self.trails], colors=cols,
+        r.log("world/trajectories", rr.LineStrips2D(strips(np.concatenate([np.asarray(t) for t in self.trails]),
+                                                           [len(t) for t in self.trails]), colors=cols,
                                                     radii=rr.Radius.ui_points(1.5), draw_order=Z_TRAIL))
         n_explored = int(explored.sum())
         if n_explored != self._explored_cells:  # the viewer shows the latest image; skip repeats

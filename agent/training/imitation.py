@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M
 from agent.inference import export_npz
-from agent.networks import NetConfig, PolicyNet, collate, sent_vectors, team_messages
+from agent.networks import NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages
 
 
 @dataclass
@@ -46,6 +46,7 @@ class ImitationConfig:
     lr: float = 3e-4
     detach_messages: bool = False
     link_drop: float = 0.2  # training-time message loss
+    message_format: str = "f32"  # quantisation-aware training: receivers hear f16 / q8 / q4 decoded vectors
     eval_maps: int = 6
     max_steps: int = 128
     workers: int = 2
@@ -83,7 +84,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     gmap = _map_for(cfg, map_index)
     rng = np.random.default_rng(seed)
     # without a student the expert drives and the robots' planners only send positions
-    factory = (lambda i: LearnedPlanner(net, sample=label)) if net is not None else (lambda i: GreedyPlanner())
+    factory = (lambda i: LearnedPlanner(net, sample=label, message_format=cfg.message_format)) if net is not None else (lambda i: GreedyPlanner())
     n = n_robots or cfg.robots
     ep = Episode(gmap, factory, EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m) if label else None
@@ -138,11 +139,12 @@ class RolloutWorker:
 
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
-              rng: np.random.Generator | None, with_mu: bool = False):
+              rng: np.random.Generator | None, with_mu: bool = False, message_format: str = "f32"):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
-    all lost), and the expert labels. Gradients flow through the messages into the senders."""
+    all lost), and the expert labels. Gradients flow through the messages into the senders; with a
+    quantised ``message_format`` receivers hear the decoded vectors (straight-through gradient)."""
     items, team_ids, labels, sources = [], [], [], []
     for t, s in enumerate(teams):
         msgs = s.get("msg") or [(f, nb, c) for f, nb, c in zip(s["feats"], s["neigh"], s["current"])]  # old data
@@ -156,6 +158,7 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     h, mu = net.encode(g)
     b = len(items)
     sent, keep = sent_vectors(net, sources, dev)
+    sent = fake_quantise(sent, message_format)
     if keep_p is not None and keep_p < 1:
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)
@@ -168,8 +171,8 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
 
 
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
-               intent_weight: float = 0.0) -> tuple[torch.Tensor, float]:
-    logp, y, mu = team_logp(net, teams, detach, 1.0 - link_drop, rng, with_mu=True)
+               intent_weight: float = 0.0, message_format: str = "f32") -> tuple[torch.Tensor, float]:
+    logp, y, mu = team_logp(net, teams, detach, 1.0 - link_drop, rng, with_mu=True, message_format=message_format)
     loss = F.nll_loss(logp, y)
     acc = float((logp.argmax(-1) == y).float().mean())
     if intent_weight > 0 and net.intent is not None and all("intent" in t for t in teams):
@@ -287,7 +290,8 @@ class ImitationTrainer:
             order = self.rng.permutation(len(self.data))
             for k in range(0, min(len(order) - bt + 1, (total - len(losses)) * bt), bt):
                 loss, acc = batch_loss(self.net, [self.data[j] for j in order[k:k + bt]], self.cfg.detach_messages,
-                                       self.cfg.link_drop, self.rng, self.cfg.intent_weight)
+                                       self.cfg.link_drop, self.rng, self.cfg.intent_weight,
+                                       self.cfg.message_format)
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
