@@ -294,6 +294,22 @@ def sim(
             raise UsageError(str(exc)) from None
 
 
+def _episode_maps(maps: Optional[Path], count: Optional[int], generate: Optional[int], seed: int) -> list[str]:
+    """The maps of a bench or sweep: the first ``count`` of a folder, or ``generate`` seeded ones."""
+    from launch.bench import BenchError, list_maps
+
+    if (maps is None) == (generate is None):
+        raise UsageError("give exactly one of --maps DIR or --generate K")
+    if count is not None and count < 1:
+        raise UsageError(f"--count must be >= 1, got {count}")
+    if generate is not None and generate < 1:
+        raise UsageError(f"--generate must be >= 1, got {generate}")
+    try:
+        return list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(generate)]
+    except BenchError as exc:
+        raise UsageError(str(exc)) from None
+
+
 def _int_list(text: str, flag: str) -> list[int]:
     try:
         vals = [int(v) for v in text.replace(",", " ").split()]
@@ -337,10 +353,9 @@ def bench(
     """Run every (map, planner, N) episode and write the paper's results table; reruns resume
     (an episode is reused only when every setting that made it matches)."""
     from agent.planners import check_options, check_planner, planner_names
-    from launch.bench import BenchError, BenchSpec, list_maps, run_bench
+    from launch.bench import BenchSpec, run_bench
 
-    if (maps is None) == (generate is None):
-        raise UsageError("give exactly one of --maps DIR or --generate K")
+    names = _episode_maps(maps, count, generate, seed)
     ns = _int_list(robots, "--robots")
     ps = planners.replace(",", " ").split()
     bad = [p for p in ps if p not in planner_names()]
@@ -352,15 +367,7 @@ def bench(
         check_episode(n, threshold, max_steps)
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
-    if count is not None and count < 1:
-        raise UsageError(f"--count must be >= 1, got {count}")
     link = link_from(locals())
-    try:
-        names = list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(max(generate, 0))]
-    except BenchError as exc:
-        raise UsageError(str(exc)) from None
-    if not names:
-        raise UsageError("--generate must be >= 1")
     if message_ablation is not None or message_format != "f32":  # they apply to the learned planners of the list
         check_options(next((p for p in ("learned", "learned-global") if p in ps), ps[0]), message_ablation,
                       message_format)
@@ -428,12 +435,10 @@ def sweep(
     CSV, a table and plots (the D-vs-bytes Pareto front, D and success vs loss and vs bandwidth)."""
     from agent.planners import check_options, check_planner
     from comms.link import parse_rate
-    from launch.bench import BenchError, list_maps
     from launch.settings import parse_gilbert
     from launch.sweep import SweepSpec, Variant, link_grid, run_sweep
 
-    if (maps is None) == (generate is None):
-        raise UsageError("give exactly one of --maps DIR or --generate K")
+    names = _episode_maps(maps, count, generate, seed)
     ns = _int_list(robots, "--robots")
     variants = [Variant.parse(v) for v in planners.replace(",", " ").split()]
     if not variants:
@@ -456,12 +461,6 @@ def sweep(
         links = link_grid(base, bands, losses, lats, gils, ranges)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    try:
-        names = list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(max(generate, 0))]
-    except BenchError as exc:
-        raise UsageError(str(exc)) from None
-    if not names:
-        raise UsageError("--generate must be >= 1")
     out.mkdir(parents=True, exist_ok=True)
     if not os.access(out, os.W_OK):
         raise UsageError(f"--out {out}: not writable")
