@@ -244,24 +244,29 @@ def sim(
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     s = settings_from(locals())
-    from agent.episode import Episode, EpisodeConfig
-    from agent.planners import check_planner, make_planner
-    from world.core import progress
-
-    check_planner(s.team.planner, s.team.checkpoint, message_ablation=s.team.message_ablation,
-                  message_format=s.team.message_format)
-    gmap = s.map.load()
     record, tmp_rrd = mcap_recording(record, mcap)
     rcfg = O.recorder_config(record, viewer)
     if image is not None:
         O.check_output(image, "--image")
-    print_header("sim", s, gmap)
-    t0 = time.perf_counter()
     recorder = None
-    if rcfg is not None:  # started first: it imports Rerun while the episode is built
+    if rcfg is not None:  # started first: it imports Rerun while this process loads and builds the episode
         from launch.recording import EpisodeRecorder
 
         recorder = EpisodeRecorder(rcfg, s.team.robots)
+    try:
+        from agent.episode import Episode, EpisodeConfig
+        from agent.planners import check_planner, make_planner
+        from world.core import progress
+
+        check_planner(s.team.planner, s.team.checkpoint, message_ablation=s.team.message_ablation,
+                      message_format=s.team.message_format)
+        gmap = s.map.load()
+        print_header("sim", s, gmap)
+    except BaseException:
+        if recorder is not None:
+            recorder.abort()  # a bad input leaves no recording behind
+        raise
+    t0 = time.perf_counter()
     try:
         ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation,
                                                   s.team.message_format),

@@ -98,6 +98,7 @@ class EpisodeRecorder:
         self._proc = ctx.Process(target=_recorder_process, name="bwexplore-recorder", daemon=True,
                                  args=(frames_in, results_out, (self._frames, self._results), cfg, n_robots))
         self._proc.start()
+        self._path = cfg.path
         frames_in.close()
         results_out.close()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -136,6 +137,19 @@ class EpisodeRecorder:
         world = (w.step_count, w.clock_s, w.node_xy[w.nodes].copy(), w.alive.copy(), w.explored.copy(),
                  float(w.explored_rate), list(events), [copy(c) for c in ep.channel.counters])
         self._queue.put((world, [robot_frame(r, w.step_count, w.clock_s) for r in ep.robots if w.alive[r.robot]]))
+
+    def abort(self) -> None:
+        """Stop the recorder before anything was attached (the command failed on its input) and
+        remove the file it started, so a failed command leaves nothing behind."""
+        if self.closed:
+            return
+        self.closed = True
+        self._proc.kill()
+        self._proc.join(timeout=10)
+        self._frames.close()
+        self._results.close()
+        if self._path and os.path.exists(self._path):
+            os.remove(self._path)
 
     def close(self, timeout_s: float = 300.0) -> None:
         """Flush every queued frame to the recording, wait for the recorder, raise its error."""

@@ -97,7 +97,6 @@ class Recorder:
 
     def __init__(self, cfg: RecorderConfig, n_robots: int, send_blueprint: bool = True):
         self.rec = rr.RecordingStream(APP_ID, recording_id=cfg.recording_id)
-        bp = blueprint(n_robots) if send_blueprint else None
         sinks = []
         url = cfg.viewer_url
         if cfg.spawn:
@@ -108,11 +107,17 @@ class Recorder:
         if cfg.path:
             sinks.append(rr.FileSink(cfg.path))
         self.rec.set_sinks(*sinks)
-        if bp is not None:
-            # active, not only default: in a distributed run the robots' rows can reach a viewer
-            # before the world's blueprint, and a viewer keeps the layout it made up for them
-            self.rec.send_blueprint(bp, make_active=True, make_default=True)
+        # A viewer needs the layout first; a file only needs it somewhere, so a file-only recording
+        # sends it when it closes (building it costs a fresh process ~0.4 s: off the critical start)
+        self._deferred_blueprint = n_robots if (send_blueprint and not url) else None
+        if send_blueprint and url:
+            self._send_blueprint(n_robots)
         self.closed = False
+
+    def _send_blueprint(self, n_robots: int) -> None:
+        # active, not only default: in a distributed run the robots' rows can reach a viewer
+        # before the world's blueprint, and a viewer keeps the layout it made up for them
+        self.rec.send_blueprint(blueprint(n_robots), make_active=True, make_default=True)
 
     def at(self, step: int, sim_time_s: float | None = None) -> None:
         self.rec.set_time("step", sequence=int(step))
@@ -130,6 +135,8 @@ class Recorder:
         """Flush and write the footer: a recording closed here always verifies."""
         if not self.closed:
             self.closed = True
+            if self._deferred_blueprint is not None:
+                self._send_blueprint(self._deferred_blueprint)
             self.rec.flush()
             self.rec.disconnect()
 
