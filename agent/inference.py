@@ -18,9 +18,11 @@ Without one, the checkpoint is read with torch once and the sidecar is written t
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,9 +64,14 @@ def export_npz(checkpoint: Path, out: Path | None = None) -> Path:
     meta = {"net_config": blob["net_config"], "source_sha256": _sha256(checkpoint)}
     out = Path(out) if out is not None else sidecar_path(checkpoint)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.stem + ".tmp.npz")
-    np.savez(tmp, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
-    os.replace(tmp, out)
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.stem + ".", suffix=".tmp.npz")  # per writer:
+    try:  # processes exporting the same checkpoint at once each replace the file whole
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
+        os.replace(tmp, out)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(tmp)
     return out
 
 
@@ -75,7 +82,7 @@ def _read_npz(path: Path, sha: str) -> tuple[dict, dict] | None:
             if meta.get("source_sha256") != sha:
                 return None
             return {k: z[k] for k in z.files if k != "__meta__"}, meta["net_config"]
-    except (OSError, ValueError, KeyError):
+    except Exception:  # noqa: BLE001 -- a damaged file of any kind (zipfile.BadZipFile, truncation): rebuild it
         return None
 
 

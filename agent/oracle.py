@@ -422,6 +422,8 @@ def oracle_distance(gmap: GridMap, n_robots: int, seed: int, world: WorldConfig 
     target = min(threshold_cells, int(reachable.sum()))
     ids, index, neigh, xy = compact_graph(sensed, component)
     vis = [sensed.vis_idx[sensed.vis_ptr[i]:sensed.vis_ptr[i + 1]] for i in ids]
+    if any(index[s] < 0 for s in starts):  # a start outside the first robot's component: no plan covers it
+        raise ValueError(f"oracle: start nodes {list(starts)} are not all in one connected component of the map")
     plan = _Plan(neigh, xy, vis, [int(index[s]) for s in starts], n_cells)
     routes: list[list[int]] = [[] for _ in range(n_robots)]
     hit = False

@@ -42,6 +42,7 @@ class RobotAgent:
         self.visited = np.zeros(lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
         self.belief_changed = True  # did the last scan add anything (visualisation logs only changes)
         self.obs: Observation | None = None  # this step's observation (None until compose)
+        self.decided_obs: Observation | None = None  # the observation of the last decision (what a recording shows)
         self.sent: RobotMessage | None = None  # this step's message
         self.view = RobotView(robot, n_robots, self.node_xy, self.belief.grid, self.graph, self.others)
         self.timings: dict[str, list[float]] | None = None  # set to {} to time each phase (tools/bench_sim.py)
@@ -70,7 +71,9 @@ class RobotAgent:
 
     # ------------------------------------------------------------ robot -> radio
     def observe(self) -> Observation:
-        """This step's observation, built on first use and then kept for the whole step."""
+        """This step's observation, built on first use and then kept for the whole step. Only the
+        step's own path (decide / follow, after receive) may build it: an observation built before
+        receiving would miss the merged maps and fresh positions (recordings use ``decided_obs``)."""
         if self.obs is None:
             t0 = time.perf_counter()
             self.obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited)
@@ -116,7 +119,8 @@ class RobotAgent:
     def decide(self, latest: list[RobotMessage]) -> int:
         """The next waypoint, from this step's observation and the (already received) messages."""
         t0 = time.perf_counter()
-        target = int(self.planner.decide(self.observe(), latest, self.view))
+        self.decided_obs = self.observe()
+        target = int(self.planner.decide(self.decided_obs, latest, self.view))
         self.planning_time_s += time.perf_counter() - t0
         self.decisions += 1
         return target
@@ -125,9 +129,10 @@ class RobotAgent:
         """Someone else chose this step's waypoint (an expert, a PettingZoo user): the planner still
         sees the step's observation, so what it sends next (the learned planner's last state vector)
         is what it would send had it decided."""
+        self.decided_obs = self.observe()
         note = getattr(self.planner, "note_observation", None)
         if note is not None:
-            note(self.observe())
+            note(self.decided_obs)
         return int(target)
 
     def mean_planning_time_s(self) -> float:

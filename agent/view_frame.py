@@ -14,7 +14,11 @@ import numpy as np
 def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
     """The robot's belief, frontiers, graph of its last decision and goal at ``step``."""
     changed = agent.belief_changed or step == 0
-    obs = agent.observe()  # the step's one observation (cached: the message and the decision use it too)
+    # the graph the robot last decided on; never the step's cached observation, which logging (right
+    # after sensing, before receiving) would build too early and so change the decision
+    obs = agent.decided_obs
+    if obs is None:  # step 0: no decision yet; an uncached view of its graph now
+        obs = agent.graph.observe(agent.robot, agent.step, agent.node, dict(agent.others), visited=agent.visited.copy())
     cs = agent.lattice.cell_size
     frame = {"robot": agent.robot, "step": int(step), "sim_time_s": sim_time_s, "changed": bool(changed),
              "node_px": obs.xy / cs, "utility": obs.utility.astype(float), "guidepost": obs.features[:, 3] > 0,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -70,9 +71,12 @@ def message_fit_warning(planner: str, link, gmap, message_format: str = "f32") -
         return None
     from agent.planners import message_bytes
 
-    size = message_bytes(planner, gmap.shape, message_format)
+    size = message_bytes(planner, gmap.shape, message_format, truth=gmap.occupied)
     if size <= link.max_message_bytes:
         return None
+    if planner == "mtsp-delta":
+        return (f"mtsp-delta's key frames are about {size} B (the whole map known) but the link carries at most "
+                f"{link.max_message_bytes} B per message: key frames will be dropped for size, so a lost delta never heals")
     fmt = f" ({message_format})" if planner == "learned" else ""
     return (f"{planner}'s messages{fmt} are about {size} B but the link carries at most {link.max_message_bytes} B per "
             "message: every message will be dropped for size (the robots explore without hearing each other)")
@@ -267,19 +271,28 @@ def sim(
             recorder.abort()  # a bad input leaves no recording behind
         raise
     t0 = time.perf_counter()
+    attached = False
     try:
         ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation,
                                                   s.team.message_format),
                      EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
         if recorder is not None:
             recorder.attach(ep, {"command": "sim", **s.describe()})
+            attached = True
         line = progress_line(s.world.max_steps, quiet)
         summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)
         if line:
             sys.stderr.write("\n")
-    finally:
+    except BaseException:
         if recorder is not None:
-            recorder.close()
+            if not attached:
+                recorder.abort()  # nothing of the episode was recorded: leave no file
+            else:
+                with contextlib.suppress(Exception):  # keep what was recorded; the run's own error wins
+                    recorder.close()
+        raise
+    if recorder is not None:
+        recorder.close()
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     summary["map"] = s.map.name
     if mcap is not None:
@@ -366,8 +379,8 @@ def bench(
     bad = [p for p in ps if p not in planner_names()]
     if bad or not ps:
         raise UsageError(f"unknown planner(s) {bad}; choose from: {', '.join(planner_names())}")
-    for p in ps:
-        check_planner(p, str(checkpoint) if checkpoint else None)
+    for p in ps:  # load: the policy's NumPy weights are prepared once here, not by every worker at once
+        check_planner(p, str(checkpoint) if checkpoint else None, load=True)
     for n in ns:
         check_episode(n, threshold, max_steps)
     if workers < 1:
@@ -441,7 +454,7 @@ def sweep(
     from agent.planners import check_options, check_planner
     from comms.link import parse_rate
     from launch.settings import parse_gilbert
-    from launch.sweep import SweepSpec, Variant, link_grid, run_sweep
+    from launch.sweep import SweepError, SweepSpec, Variant, link_grid, run_sweep
 
     names = _episode_maps(maps, count, generate, seed)
     ns = _int_list(robots, "--robots")
@@ -450,7 +463,7 @@ def sweep(
         raise UsageError("--planners needs at least one planner")
     for v in variants:
         check_options(v.planner, None, v.message_format)
-        check_planner(v.planner, str(checkpoint) if checkpoint else None)
+        check_planner(v.planner, str(checkpoint) if checkpoint else None, load=True)
     for n in ns:
         check_episode(n, threshold, max_steps)
     if workers < 1:
@@ -483,7 +496,11 @@ def sweep(
     err_console.print(f"sweep: {len(links)} link cells x {len(variants)} planners x {len(ns)} team sizes x "
                       f"{len(names)} maps = {n_eps} episodes -> {out}/", highlight=False)
     t0 = time.perf_counter()
-    run_sweep(spec, out, workers, address)
+    try:
+        run_sweep(spec, out, workers, address)
+    except SweepError as exc:
+        err_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
     print((out / "table.md").read_text())
     console.print(f"wall time {time.perf_counter() - t0:.1f} s; results in {out}/ (sweep.csv, summary.csv, table.md, "
                   "pareto.png, loss.png, bandwidth.png)")

@@ -20,9 +20,8 @@ import itertools
 import json
 import math
 import os
-import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +35,10 @@ from launch.bench import (BenchSpec, _read_record, attach_oracle, checkpoint_has
 FIELDS = ["map", "planner", "format", "robots", "seed", "bandwidth_bps", "loss", "latency_ms", "gilbert", "range_m",
           "success", "explored_rate", "steps", "D_m", "D_oracle_m", "D_over_oracle", "bytes_per_robot_step", "UV_bytes",
           "DV_bytes", "wall_s"]
+
+
+class SweepError(RuntimeError):
+    """Episodes of a sweep that raised (the rest were saved)."""
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,17 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, address: str | None 
         done.append((rec, settings))
         bar.update()
 
+    failed: list[str] = []  # an episode that raises fails the sweep, after every other one is saved
+
+    def attempt(get, path: Path, settings: dict) -> None:
+        try:
+            rec = get()
+        except Exception as exc:  # noqa: BLE001 -- reported below with its episode
+            failed.append(f"{path.stem}: {type(exc).__name__}: {exc}")
+            bar.update()
+            return
+        finish(rec, path, settings)
+
     if address is not None:
         import ray
 
@@ -127,16 +141,23 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, address: str | None 
         pending = list(refs)
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            finish(ray.get(ready[0]), *refs[ready[0]])
+            attempt(lambda: ray.get(ready[0]), *refs[ready[0]])
     elif workers <= 1:
         for t, path, s in todo:
-            finish(_remote_run(t), path, s)
+            attempt(lambda t=t: _remote_run(t), path, s)
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             futs = {pool.submit(_remote_run, t): (path, s) for t, path, s in todo}
-            for f in as_completed(futs):
-                finish(f.result(), *futs[f])
+            try:
+                for f in as_completed(futs):
+                    attempt(f.result, *futs[f])
+            except BaseException:  # Ctrl-C: what finished is saved; drop what has not started
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
     bar.close()
+    if failed:
+        raise SweepError(f"{len(failed)} of {len(todo)} sweep episodes failed (the others are saved; rerun "
+                           f"to retry only these): {failed[0]}")
     links = {json.dumps(link.describe(), sort_keys=True): i for i, link in enumerate(spec.links)}
     variants = {(v.planner, v.message_format): i for i, v in enumerate(spec.variants)}
     done.sort(key=lambda rs: (links.get(json.dumps(rs[1]["link"], sort_keys=True), 1 << 30),

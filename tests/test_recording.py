@@ -178,3 +178,25 @@ def test_sim_without_recording_never_imports_rerun():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-1000:]
     assert r.stdout.strip().splitlines()[-1] == "NO-RERUN NO-TORCH"
+
+
+@pytest.mark.parametrize("planner", ["learned", "mtsp"])
+def test_recording_never_changes_the_run(dungeon, planner):
+    """What a recording extracts per step (agent.view_frame) must not touch the robots' step: the
+    same seed gives the same trajectories and bytes with and without it. (Checked to fail: with
+    robot_frame calling agent.observe(), the learned robots decide on an observation built before
+    receiving and the trajectories part at step 1.)"""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners import make_planner
+    from agent.view_frame import robot_frame
+    from world.world import WorldConfig
+
+    def run(hook: bool) -> dict:
+        ep = Episode(dungeon, lambda i: make_planner(planner), EpisodeConfig(n_robots=3, seed=4, world=WorldConfig(max_steps=25)))
+        if hook:
+            frames = [robot_frame(r, 0) for r in ep.robots]
+            ep.on_step.append(lambda e, rec: frames.extend(robot_frame(r, rec.step) for r in e.robots))
+        s = ep.run()
+        return {"trajectories": s["trajectories"], "upload": s["upload_bytes"]}
+
+    assert run(True) == run(False)

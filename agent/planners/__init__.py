@@ -97,20 +97,26 @@ def make_planner(name: str, checkpoint: str | None = None, message_ablation: str
     return REGISTRY[name](**options)
 
 
-def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "f32") -> int:
+def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "f32", truth=None) -> int:
     """The size of a planner's typical encoded message on a map of ``map_shape`` (header included):
-    what a link's per-message cap is checked against before a run."""
+    what a link's per-message cap is checked against before a run. ``truth`` (the true occupancy)
+    sizes mtsp-delta's key frames as those of the whole map known (its largest messages)."""
     import numpy as np
 
     from comms.schema import Payload, RobotMessage
 
+    from world.geometry import FREE, OCCUPIED, UNKNOWN
+
     belief = np.zeros(map_shape, np.int8)
+    known = np.full(map_shape, UNKNOWN, np.int8) if truth is None else np.where(truth, OCCUPIED, FREE).astype(np.int8)
     # mtsp-delta: its first message, a key frame of an empty belief; later key frames grow with the
     # explored map (about 0.5 kB on the 250 x 250 training maps) and deltas stay smaller
     payload = {"learned": lambda: Payload.vector(np.zeros(64), message_format),
                "learned-global": lambda: Payload.map_and_vector(belief, np.zeros(64)),
                "mtsp": lambda: Payload.map(belief), "frontier": lambda: Payload.goal(0),
-               "mtsp-delta": lambda: Payload.map_delta(np.full(map_shape, -1, np.int8)),
+               # its largest messages are key frames of a well-explored belief: with the true map
+               # given, estimate the key frame of that map fully known (not of an empty map)
+               "mtsp-delta": lambda: Payload.map_delta(known),
                }.get(name, Payload)()
     return len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
 

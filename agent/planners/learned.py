@@ -11,6 +11,7 @@ version, so rollouts, deployment and the tests share one inference path.
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +44,7 @@ def shared_policy(path: str | Path | None = None) -> NumpyPolicy:
     return _CACHE[key]
 
 
-_FROM_TORCH: dict[int, tuple[object, tuple, NumpyPolicy]] = {}
+_FROM_TORCH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # torch net -> (versions, NumpyPolicy)
 
 
 def _numpy_of(net) -> NumpyPolicy:
@@ -53,12 +54,12 @@ def _numpy_of(net) -> NumpyPolicy:
         return net
     state = net.state_dict()
     version = tuple(t._version for t in state.values())
-    hit = _FROM_TORCH.get(id(net))
-    if hit is None or hit[0] is not net or hit[1] != version:
+    hit = _FROM_TORCH.get(net)
+    if hit is None or hit[0] != version:
         pol = NumpyPolicy({k: v.detach().cpu().numpy().astype(np.float32) for k, v in state.items()},
                           net.config.to_dict())
-        _FROM_TORCH[id(net)] = hit = (net, version, pol)
-    return hit[2]
+        _FROM_TORCH[net] = hit = (version, pol)
+    return hit[1]
 
 
 class LearnedPlanner:

@@ -3,11 +3,12 @@
 The planner is :class:`agent.planners.mtsp.MTSPPlanner` unchanged (viewpoint cover + min-max
 mTSP on the merged belief); only the message differs. Instead of the whole belief every step, a
 robot broadcasts (payload kind ``map_delta``, see ``comms.schema``):
-  * a key frame, the whole belief zlib-compressed, on its first broadcast and every ``key_every``
-    broadcasts after it;
-  * otherwise a delta: the cells of its belief that changed since its previous broadcast, as runs
-    of flat indices (varints) plus their values, zlib-compressed. A step that learned nothing
-    sends a header of a few bytes.
+  * a key frame, the whole belief raw-DEFLATE-compressed, every ``key_every`` broadcasts (robot
+    r's first one at broadcast ``K - phase``, phase = r * K // N; robot 0's at its first);
+  * otherwise a delta: the bounding box of the cells of its belief that changed since its previous
+    broadcast (only the changed cells, or its whole belief in the box, whichever compresses
+    smaller), raw-DEFLATE-compressed; before a robot's first key frame, a delta against an
+    all-unknown map. A step that learned nothing sends a header of a few bytes.
 Receivers merge either into their belief like any shared map: the robot's merge fills unknown
 cells only, and a delta's ``belief()`` is its changed cells on an unknown map. Team mates' key
 frames are staggered over the period (robot r's phase is r * K // N), so on average one arrives
