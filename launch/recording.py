@@ -35,6 +35,9 @@ def _bundled_rerun() -> Path:
 RERUN_BIN = _bundled_rerun()
 
 
+FRAME_BACKLOG = 32  # frames queued for the recorder before the simulation waits for it
+
+
 class RecorderError(UsageError):
     """The recorder process failed (its error is in the message)."""
 
@@ -101,7 +104,9 @@ class EpisodeRecorder:
         self._path = cfg.path
         frames_in.close()
         results_out.close()
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        # bounded: a recorder that falls behind holds the simulation back (at most this many frames
+        # in memory, and close() never waits for an unbounded backlog)
+        self._queue: queue.Queue = queue.Queue(maxsize=FRAME_BACKLOG)
         self._sender = threading.Thread(target=self._send_all, name="recording-sender", daemon=True)
         self._sender.start()
         self.closed = False
@@ -110,7 +115,7 @@ class EpisodeRecorder:
     def attach(self, episode, settings: dict) -> "EpisodeRecorder":
         """Log the episode's map and settings, its step 0 now, and every step after."""
         w = episode.world
-        self._queue.put(("static", w.gmap.cell_size, w.gmap.occupied, settings))
+        self._put(("static", w.gmap.cell_size, w.gmap.occupied, settings))
         hook = lambda ep, rec: self.log(ep, rec.channel_events)  # noqa: E731
         if isinstance(episode.on_step, list):
             episode.on_step.append(hook)
@@ -136,7 +141,18 @@ class EpisodeRecorder:
         w = ep.world
         world = (w.step_count, w.clock_s, w.node_xy[w.nodes].copy(), w.alive.copy(), w.explored.copy(),
                  float(w.explored_rate), list(events), [copy(c) for c in ep.channel.counters])
-        self._queue.put((world, [robot_frame(r, w.step_count, w.clock_s) for r in ep.robots if w.alive[r.robot]]))
+        self._put((world, [robot_frame(r, w.step_count, w.clock_s) for r in ep.robots if w.alive[r.robot]]))
+
+    def _put(self, item) -> None:
+        """Queue a frame; wait while the backlog is full, but never for a recorder that is gone."""
+        while True:
+            try:
+                self._queue.put(item, timeout=1.0)
+                return
+            except queue.Full:
+                if not (self._proc.is_alive() and self._sender.is_alive()):
+                    self.close()  # raises the recorder's error
+                    return
 
     def abort(self) -> None:
         """Stop the recorder before anything was attached (the command failed on its input) and
@@ -156,7 +172,9 @@ class EpisodeRecorder:
         if self.closed:
             return
         self.closed = True
-        self._queue.put(None)
+        if self._sender.is_alive():  # else the recorder is gone: nothing will read the queue
+            with contextlib.suppress(queue.Full):
+                self._queue.put(None, timeout=max(1.0, timeout_s))  # behind the backlog (the sender drains it)
         status, detail = "error", "the recorder process exited without a word"
         if self._results.poll(timeout_s):
             with contextlib.suppress(EOFError, OSError):
