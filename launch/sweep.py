@@ -10,7 +10,8 @@ Outputs: ``sweep.csv`` (one row per episode, the link's settings as columns), ``
 ``table.md`` (per cell: success with its Wilson interval, D with the 95 % interval of its mean,
 bytes per robot per step), and three plots: ``pareto.png`` (D against bytes sent per robot per
 step, log x, one marker per planner and message format, the front of non-dominated points drawn),
-``loss.png`` and ``bandwidth.png`` (D and success against loss, and against bandwidth, with bands).
+``loss.png`` and ``bandwidth.png`` (D and success against loss, and against bandwidth, with bands);
+one set per team size (``_N8``) and per swept latency / burst / range group when there are several.
 """
 
 from __future__ import annotations
@@ -300,9 +301,17 @@ def plot(summary: list[dict], out: Path) -> None:
     labels = sorted({label(s) for s in summary})
     colours = {lab: plt.cm.tab10(i % 10) for i, lab in enumerate(labels)}
     markers = dict(zip(labels, "osD^vP*Xh<>"))
-    for n in sorted({s["robots"] for s in summary}):
-        sub = [s for s in summary if s["robots"] == n]
-        suffix = "" if len({s["robots"] for s in summary}) == 1 else f"_N{n}"
+    # one set of plots per team size and per (latency, bursts, range) group: lines never mix them
+    group = lambda s: (s["robots"], s["latency_ms"], str(s["gilbert"]), s["range_m"])  # noqa: E731
+    keys = sorted({group(s) for s in summary}, key=str)
+    many_n = len({k[0] for k in keys}) > 1
+    many_links = len({k[1:] for k in keys}) > 1
+    for key in keys:
+        n, lat, gil, rng = key
+        sub = [s for s in summary if group(s) == key]
+        suffix = (f"_N{n}" if many_n else "") + (f"_lat{lat:g}_gil{gil}_range{rng}".replace(" ", "")
+                                                  .replace("[", "").replace("]", "").replace(",", "-")
+                                                  if many_links else "")
         _plot_pareto(plt, sub, labels, colours, markers, out / f"pareto{suffix}.png", n)
         _plot_axis(plt, sub, labels, colours, markers, "loss", out / f"loss{suffix}.png", n)
         _plot_axis(plt, sub, labels, colours, markers, "bandwidth_bps", out / f"bandwidth{suffix}.png", n)
@@ -359,8 +368,7 @@ def _plot_axis(plt, sub, labels, colours, markers, axis: str, path: Path, n: int
 
     for c, val in enumerate(cols):
         for lab in labels:
-            pts = sorted((s for s in sub if s[other] == val and label(s) == lab and s["latency_ms"] == sub[0]["latency_ms"]),
-                         key=lambda s: xpos(s[axis]))
+            pts = sorted((s for s in sub if s[other] == val and label(s) == lab), key=lambda s: xpos(s[axis]))
             if not pts:
                 continue
             x = [xpos(s[axis]) for s in pts]
