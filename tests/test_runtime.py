@@ -213,7 +213,8 @@ def test_ctrl_c_leaves_no_orphans_and_keeps_the_recording(tmp_path):
 
     rrd = tmp_path / "cut.rrd"
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1",
-                          "--max-steps", "500", "--threshold", "1.0", "--record", str(rrd)],
+                          "--max-steps", "500", "--threshold", "1.0", "--record", str(rrd),
+                          "--stall", "2@2:60"],  # robot 2 hangs at step 2: the run is still going when Ctrl-C comes
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = ""
     while not line.startswith("processes:"):
