@@ -46,7 +46,11 @@ def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int)
     """The recorder: imports Rerun, logs every frame the simulation sends, closes the file when told
     or when the simulation is gone (end of its pipe: a killed simulation loses nothing logged)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+    def stop(signum, frame):  # terminate() (e.g. multiprocessing at exit): close the file, then go
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop)
     for end in parent_ends:  # only the simulation holds the sending end: its death is our end of file
         end.close()
     rec = None
@@ -59,7 +63,7 @@ def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int)
         while True:
             try:
                 item = frames.recv()
-            except (EOFError, OSError):  # the simulation died (a frame cut short counts as none)
+            except (EOFError, OSError, SystemExit):  # the simulation died (a frame cut short counts as none)
                 break
             if item is None:
                 break
@@ -86,7 +90,7 @@ class EpisodeRecorder:
     """Hooks an Episode: logs step 0 now and every step after (world, channel, every robot).
 
     The simulation only extracts plain arrays per step (``agent.view_frame``) and queues them; a
-    sender thread pickles them into a pipe to a recorder process (forked here, before anything of
+    sender thread pickles them into a pipe to a recorder process (a fresh interpreter started here, before anything of
     Rerun is imported), which encodes and writes them. So recording costs the step path a copy,
     and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
     waits for the recorder and raises its error if it failed: a broken recording never passes
@@ -95,7 +99,9 @@ class EpisodeRecorder:
     def __init__(self, cfg: RecorderConfig, n_robots: int):
         """Start the recorder now (it imports Rerun and sends the blueprint while the caller builds
         its episode); ``attach`` then hooks the episode."""
-        ctx = mp.get_context("fork")
+        # a fresh interpreter, not a fork: forking a process whose threads (BLAS, Rerun, a caller's
+        # own) may hold a lock can leave the child deadlocked on it, a hang seen under load
+        ctx = mp.get_context("spawn")
         frames_in, self._frames = ctx.Pipe(duplex=False)
         self._results, results_out = ctx.Pipe(duplex=False)
         self._proc = ctx.Process(target=_recorder_process, name="bwexplore-recorder", daemon=True,
