@@ -11,6 +11,15 @@ from launch.recording import read_columns, verify
 WORLD = ["/world/map", "/world/robots", "/world/trajectories", "/world/explored", "/world/explored_rate"]
 
 
+def default_sigint() -> None:
+    """In a child before exec: SIGINT as a shell gives it (default, unblocked), whatever the test
+    process inherited or was left with (a child of a process ignoring SIGINT ignores it too)."""
+    import signal
+
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def bw(*args, timeout=300):
     return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, timeout=timeout)
 
@@ -143,7 +152,7 @@ def test_interrupted_recording_still_verifies(tmp_path, sig):
 
     rrd = tmp_path / "cut.rrd"
     p = subprocess.Popen([sys.executable, "-c", RECORDING_PRODUCER, str(rrd)], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     wait_for(lambda: rrd.exists() and rrd.stat().st_size > 200_000, 120, "the recording to grow")
     p.send_signal(getattr(signal, sig))
     p.communicate(timeout=60)

@@ -205,6 +205,12 @@ def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
     assert s["messages"]["dropped"]["malformed"] > 0
 
 
+def default_sigint() -> None:
+    """In the child before exec: SIGINT as a shell gives it, whatever this test process inherited."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_leaves_no_orphans_and_keeps_the_recording(tmp_path):
     """The launcher reports its children's pids; after Ctrl-C in mid-run every one of them is gone,
     and what was recorded so far is merged into the --record file.
@@ -215,7 +221,7 @@ def test_ctrl_c_leaves_no_orphans_and_keeps_the_recording(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "launch.cli", "run", "--robots", "3", "--planner", "greedy", "--generate", "1",
                           "--max-steps", "500", "--threshold", "1.0", "--record", str(rrd),
                           "--stall", "2@2:60"],  # robot 2 hangs at step 2: the run is still going when Ctrl-C comes
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
     line = ""
     while not line.startswith("processes:"):
         line = p.stderr.readline()
