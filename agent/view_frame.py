@@ -25,7 +25,7 @@ def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
              "current": int(obs.current), "cell_size": cs}
     if changed:
         frame["belief"] = agent.belief.grid.copy()
-        frame["frontiers"] = np.argwhere(agent.graph.frontier)
+        frame["frontier"] = agent.graph.frontier.copy()  # the mask: its cells are found by the recorder
         rows, cols = np.nonzero(obs.neighbours[:, 1:] >= 0)
         dst = obs.neighbours[rows, cols + 1]
         keep = rows < dst  # each undirected edge once

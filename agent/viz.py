@@ -12,7 +12,7 @@ import rerun as rr
 
 from agent.view_frame import robot_frame
 from world.images import robot_colour
-from world.viz import Z_GOAL, Recorder, gray, grid_image, segments
+from world.viz import Z_GOAL, Recorder, grid_image, image_format, segments
 
 GOAL_HALF_SIZE = 4.0  # cells
 
@@ -27,27 +27,30 @@ def log_robot(rec: Recorder, agent, step: int, sim_time_s: float | None = None) 
 
 
 def log_robot_frame(rec: Recorder, f: dict) -> None:
+    """A row per entity of robot ``f["robot"]`` (sent as columns by the recorder's ``send``)."""
     rec.at(f["step"], f["sim_time_s"])
     i = f["robot"]
     base = f"robots/{i}"
     # the belief, its frontiers and the graph's edges only change when a scan added something:
     # they are in the frame then (the viewer shows the latest), keeping a long exploration cheap
-    if f["changed"]:
-        rec.log(f"{base}/belief", gray(grid_image(f["belief"])))
-        fr = f["frontiers"]
-        rec.log(f"{base}/frontiers", rr.Points2D(fr[:, ::-1] + 0.5, colors=[(255, 40, 40)], radii=[0.5]))
     pts = f["node_px"]
+    if f["changed"]:
+        img = grid_image(f["belief"])
+        rec.row(f"{base}/belief", rr.Image, buffer=img.tobytes(),
+                constant=lambda: rr.Image.from_fields(format=image_format(img, "L")))
+        fr = np.argwhere(f["frontier"])
+        rec.row(f"{base}/frontiers", rr.Points2D, positions=fr[:, ::-1] + 0.5,
+                constant=lambda: rr.Points2D.from_fields(colors=[(255, 40, 40)], radii=[0.5]))
+        a, b = f["edges"]
+        rec.row(f"{base}/graph/edges", rr.LineStrips2D, strips=segments(pts[a], pts[b]),
+                constant=lambda: rr.LineStrips2D.from_fields(colors=[(120, 160, 255)], radii=[0.15]))
     radii = np.where(f["guidepost"], 1.6, 0.9)
     radii[f["current"]] = 2.5  # the robot itself
-    rec.log(f"{base}/graph/nodes", rr.Points2D(pts, colors=_utility_colours(f["utility"]), radii=radii))
-    if f["changed"]:
-        a, b = f["edges"]
-        rec.log(f"{base}/graph/edges", rr.LineStrips2D(segments(pts[a], pts[b]), colors=[(120, 160, 255)], radii=[0.15]))
+    rec.row(f"{base}/graph/nodes", rr.Points2D, positions=pts, colors=_utility_colours(f["utility"]), radii=radii)
     if "goal_px" not in f:
         return  # this planner keeps no goal (it picks the next waypoint each step)
-    if f["goal_px"] is not None:
-        rec.log(f"{base}/goal", rr.Boxes2D(centers=[f["goal_px"]], half_sizes=[(GOAL_HALF_SIZE, GOAL_HALF_SIZE)],
-                                           colors=[robot_colour(i)], radii=rr.Radius.ui_points(2.5),
-                                           labels=[f"goal {i}"], show_labels=False, draw_order=Z_GOAL))
-    else:
-        rec.log(f"{base}/goal", rr.Clear(recursive=False))
+    goal = np.zeros((0, 2)) if f["goal_px"] is None else np.asarray(f["goal_px"], np.float64).reshape(1, 2)
+    rec.row(f"{base}/goal", rr.Boxes2D, centers=goal,  # none: an empty row (no box at this step)
+            constant=lambda: rr.Boxes2D.from_fields(half_sizes=[(GOAL_HALF_SIZE, GOAL_HALF_SIZE)], colors=[robot_colour(i)],
+                                            radii=rr.Radius.ui_points(2.5), labels=[f"goal {i}"], show_labels=False,
+                                            draw_order=Z_GOAL))

@@ -7,14 +7,17 @@ does not forward signals to the real binary)."""
 from __future__ import annotations
 
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import queue
 import signal
 import subprocess
+import sys
 import threading
 import traceback
 from copy import copy
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
@@ -35,63 +38,23 @@ def _bundled_rerun() -> Path:
 RERUN_BIN = _bundled_rerun()
 
 
-FRAME_BACKLOG = 32  # frames queued for the recorder before the simulation waits for it
+# frames queued for the recorder before the simulation waits for it: a frame holds a belief per
+# robot (a byte a cell), so the bound is in bytes; a short run's frames all fit, and the recorder
+# (which starts beside the simulation and needs ~0.8 s before its first frame) never holds it back
+FRAME_BACKLOG_BYTES = 256 * 2**20
+MIN_FRAME_BACKLOG = 8
 
 
 class RecorderError(UsageError):
     """The recorder process failed (its error is in the message)."""
 
 
-def _recorder_process(frames, results, parent_ends, cfg: RecorderConfig, n: int) -> None:
-    """The recorder: imports Rerun, logs every frame the simulation sends, closes the file when told
-    or when the simulation is gone (end of its pipe: a killed simulation loses nothing logged)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
-
-    def stop(signum, frame):  # terminate() (e.g. multiprocessing at exit): close the file, then go
-        raise SystemExit(0)
-
-    signal.signal(signal.SIGTERM, stop)
-    for end in parent_ends:  # only the simulation holds the sending end: its death is our end of file
-        end.close()
-    rec = None
-    try:
-        from agent.viz import log_robot_frame
-        from world.viz import Recorder, WorldViz
-
-        rec = Recorder(cfg, n)  # (imports and the blueprint happen while the simulation builds its world)
-        wviz = None
-        while True:
-            try:
-                item = frames.recv()
-            except (EOFError, OSError, SystemExit):  # the simulation died (a frame cut short counts as none)
-                break
-            if item is None:
-                break
-            if item[0] == "static":  # the episode's map and settings, once, before its first frame
-                _, cell_size, occupied, settings = item
-                wviz = WorldViz(rec, cell_size, n)
-                wviz.static(occupied, settings)
-                continue
-            world, robots = item
-            wviz.step(*world)
-            for f in robots:
-                log_robot_frame(rec, f)
-        rec.close()
-        results.send(("ok", ""))
-    except BaseException:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
-        if rec is not None:
-            with contextlib.suppress(Exception):
-                rec.close()
-        with contextlib.suppress(OSError):
-            results.send(("error", traceback.format_exc()))
-
-
 class EpisodeRecorder:
     """Hooks an Episode: logs step 0 now and every step after (world, channel, every robot).
 
     The simulation only extracts plain arrays per step (``agent.view_frame``) and queues them; a
-    sender thread pickles them into a pipe to a recorder process (a fresh interpreter started here, before anything of
-    Rerun is imported), which encodes and writes them. So recording costs the step path a copy,
+    sender thread pickles them into a pipe to a recorder process (``launch.recorder_process``, a
+    fresh interpreter started here), which encodes them as Rerun columns and writes them. So recording costs the step path a copy,
     and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
     waits for the recorder and raises its error if it failed: a broken recording never passes
     silently, and a recorder that dies mid-run stops the run at the next step."""
@@ -99,28 +62,38 @@ class EpisodeRecorder:
     def __init__(self, cfg: RecorderConfig, n_robots: int):
         """Start the recorder now (it imports Rerun and sends the blueprint while the caller builds
         its episode); ``attach`` then hooks the episode."""
-        # a fresh interpreter, not a fork: forking a process whose threads (BLAS, Rerun, a caller's
-        # own) may hold a lock can leave the child deadlocked on it, a hang seen under load
-        ctx = mp.get_context("spawn")
-        frames_in, self._frames = ctx.Pipe(duplex=False)
-        self._results, results_out = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_recorder_process, name="bwexplore-recorder", daemon=True,
-                                 args=(frames_in, results_out, (self._frames, self._results), cfg, n_robots))
-        self._proc.start()
+        # a fresh interpreter that imports only what recording needs (launch.recorder_process): not
+        # a fork (forking a process whose threads -- BLAS, Rerun, a caller's own -- may hold a lock
+        # can leave the child deadlocked on it, a hang seen under load), and not multiprocessing's
+        # spawn (which imports the caller's main module again: the whole CLI, before Rerun)
+        frames_in, self._frames = mp.Pipe(duplex=False)
+        self._results, results_out = mp.Pipe(duplex=False)
+        root = str(Path(__file__).resolve().parents[1])
+        env = os.environ | {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+        fds = (frames_in.fileno(), results_out.fileno())
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "launch.recorder_process", *map(str, fds), json.dumps(asdict(cfg)), str(n_robots)],
+            pass_fds=fds, stdin=subprocess.DEVNULL, env=env)
         self._path = cfg.path
-        frames_in.close()
+        frames_in.close()  # only the recorder holds its ends: its death is our broken pipe, ours its end of file
         results_out.close()
-        # bounded: a recorder that falls behind holds the simulation back (at most this many frames
-        # in memory, and close() never waits for an unbounded backlog)
-        self._queue: queue.Queue = queue.Queue(maxsize=FRAME_BACKLOG)
-        self._sender = threading.Thread(target=self._send_all, name="recording-sender", daemon=True)
-        self._sender.start()
+        self._queue: queue.Queue | None = None  # sized by the map in ``attach``
+        self._sender: threading.Thread | None = None
         self.closed = False
         _sigterm_exits()
+
+    def _alive(self) -> bool:
+        return self._proc.poll() is None
 
     def attach(self, episode, settings: dict) -> "EpisodeRecorder":
         """Log the episode's map and settings, its step 0 now, and every step after."""
         w = episode.world
+        # bounded: a recorder that falls behind holds the simulation back (at most this many frames
+        # in memory, and close() never waits for an unbounded backlog)
+        frame_bytes = w.gmap.occupied.size * (1 + len(episode.robots))
+        self._queue = queue.Queue(maxsize=max(MIN_FRAME_BACKLOG, FRAME_BACKLOG_BYTES // frame_bytes))
+        self._sender = threading.Thread(target=self._send_all, name="recording-sender", daemon=True)
+        self._sender.start()
         self._put(("static", w.gmap.cell_size, w.gmap.occupied, settings))
         hook = lambda ep, rec: self.log(ep, rec.channel_events)  # noqa: E731
         if isinstance(episode.on_step, list):
@@ -142,7 +115,7 @@ class EpisodeRecorder:
                 return
 
     def log(self, ep, events: list[dict]) -> None:
-        if not self._proc.is_alive():  # it failed: stop the run now, with its error, not at the end
+        if not self._alive():  # it failed: stop the run now, with its error, not at the end
             self.close()
         w = ep.world
         world = (w.step_count, w.clock_s, w.node_xy[w.nodes].copy(), w.alive.copy(), w.explored.copy(),
@@ -156,7 +129,7 @@ class EpisodeRecorder:
                 self._queue.put(item, timeout=1.0)
                 return
             except queue.Full:
-                if not (self._proc.is_alive() and self._sender.is_alive()):
+                if not (self._alive() and self._sender.is_alive()):
                     self.close()  # raises the recorder's error
                     return
 
@@ -167,7 +140,7 @@ class EpisodeRecorder:
             return
         self.closed = True
         self._proc.kill()
-        self._proc.join(timeout=10)
+        self._proc.wait(timeout=10)
         self._frames.close()
         self._results.close()
         if self._path and os.path.exists(self._path):
@@ -178,18 +151,23 @@ class EpisodeRecorder:
         if self.closed:
             return
         self.closed = True
-        if self._sender.is_alive():  # else the recorder is gone: nothing will read the queue
+        if self._sender is None:  # never attached: nothing was queued
+            with contextlib.suppress(OSError):
+                self._frames.send(None)
+        elif self._sender.is_alive():  # else the recorder is gone: nothing will read the queue
             with contextlib.suppress(queue.Full):
                 self._queue.put(None, timeout=max(1.0, timeout_s))  # behind the backlog (the sender drains it)
         status, detail = "error", "the recorder process exited without a word"
         if self._results.poll(timeout_s):
             with contextlib.suppress(EOFError, OSError):
                 status, detail = self._results.recv()
-        elif self._proc.is_alive():
+        elif self._alive():
             detail = f"the recorder process did not finish within {timeout_s:.0f} s"
-        self._proc.join(timeout=10)
-        if self._proc.is_alive():
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._proc.wait(timeout=10)
+        if self._alive():
             self._proc.kill()
+            self._proc.wait()
         self._frames.close()
         self._results.close()
         if status != "ok":

@@ -209,3 +209,38 @@ def test_recording_never_changes_the_run(dungeon, planner):
         return {"trajectories": s["trajectories"], "upload": s["upload_bytes"]}
 
     assert run(True) == run(False)
+
+
+def test_rows_sent_as_columns_read_back_per_step(tmp_path):
+    """Rows buffered per entity and sent as columns come back one per step, each with its own
+    length (an empty row is an empty list, a step without a row has none), constants in every row."""
+    import numpy as np
+    import rerun as rr
+
+    from world.recorder_config import RecorderConfig
+    from world.viz import Recorder, segments
+
+    path = tmp_path / "rows.rrd"
+    rec = Recorder(RecorderConfig(path=str(path)), 1, send_blueprint=False)
+    lengths = {0: 2, 1: 0, 3: 3}  # step 2 has no row
+    for step, k in lengths.items():
+        rec.at(step, 0.5 * step)
+        pts = np.arange(2 * k, dtype=float).reshape(k, 2) + step
+        rec.row("p", rr.Points2D, positions=pts, labels=[f"{step}.{j}" for j in range(k)],
+                constant=lambda: rr.Points2D.from_fields(radii=[0.7]))
+        rec.row("s", rr.LineStrips2D, strips=segments(pts, pts + 1))
+        rec.row("x", rr.Scalars, scalars=float(step))
+        if step == 1:
+            rec.send()  # two sends: the rows of both come back
+    with pytest.raises(ValueError, match="2 values in a row of 1"):
+        rec.row("p", rr.Points2D, positions=np.zeros((1, 2)), labels=["a", "b"])
+    rec.close()
+    t = read_columns(path, ["/**"])
+    steps = t.column("step").to_pylist()
+    assert steps == [0, 1, 3]
+    labels = t.column("/p:Points2D:labels").to_pylist()
+    assert labels == [["0.0", "0.1"], [], ["3.0", "3.1", "3.2"]]
+    assert [len(v) for v in t.column("/s:LineStrips2D:strips").to_pylist()] == [2, 0, 3]
+    assert t.column("/s:LineStrips2D:strips").to_pylist()[2][1] == [[5.0, 6.0], [6.0, 7.0]]
+    assert t.column("/x:Scalars:scalars").to_pylist() == [[0.0], [1.0], [3.0]]
+    assert t.column("/p:Points2D:radii").to_pylist() == [[pytest.approx(0.7)]] * 3

@@ -285,3 +285,4 @@ class WorldServer:
             w = self.world
             self.viz.step(w.step_count, w.clock_s, w.node_xy[w.nodes], w.alive, w.explored, w.explored_rate,
                           self.link_events, self.channel.counters)
+            self.viz.rec.send()  # streamed a step at a time (a viewer watching sees each)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import signal
+from dataclasses import dataclass
 
 import numpy as np
 import rerun as rr
@@ -92,10 +93,62 @@ def blueprint(n: int) -> rrb.Blueprint:
 
 
 
-class Recorder:
-    """One process's Rerun stream; several processes share one recording id."""
+class _Rows:
+    """The rows of one entity since the last send, kept as arrays: sent as one column per field
+    (``send_columns``), so an entity costs one SDK call per send instead of one per step. Rerun's
+    Python converters and ``log`` cost ~0.3 ms a call, most of a step's recording."""
 
-    def __init__(self, cfg: RecorderConfig, n_robots: int, send_blueprint: bool = True):
+    def __init__(self, archetype, fields: tuple[str, ...]):
+        self.archetype, self.fields = archetype, fields
+        self.steps: list[int] = []
+        self.times: list[float | None] = []
+        self.lengths: list[int] = []
+        self.values: dict[str, list] = {f: [] for f in fields}
+
+    def add(self, step: int, sim_time_s: float | None, fields: dict) -> None:
+        if tuple(fields) != self.fields:
+            raise ValueError(f"a row of {self.archetype.__name__} with fields {sorted(fields)}, "
+                             f"the entity's first row had {sorted(self.fields)}")
+        n = None
+        for f, v in fields.items():
+            if isinstance(v, (float, int, str, bytes, np.generic)):
+                v = [v]  # one instance
+            if n is None:
+                n = len(v)
+            elif len(v) != n:
+                raise ValueError(f"{self.archetype.__name__}.{f}: {len(v)} values in a row of {n}")
+            self.values[f].append(v)
+        self.steps.append(step)
+        self.times.append(sim_time_s)
+        self.lengths.append(n or 0)
+
+    def send(self, rec: rr.RecordingStream, path: str) -> None:
+        import pyarrow as pa
+
+        cols = {}
+        for f, vs in self.values.items():
+            if isinstance(vs[0], Strips):
+                cols[f] = Strips.join(vs)
+            elif isinstance(vs[0], pa.Array):
+                cols[f] = pa.concat_arrays(vs)
+            elif isinstance(vs[0], np.ndarray):
+                cols[f] = np.concatenate(vs)
+            else:
+                cols[f] = [x for v in vs for x in v]
+        indexes = [rr.TimeColumn("step", sequence=self.steps)]
+        if all(t is not None for t in self.times):
+            indexes.append(rr.TimeColumn("sim_time", duration=self.times))
+        rec.send_columns(path, indexes=indexes, columns=self.archetype.columns(**cols).partition(self.lengths))
+
+
+class Recorder:
+    """One process's Rerun stream; several processes share one recording id.
+
+    Per-step data go in as rows (:meth:`row`), buffered per entity and sent as columns by
+    :meth:`send` (which a caller calls once a step when it streams, or when it has caught up when
+    it records behind a simulation); the rare and static parts go straight to :meth:`log`."""
+
+    def __init__(self, cfg: RecorderConfig, n_robots: int, send_blueprint: bool = True, blueprint_now: bool = False):
         self.rec = rr.RecordingStream(APP_ID, recording_id=cfg.recording_id)
         sinks = []
         url = cfg.viewer_url
@@ -108,10 +161,14 @@ class Recorder:
             sinks.append(rr.FileSink(cfg.path))
         self.rec.set_sinks(*sinks)
         # A viewer needs the layout first; a file only needs it somewhere, so a file-only recording
-        # sends it when it closes (building it costs a fresh process ~0.4 s: off the critical start)
-        self._deferred_blueprint = n_robots if (send_blueprint and not url) else None
-        if send_blueprint and url:
+        # may send it when it closes (building it costs a fresh process ~0.4 s: off a critical start)
+        now = send_blueprint and (url or blueprint_now)
+        self._deferred_blueprint = n_robots if (send_blueprint and not now) else None
+        if now:
             self._send_blueprint(n_robots)
+        self._time: tuple[int, float | None] = (0, None)
+        self._rows: dict[str, _Rows] = {}
+        self._constant: set[str] = set()
         self.closed = False
 
     def _send_blueprint(self, n_robots: int) -> None:
@@ -120,6 +177,7 @@ class Recorder:
         self.rec.send_blueprint(blueprint(n_robots), make_active=True, make_default=True)
 
     def at(self, step: int, sim_time_s: float | None = None) -> None:
+        self._time = (int(step), None if sim_time_s is None else float(sim_time_s))
         self.rec.set_time("step", sequence=int(step))
         if sim_time_s is not None:
             self.rec.set_time("sim_time", duration=float(sim_time_s))
@@ -127,14 +185,36 @@ class Recorder:
     def log(self, path: str, *args, **kwargs) -> None:
         self.rec.log(path, *args, **kwargs)
 
+    def row(self, path: str, archetype, constant=None, **fields) -> None:
+        """One row of ``path`` at the current step (:meth:`at`): ``fields`` of ``archetype`` as
+        arrays, all of one length (the row's instances; a plain value is one). ``constant``, the
+        entity's unchanging components (a function returning an archetype instance: built only
+        once), is logged static with its first row."""
+        rows = self._rows.get(path)
+        if rows is None:
+            rows = self._rows[path] = _Rows(archetype, tuple(fields))
+        if constant is not None and path not in self._constant:
+            self._constant.add(path)
+            self.rec.log(path, constant(), static=True)
+        rows.add(*self._time, fields)
+
+    def send(self) -> None:
+        """Send the buffered rows, one column per entity and field."""
+        rows, self._rows = self._rows, {}
+        for path, r in rows.items():
+            r.send(self.rec, path)
+
     def flush(self) -> None:
-        """Push buffered rows to the sinks now, so a process killed later loses nothing logged so far."""
+        """Send the rows and push everything to the sinks now, so a process killed later loses
+        nothing logged so far."""
+        self.send()
         self.rec.flush()
 
     def close(self) -> None:
-        """Flush and write the footer: a recording closed here always verifies."""
+        """Send the rows, flush and write the footer: a recording closed here always verifies."""
         if not self.closed:
             self.closed = True
+            self.send()
             if self._deferred_blueprint is not None:
                 self._send_blueprint(self._deferred_blueprint)
             self.rec.flush()
@@ -150,23 +230,44 @@ class Recorder:
         signal.signal(signal.SIGINT, handler)
 
 
-def strips(points: np.ndarray, lengths: np.ndarray | list[int]) -> "pa.ListArray":
-    """Line strips as one Arrow list array, built with NumPy: ``points`` (P, 2) all strips' points
-    in order, ``lengths`` the points per strip. Rerun's own converter walks the strips in Python
-    (a graph's few hundred edges cost more than the rest of a robot's frame); an array of the
-    component's type is taken as is."""
+@dataclass(frozen=True)
+class Strips:
+    """Line strips as NumPy: ``points`` (P, 2), all strips' points in order, and ``lengths``, the
+    points per strip. A row value (its length: the number of strips); the rows of a send are joined
+    and turned into one Arrow array (:func:`strips_arrow`)."""
+
+    points: np.ndarray
+    lengths: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.lengths)
+
+    @staticmethod
+    def join(parts: list["Strips"]) -> "pa.ListArray":
+        return strips_arrow(np.concatenate([np.asarray(p.points, np.float32).reshape(-1, 2) for p in parts]),
+                            np.concatenate([p.lengths for p in parts]))
+
+
+def strips_arrow(points: np.ndarray, lengths: np.ndarray) -> "pa.ListArray":
+    """Line strips as one Arrow list array of Rerun's component type, built with NumPy (Rerun's own
+    converter walks the strips in Python: a graph's few hundred edges cost more than the rest of a
+    robot's frame); an array of the component's type is taken as is."""
     import pyarrow as pa
 
     dtype = rr.components.LineStrip2DBatch._ARROW_DATATYPE
     pts = np.ascontiguousarray(points, np.float32).reshape(-1)
     offsets = np.zeros(len(lengths) + 1, np.int32)
     np.cumsum(np.asarray(lengths, np.int32), out=offsets[1:])
-    inner = pa.FixedSizeListArray.from_arrays(pa.array(pts, pa.float32()), 2)
-    return pa.ListArray.from_arrays(pa.array(offsets), inner.cast(dtype.value_type), type=dtype)
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(pts, pa.float32()), type=dtype.value_type)
+    return pa.ListArray.from_arrays(pa.array(offsets), inner, type=dtype)
 
 
-def segments(a: np.ndarray, b: np.ndarray) -> "pa.ListArray":
-    """Two-point strips a[k] -> b[k] (graph edges), as :func:`strips`."""
+def strips(points: np.ndarray, lengths: np.ndarray | list[int]) -> Strips:
+    return Strips(np.asarray(points, np.float64).reshape(-1, 2), np.asarray(lengths, np.int32))
+
+
+def segments(a: np.ndarray, b: np.ndarray) -> Strips:
+    """Two-point strips a[k] -> b[k] (graph edges)."""
     return strips(np.stack([a, b], 1).reshape(-1, 2), np.full(len(a), 2, np.int32))
 
 
@@ -179,6 +280,12 @@ def grid_image(grid: np.ndarray) -> np.ndarray:
         return np.where(grid, np.uint8(40), np.uint8(235))
     lut = np.array([140, 245, 40], np.uint8)  # indexed by belief value -1, 0, 1
     return lut[grid.astype(np.int64) + 1]
+
+
+def image_format(img: np.ndarray, color_model: str | None = None) -> rr.components.ImageFormat:
+    """The format of a one-byte-a-pixel image (logged once, static: rows then carry only pixels)."""
+    return rr.components.ImageFormat(width=img.shape[1], height=img.shape[0], color_model=color_model,
+                                     channel_datatype="U8")
 
 
 def gray(img: np.ndarray, draw_order: float | None = None) -> rr.Image:
@@ -250,43 +357,46 @@ class WorldViz:
 
     def step(self, step: int, sim_time_s: float, xy: np.ndarray, alive: np.ndarray, explored: np.ndarray,
              explored_rate: float, events: list[dict], counters: list) -> None:
-        """One step in a handful of log calls (batched entities keep logging cheap)."""
+        """One step: a row per entity (sent as columns by the recorder's ``send``); what never
+        changes (sizes, labels, draw order) is logged static with the first row."""
         r = self.rec
         r.at(step, sim_time_s)
-        pts = xy / self.cs
+        pts = np.asarray(xy, np.float64) / self.cs
         cols = np.array([COLOURS[i % len(COLOURS)] if alive[i] else DEAD for i in range(self.n)], np.uint8)
         for i in range(self.n):
             self.trails[i].append(pts[i])
-        r.log("world/robots", rr.Points2D(pts, colors=cols, radii=ROBOT_RADIUS, labels=[f"robot {i}" for i in range(self.n)],
-                                          show_labels=False, draw_order=Z_ROBOT))  # colours name them; hover for the label
-        r.log("world/trajectories", rr.LineStrips2D(strips(np.concatenate([np.asarray(t) for t in self.trails]),
-                                                           [len(t) for t in self.trails]), colors=cols,
-                                                    radii=rr.Radius.ui_points(1.5), draw_order=Z_TRAIL))
+        r.row("world/robots", rr.Points2D, positions=pts, colors=cols,  # colours name them; hover for the label
+              constant=lambda: rr.Points2D.from_fields(radii=ROBOT_RADIUS, labels=[f"robot {i}" for i in range(self.n)],
+                                               show_labels=False, draw_order=Z_ROBOT))
+        r.row("world/trajectories", rr.LineStrips2D, colors=cols,
+              strips=strips(np.concatenate([np.asarray(t) for t in self.trails]), [len(t) for t in self.trails]),
+              constant=lambda: rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.5), draw_order=Z_TRAIL))
         n_explored = int(explored.sum())
         if n_explored != self._explored_cells:  # the viewer shows the latest image; skip repeats
             self._explored_cells = n_explored
-            r.log("world/explored", rr.SegmentationImage((~explored).astype(np.uint8), opacity=1.0, draw_order=Z_MASK))
-        r.log("world/explored_rate", rr.Scalars(float(explored_rate)))
+            mask = (~explored).astype(np.uint8)
+            r.row("world/explored", rr.SegmentationImage, buffer=mask.tobytes(),
+                  constant=lambda: rr.SegmentationImage.from_fields(format=image_format(mask), opacity=1.0, draw_order=Z_MASK))
+        r.row("world/explored_rate", rr.Scalars, scalars=float(explored_rate))
         latest: dict[tuple[int, int], dict] = {}
         for e in events:
             if e.get("to") is not None:
                 latest[(e["from"], e["to"])] = e
-        if latest:
-            keys = sorted(latest)
-            ok = [latest[k]["outcome"] == "delivered" for k in keys]
-            r.log("channel/links", rr.LineStrips2D([[pts[s], pts[t]] for s, t in keys],
-                                                   colors=[DELIVERED if g else DROPPED for g in ok],
-                                                   radii=rr.Radius.ui_points(1.2), draw_order=Z_LINK, show_labels=False,
-                                                   labels=[f"{s}->{t} {latest[(s, t)]['bytes']} B {latest[(s, t)]['outcome']}"
-                                                           for s, t in keys]))
-        else:
-            r.log("channel/links", rr.Clear(recursive=False))
-        r.log("channel/bytes", rr.Scalars([float(v) for c in counters for v in (c.upload_bytes, c.download_bytes)]))
-        r.log("channel/bytes/upload", rr.Scalars([float(c.upload_bytes) for c in counters]))
-        r.log("channel/bytes/download", rr.Scalars([float(c.download_bytes) for c in counters]))
+        keys = sorted(latest)  # none: an empty row (no links drawn at this step)
+        src, dst = [s for s, _ in keys], [t for _, t in keys]
+        r.row("channel/links", rr.LineStrips2D, strips=segments(pts[src].reshape(-1, 2), pts[dst].reshape(-1, 2)),
+              colors=np.array([DELIVERED if latest[k]["outcome"] == "delivered" else DROPPED for k in keys], np.uint8)
+              .reshape(-1, 3),
+              labels=[f"{s}->{t} {latest[(s, t)]['bytes']} B {latest[(s, t)]['outcome']}" for s, t in keys],
+              constant=lambda: rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.2), draw_order=Z_LINK, show_labels=False))
+        up = np.array([c.upload_bytes for c in counters], np.float64)
+        down = np.array([c.download_bytes for c in counters], np.float64)
+        r.row("channel/bytes", rr.Scalars, scalars=np.stack([up, down], 1).reshape(-1))
+        r.row("channel/bytes/upload", rr.Scalars, scalars=up)
+        r.row("channel/bytes/download", rr.Scalars, scalars=down)
         causes = list(counters[0].dropped) if counters else []
         totals = [sum(c.dropped[k] for c in counters) for k in causes]
-        r.log("channel/drops", rr.Scalars([float(v) for v in totals]))
+        r.row("channel/drops", rr.Scalars, scalars=np.array(totals, np.float64))
         self._log_drop_stack(causes, totals)
         if not self._named:
             self._named = True
@@ -299,7 +409,7 @@ class WorldViz:
         causes before it and its own: the top line is the total); a "no drops yet" line at 0 while none."""
         r = self.rec
         if not any(totals) and not self._any_drop:
-            r.log("channel/drops/none", rr.Scalars(0.0))
+            r.row("channel/drops/none", rr.Scalars, scalars=0.0)
             return
         if not self._any_drop:
             self._any_drop = True
@@ -313,4 +423,4 @@ class WorldViz:
                 self._causes_seen.add(cause)
                 r.log(f"channel/drops/{cause}", rr.SeriesLines(names=cause, colors=CAUSE_COLOURS.get(cause, (0, 0, 0)),
                                                                widths=2.0, interpolation_mode="StepAfter"), static=True)
-            r.log(f"channel/drops/{cause}", rr.Scalars(float(stacked)))
+            r.row(f"channel/drops/{cause}", rr.Scalars, scalars=float(stacked))

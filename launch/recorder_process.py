@@ -1,0 +1,102 @@
+"""The recorder process of an in-process run: ``python -m launch.recorder_process FRAMES RESULTS CONFIG N``.
+
+It runs in a fresh interpreter started by ``launch.recording.EpisodeRecorder`` (not a fork of a
+threaded simulation, and not multiprocessing's spawn, which would import the simulation's main
+module again): it imports only Rerun and the two logging modules, sends the blueprint while the
+simulation builds its world, then turns the plain-array frames it reads from the FRAMES pipe into
+Rerun rows. Rows go out as columns when :data:`ROBOT_FRAMES_PER_SEND` robot frames wait, or, when
+a viewer watches, whenever it has caught up with the simulation (so the viewer sees each step as it
+comes). A send costs the SDK ~0.7 ms an entity whatever it holds: sent a step at a time, a 4-robot
+recording costs ~17 ms a step, more than the simulation; in batches, ~2.5 ms. It closes
+the file when told, when the simulation is gone (end of its pipe: a killed simulation loses nothing
+logged), or on SIGTERM, and reports "ok" or its traceback on the RESULTS pipe.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.abc
+import json
+import os
+import signal
+import sys
+import traceback
+from multiprocessing.connection import Connection
+
+from world.recorder_config import RecorderConfig
+
+ROBOT_FRAMES_PER_SEND = 256  # robot frames buffered at most before a send (64 steps of 4 robots; memory bounded)
+
+
+def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
+
+    def stop(signum, frame):  # terminate: close the file, then go
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop)
+    rec = None
+    try:
+        from agent.viz import log_robot_frame
+        from world.viz import Recorder, WorldViz
+
+        rec = Recorder(cfg, n, blueprint_now=True)  # (while the simulation builds its world)
+        wviz = None
+        waiting = 0
+        watched = bool(cfg.viewer_url or cfg.spawn)
+        while True:
+            try:
+                item = frames.recv()
+            except (EOFError, OSError, SystemExit):  # the simulation died (a frame cut short counts as none)
+                break
+            if item is None:
+                break
+            if item[0] == "static":  # the episode's map and settings, once, before its first frame
+                _, cell_size, occupied, settings = item
+                wviz = WorldViz(rec, cell_size, n)
+                wviz.static(occupied, settings)
+                continue
+            world, robots = item
+            wviz.step(*world)
+            for f in robots:
+                log_robot_frame(rec, f)
+            waiting += 1 + len(robots)
+            if waiting >= ROBOT_FRAMES_PER_SEND or (watched and not frames.poll()):
+                rec.send()
+                waiting = 0
+        rec.close()
+        results.send(("ok", ""))
+    except BaseException:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
+        if rec is not None:
+            with contextlib.suppress(BaseException):
+                rec.close()
+        with contextlib.suppress(OSError):
+            results.send(("error", traceback.format_exc()))
+
+
+class _WithoutPandas(importlib.abc.MetaPathFinder):
+    """pyarrow imports pandas (0.3 s, a third of this process's start-up, which a short recorded run
+    waits for) the first time it converts a Python list, only to ask whether it is a DataFrame; the
+    recorder never holds one. Without pandas to import, pyarrow takes it as not installed."""
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("the recorder process runs without pandas")
+        return None
+
+
+def main(argv: list[str]) -> None:
+    sys.meta_path.insert(0, _WithoutPandas())
+    os.nice(10)  # the simulation first: on two shared vCPUs, any busy neighbour slows it
+    frames_fd, results_fd, cfg_json, n = argv
+    record(Connection(int(frames_fd), writable=False), Connection(int(results_fd), readable=False),
+           RecorderConfig(**json.loads(cfg_json)), int(n))
+    # the file is closed and the result sent: skip the interpreter's teardown (Rerun's and pyarrow's
+    # threads take ~0.2 s to wind down, which the simulation would wait for)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
