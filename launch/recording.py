@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import threading
-import traceback
 from copy import copy
 from dataclasses import asdict
 from pathlib import Path

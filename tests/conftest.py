@@ -10,3 +10,19 @@ def dungeon():
     from world.maps import generate_dungeon
 
     return generate_dungeon(3)
+
+
+def greedy_team_steps(gmap, n_robots: int, seed: int, steps: int, max_steps: int) -> list[list]:
+    """Each robot's observation at each of ``steps`` steps of a greedy team on ``gmap`` (graphs of
+    different sizes, for tests of the policy's networks)."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners.greedy import GreedyPlanner
+    from world.world import WorldConfig
+
+    ep = Episode(gmap, lambda i: GreedyPlanner(),
+                 EpisodeConfig(n_robots=n_robots, seed=seed, world=WorldConfig(max_steps=max_steps)))
+    out = []
+    for _ in range(steps):
+        ep.step()
+        out.append([r.observe() for r in ep.robots])
+    return out

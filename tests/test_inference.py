@@ -4,24 +4,17 @@ import numpy as np
 import pytest
 import torch
 
-from agent.episode import Episode, EpisodeConfig
 from agent.inference import NumpyPolicy, export_npz, load_weights, sidecar_path
 from agent.networks import NetConfig, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT
-from agent.planners.greedy import GreedyPlanner
 from agent.planners.learned import LearnedPlanner, _numpy_of, _slots, load_policy
-from world.world import WorldConfig
+from tests.conftest import greedy_team_steps
 
 
 @pytest.fixture(scope="module")
 def team_steps(dungeon):
     """Observations of 4-robot team steps (graphs of different sizes)."""
-    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=4, seed=3, world=WorldConfig(max_steps=12)))
-    steps = []
-    for _ in range(8):
-        ep.step()
-        steps.append([r.observe() for r in ep.robots])
-    return steps
+    return greedy_team_steps(dungeon, 4, 3, 8, max_steps=12)
 
 
 def _torch_team(net, obs, received):

@@ -8,9 +8,9 @@ import torch
 
 from agent.episode import Episode, EpisodeConfig
 from agent.networks import NetConfig, PolicyNet, collate, obs_item, team_messages
-from agent.planners.greedy import GreedyPlanner
 from agent.planners.learned import LearnedPlanner, load_policy
 from comms.schema import LEARNED_BYTES, RobotMessage, decode_message
+from tests.conftest import greedy_team_steps
 from world.world import WorldConfig
 
 SMALL = NetConfig(layers=2)
@@ -18,12 +18,7 @@ SMALL = NetConfig(layers=2)
 
 @pytest.fixture(scope="module")
 def observations(dungeon):
-    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=8)))
-    obs = []
-    for _ in range(6):
-        ep.step()
-        obs += [r.observe() for r in ep.robots]
-    return obs
+    return [o for team in greedy_team_steps(dungeon, 3, 0, 6, max_steps=8) for o in team]
 
 
 def test_masks_never_choose_padding_or_non_neighbours(observations):

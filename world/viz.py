@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import signal
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import rerun as rr
@@ -34,6 +35,9 @@ import rerun.blueprint as rrb
 
 from world.images import COLOURS, robot_colour, robot_colour_name
 from world.recorder_config import RecorderConfig  # noqa: F401  (where callers look for it)
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 APP_ID = "bwexplore"
 DEAD = (90, 90, 90)
