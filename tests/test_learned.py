@@ -279,3 +279,18 @@ def test_quantisation_aware_training_hears_what_the_wire_carries(fmt):
     assert not torch.allclose(q, mu)  # the error is really there in the forward pass
     q.sum().backward()
     assert torch.equal(mu.grad, torch.ones_like(mu))  # straight through
+
+
+def test_size_bucketed_batches_cover_each_team_step_once_with_little_padding():
+    from agent.training.imitation import size_bucketed_batches
+
+    rng = np.random.default_rng(0)
+    sizes = rng.integers(10, 250, 2000)
+    batches = size_bucketed_batches(sizes, 16, rng)
+    flat = np.concatenate(batches)
+    assert len(flat) == len(set(flat.tolist())) == 2000 // 16 * 16  # each at most once, whole batches
+    assert all(len(b) == 16 for b in batches)
+    pad = lambda bs: sum(sizes[b].max() * len(b) for b in bs) / sum(sizes[b].sum() for b in bs)  # noqa: E731
+    random = [rng.permutation(2000)[k * 16:(k + 1) * 16] for k in range(125)]
+    assert pad(batches) < 1.1 < 1.5 < pad(random)
+    assert not np.array_equal(flat, np.sort(flat))  # and still shuffled

@@ -170,6 +170,24 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     return logp, y
 
 
+def size_bucketed_batches(sizes: np.ndarray, batch: int, rng: np.random.Generator, chunk: int = 50) -> list[np.ndarray]:
+    """One epoch of batches of team-step indices (each index at most once, the last partial batch
+    left out), of similar graph sizes: a random permutation is cut into chunks of ``chunk``
+    batches, each chunk sorted by ``sizes`` (a team step's largest graph) and cut into batches, and
+    the batches shuffled. A batch is padded to its largest graph, and a DAgger episode's graphs grow
+    from ~10 to ~250 nodes: random batches of 16 team steps pad to 2.3x the real nodes (4.2x the
+    attention's n x n), these to 1.3x (1.6x), and train 2.2-2.4x the samples per second (measured on
+    the 2-core CPU machine, tools/bench_networks.py --bucketing)."""
+    order = rng.permutation(len(sizes))
+    batches = []
+    for c in range(0, len(order), chunk * batch):
+        part = order[c:c + chunk * batch]
+        part = part[np.argsort(sizes[part], kind="stable")]
+        batches += [part[k:k + batch] for k in range(0, len(part) - batch + 1, batch)]
+    rng.shuffle(batches)
+    return batches
+
+
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
                intent_weight: float = 0.0, message_format: str = "f32") -> tuple[torch.Tensor, float]:
     logp, y, mu = team_logp(net, teams, detach, 1.0 - link_drop, rng, with_mu=True, message_format=message_format)
@@ -286,10 +304,10 @@ class ImitationTrainer:
         if self.cfg.batches_per_iter:
             total = min(total, self.cfg.batches_per_iter)
         bar = tqdm(total=total, desc="train", unit="batch", leave=False)
+        sizes = np.array([max(len(f) for f in t["feats"]) for t in self.data])
         while len(losses) < total:
-            order = self.rng.permutation(len(self.data))
-            for k in range(0, min(len(order) - bt + 1, (total - len(losses)) * bt), bt):
-                loss, acc = batch_loss(self.net, [self.data[j] for j in order[k:k + bt]], self.cfg.detach_messages,
+            for batch in size_bucketed_batches(sizes, bt, self.rng)[: total - len(losses)]:
+                loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
                                        self.cfg.message_format)
                 self.opt.zero_grad()
@@ -298,7 +316,7 @@ class ImitationTrainer:
                 self.opt.step()
                 losses.append(loss.item())
                 accs.append(acc)
-                n += sum(len(self.data[j]["label"]) for j in order[k:k + bt])
+                n += sum(len(self.data[j]["label"]) for j in batch)
                 bar.update()
         bar.close()
         self.net.eval()
