@@ -294,3 +294,18 @@ def test_size_bucketed_batches_cover_each_team_step_once_with_little_padding():
     random = [rng.permutation(2000)[k * 16:(k + 1) * 16] for k in range(125)]
     assert pad(batches) < 1.1 < 1.5 < pad(random)
     assert not np.array_equal(flat, np.sort(flat))  # and still shuffled
+
+
+def test_imitation_resume_counts_only_finished_iterations(tmp_path):
+    """A run stopped after collecting iteration 1 but before training on it resumes by collecting
+    it again: its shard is not loaded too (checked to fail: loading every shard counted it twice)."""
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+
+    cfg = ImitationConfig(out=str(tmp_path / "run"), robots=3, max_steps=10, workers=0, net=SMALL.to_dict())
+    t = ImitationTrainer(cfg)
+    t.iteration = 1
+    t._save()
+    torch.save([{"k": 0}], tmp_path / "run" / "data" / "iter_000.pt")
+    torch.save([{"k": 1}, {"k": 1}], tmp_path / "run" / "data" / "iter_001.pt")  # the cut-short iteration's
+    again = ImitationTrainer(cfg)
+    assert again.iteration == 1 and again.data == [{"k": 0}]

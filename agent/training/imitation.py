@@ -235,8 +235,13 @@ class ImitationTrainer:
             self.wall_before = blob.get("wall_s", 0.0)
             self.rng = np.random.default_rng(self.cfg.seed + 1000 * self.iteration)
             print(f"resumed at iteration {self.iteration}")
-        for f in sorted((self.out / "data").glob("iter_*.pt")):
-            self.data += torch.load(f, weights_only=False)
+        # the shards of finished iterations; one of the iteration cut short (collected, not trained
+        # on: it resumes with collecting) is collected again and replaced, never counted twice
+        for it in range(self.iteration):
+            shard = self.out / "data" / f"iter_{it:03d}.pt"
+            if not shard.exists():
+                raise FileNotFoundError(f"{shard}: missing; the run folder lost the data of iteration {it}")
+            self.data += torch.load(shard, weights_only=False)
 
     def _save(self) -> None:
         tmp = self.out / "ckpt.pt.tmp"
