@@ -292,7 +292,9 @@ class ImitationTrainer:
         t0 = time.time()
         results = self._map(jobs, use_student=it > 0 or bool(self.cfg.init))
         new = [s for samples, _ in results for s in samples]
-        torch.save(new, self.out / "data" / f"iter_{it:03d}.pt")
+        shard = self.out / "data" / f"iter_{it:03d}.pt"
+        torch.save(new, shard.with_suffix(".tmp"))  # whole or not at all: a run killed while writing
+        shard.with_suffix(".tmp").replace(shard)   # resumes by collecting this iteration again
         self.data += new
         eps = [r for _, r in results]
         return {"collect_s": time.time() - t0, "new_team_steps": len(new), "beta": beta,
