@@ -50,7 +50,9 @@ def log_robot_frame(rec: Recorder, f: dict) -> None:
     if "goal_px" not in f:
         return  # this planner keeps no goal (it picks the next waypoint each step)
     goal = np.zeros((0, 2)) if f["goal_px"] is None else np.asarray(f["goal_px"], np.float64).reshape(1, 2)
-    rec.row(f"{base}/goal", rr.Boxes2D, centers=goal,  # none: an empty row (no box at this step)
-            constant=lambda: rr.Boxes2D.from_fields(half_sizes=[(GOAL_HALF_SIZE, GOAL_HALF_SIZE)], colors=[robot_colour(i)],
+    # none: an empty row (no box at this step). The half sizes stay in the row: Rerun counts a
+    # box batch's boxes by them, so static ones would draw a box at the origin for an empty row
+    rec.row(f"{base}/goal", rr.Boxes2D, centers=goal, half_sizes=np.full((len(goal), 2), GOAL_HALF_SIZE),
+            constant=lambda: rr.Boxes2D.from_fields(colors=[robot_colour(i)],
                                             radii=rr.Radius.ui_points(2.5), labels=[f"goal {i}"], show_labels=False,
                                             draw_order=Z_GOAL))

@@ -2,9 +2,9 @@
 
 It runs in a fresh interpreter started by ``launch.recording.EpisodeRecorder`` (not a fork of a
 threaded simulation, and not multiprocessing's spawn, which would import the simulation's main
-module again): it imports only Rerun and the two logging modules, sends the blueprint while the
+module again): it imports only Rerun and the logging modules, sends the blueprint while the
 simulation builds its world, then turns the plain-array frames it reads from the FRAMES pipe into
-Rerun rows. Rows go out as columns when :data:`ROBOT_FRAMES_PER_SEND` robot frames wait, or, when
+Rerun rows. Rows go out as columns when :data:`FRAMES_PER_SEND` frames wait, or, when
 a viewer watches, whenever it has caught up with the simulation (so the viewer sees each step as it
 comes). A send costs the SDK ~0.7 ms an entity whatever it holds: sent a step at a time, a 4-robot
 recording costs ~17 ms a step, more than the simulation; in batches, ~2.5 ms. It closes
@@ -25,7 +25,18 @@ from multiprocessing.connection import Connection
 
 from world.recorder_config import RecorderConfig
 
-ROBOT_FRAMES_PER_SEND = 256  # robot frames buffered at most before a send (64 steps of 4 robots; memory bounded)
+FRAMES_PER_SEND = 256  # world and robot frames buffered at most before a send (51 steps of 4 robots; memory bounded)
+
+
+@contextlib.contextmanager
+def _no_sigterm():
+    """SIGTERM waits while rows go out: a send takes the whole batch off the buffer, so a stop in
+    its middle would close the file without the entities not yet sent (it stops right after)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGTERM])
 
 
 def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int) -> None:
@@ -61,10 +72,12 @@ def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int)
             for f in robots:
                 log_robot_frame(rec, f)
             waiting += 1 + len(robots)
-            if waiting >= ROBOT_FRAMES_PER_SEND or (watched and not frames.poll()):
-                rec.send()
+            if waiting >= FRAMES_PER_SEND or (watched and not frames.poll()):
+                with _no_sigterm():
+                    rec.send()
                 waiting = 0
-        rec.close()
+        with _no_sigterm():
+            rec.close()
         results.send(("ok", ""))
     except BaseException:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
         if rec is not None:
@@ -81,7 +94,7 @@ class _WithoutPandas(importlib.abc.MetaPathFinder):
 
     def find_spec(self, name, path=None, target=None):
         if name == "pandas" or name.startswith("pandas."):
-            raise ImportError("the recorder process runs without pandas")
+            raise ModuleNotFoundError("the recorder process runs without pandas", name=name)
         return None
 
 
@@ -89,6 +102,8 @@ def main(argv: list[str]) -> None:
     sys.meta_path.insert(0, _WithoutPandas())
     os.nice(10)  # the simulation first: on two shared vCPUs, any busy neighbour slows it
     frames_fd, results_fd, cfg_json, n = argv
+    for fd in (int(frames_fd), int(results_fd)):  # ours alone: not a viewer's this process may spawn,
+        os.set_inheritable(fd, False)             # which would keep the pipes open after we die
     record(Connection(int(frames_fd), writable=False), Connection(int(results_fd), readable=False),
            RecorderConfig(**json.loads(cfg_json)), int(n))
     # the file is closed and the result sent: skip the interpreter's teardown (Rerun's and pyarrow's

@@ -37,8 +37,8 @@ def _bundled_rerun() -> Path:
 RERUN_BIN = _bundled_rerun()
 
 
-# frames queued for the recorder before the simulation waits for it: a frame holds a belief per
-# robot (a byte a cell), so the bound is in bytes; a short run's frames all fit, and the recorder
+# frames queued for the recorder before the simulation waits for it: a frame holds the explored
+# mask and a belief and a frontier mask per robot (a byte a cell each), so the bound is in bytes; a short run's frames all fit, and the recorder
 # (which starts beside the simulation and needs ~0.8 s before its first frame) never holds it back
 FRAME_BACKLOG_BYTES = 256 * 2**20
 MIN_FRAME_BACKLOG = 8
@@ -70,9 +70,14 @@ class EpisodeRecorder:
         root = str(Path(__file__).resolve().parents[1])
         env = os.environ | {"PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
         fds = (frames_in.fileno(), results_out.fileno())
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "launch.recorder_process", *map(str, fds), json.dumps(asdict(cfg)), str(n_robots)],
-            pass_fds=fds, stdin=subprocess.DEVNULL, env=env)
+        try:  # -P: the project as installed (or on PYTHONPATH), never a same-named folder in the cwd
+            self._proc = subprocess.Popen(
+                [sys.executable, "-P", "-m", "launch.recorder_process", *map(str, fds), json.dumps(asdict(cfg)),
+                 str(n_robots)], pass_fds=fds, stdin=subprocess.DEVNULL, env=env)
+        except BaseException:
+            for end in (frames_in, self._frames, self._results, results_out):
+                end.close()
+            raise
         self._path = cfg.path
         frames_in.close()  # only the recorder holds its ends: its death is our broken pipe, ours its end of file
         results_out.close()
@@ -89,7 +94,7 @@ class EpisodeRecorder:
         w = episode.world
         # bounded: a recorder that falls behind holds the simulation back (at most this many frames
         # in memory, and close() never waits for an unbounded backlog)
-        frame_bytes = w.gmap.occupied.size * (1 + len(episode.robots))
+        frame_bytes = w.gmap.occupied.size * (1 + 2 * len(episode.robots))  # explored; belief, frontier a robot
         self._queue = queue.Queue(maxsize=max(MIN_FRAME_BACKLOG, FRAME_BACKLOG_BYTES // frame_bytes))
         self._sender = threading.Thread(target=self._send_all, name="recording-sender", daemon=True)
         self._sender.start()
@@ -114,8 +119,9 @@ class EpisodeRecorder:
                 return
 
     def log(self, ep, events: list[dict]) -> None:
-        if not self._alive():  # it failed: stop the run now, with its error, not at the end
+        if not self._alive():  # it failed or was stopped: stop the run now, with its error, not at the end
             self.close()
+            raise RecorderError("recording failed: the recorder process ended before the run did")
         w = ep.world
         world = (w.step_count, w.clock_s, w.node_xy[w.nodes].copy(), w.alive.copy(), w.explored.copy(),
                  float(w.explored_rate), list(events), [copy(c) for c in ep.channel.counters])

@@ -244,3 +244,18 @@ def test_rows_sent_as_columns_read_back_per_step(tmp_path):
     assert t.column("/s:LineStrips2D:strips").to_pylist()[2][1] == [[5.0, 6.0], [6.0, 7.0]]
     assert t.column("/x:Scalars:scalars").to_pylist() == [[0.0], [1.0], [3.0]]
     assert t.column("/p:Points2D:radii").to_pylist() == [[pytest.approx(0.7)]] * 3
+
+
+def test_goal_boxes_count_as_many_as_goals(tmp_path):
+    """A robot without a goal draws no box: Rerun counts a box batch by its half sizes, so they are
+    in each row beside the centres (checked to fail with the half sizes logged static: rows without
+    a goal then kept one half size, a box at the origin)."""
+    path = tmp_path / "f.rrd"
+    r = bw("sim", "--generate", "2", "--robots", "2", "--planner", "frontier", "--max-steps", "6", "--record", str(path))
+    assert r.returncode == 0, r.stderr
+    t = read_columns(path, ["/robots/**"])
+    centers = t.column("/robots/0/goal:Boxes2D:centers").to_pylist()
+    sizes = t.column("/robots/0/goal:Boxes2D:half_sizes").to_pylist()
+    rows = [(len(c), len(s)) for c, s in zip(centers, sizes) if c is not None]
+    assert rows and all(nc == ns for nc, ns in rows), rows
+    assert (0, 0) in rows  # step 0: no goal yet

@@ -113,18 +113,18 @@ class _Rows:
         if tuple(fields) != self.fields:
             raise ValueError(f"a row of {self.archetype.__name__} with fields {sorted(fields)}, "
                              f"the entity's first row had {sorted(self.fields)}")
-        n = None
-        for f, v in fields.items():
-            if isinstance(v, (float, int, str, bytes, np.generic)):
-                v = [v]  # one instance
-            if n is None:
-                n = len(v)
-            elif len(v) != n:
+        if self.times and (sim_time_s is None) != (self.times[0] is None):
+            raise ValueError(f"{self.archetype.__name__}: rows with and without sim_time in one batch")
+        row = {f: [v] if isinstance(v, (float, int, str, bytes, np.generic)) else v for f, v in fields.items()}
+        n = len(next(iter(row.values()))) if row else 0  # a plain value is one instance
+        for f, v in row.items():  # all checked before any is kept: a rejected row leaves no trace
+            if len(v) != n:
                 raise ValueError(f"{self.archetype.__name__}.{f}: {len(v)} values in a row of {n}")
+        for f, v in row.items():
             self.values[f].append(v)
         self.steps.append(step)
         self.times.append(sim_time_s)
-        self.lengths.append(n or 0)
+        self.lengths.append(n)
 
     def send(self, rec: rr.RecordingStream, path: str) -> None:
         import pyarrow as pa
@@ -140,7 +140,7 @@ class _Rows:
             else:
                 cols[f] = [x for v in vs for x in v]
         indexes = [rr.TimeColumn("step", sequence=self.steps)]
-        if all(t is not None for t in self.times):
+        if self.times[0] is not None:  # all or none (add)
             indexes.append(rr.TimeColumn("sim_time", duration=self.times))
         rec.send_columns(path, indexes=indexes, columns=self.archetype.columns(**cols).partition(self.lengths))
 
@@ -153,6 +153,9 @@ class Recorder:
     it records behind a simulation); the rare and static parts go straight to :meth:`log`."""
 
     def __init__(self, cfg: RecorderConfig, n_robots: int, send_blueprint: bool = True, blueprint_now: bool = False):
+        """``send_blueprint``: this process sends the layout (one process of a distributed run
+        does); ``blueprint_now``: send it at once even to a file (a recorder process that is idle
+        while the simulation starts), else a file gets it when it closes."""
         self.rec = rr.RecordingStream(APP_ID, recording_id=cfg.recording_id)
         sinks = []
         url = cfg.viewer_url
@@ -218,11 +221,13 @@ class Recorder:
         """Send the rows, flush and write the footer: a recording closed here always verifies."""
         if not self.closed:
             self.closed = True
-            self.send()
-            if self._deferred_blueprint is not None:
-                self._send_blueprint(self._deferred_blueprint)
-            self.rec.flush()
-            self.rec.disconnect()
+            try:
+                self.send()
+            finally:  # whatever a send raised, the file gets what the SDK holds and its footer
+                if self._deferred_blueprint is not None:
+                    self._send_blueprint(self._deferred_blueprint)
+                self.rec.flush()
+                self.rec.disconnect()
 
     def close_on_signals(self) -> None:
         """SIGTERM / SIGINT close the recording before the process exits."""
