@@ -1,0 +1,101 @@
+"""Model selection (not a test): policies compared on the same held-out generated maps, paired.
+
+    python tools/select_policy.py --checkpoints agent/checkpoints/learned.pt runs/train3/policies/iter_*.pt \
+        [--generate 50] [--seed 5000] [--robots 4 8] [--workers 2] [--out runs/select] [--ablation]
+
+Each checkpoint runs ``bwexplore bench --planners learned --checkpoint P`` on the same maps and
+seeds (records keyed by the checkpoint's content hash, so a rerun reuses finished episodes and a
+retrained file is measured again). The table gives, per team size, success, D's mean with the t
+95 % interval of the mean, and D's mean paired difference from the first checkpoint (the
+reference) with its own interval: on the same maps, the paired interval is far tighter than the two
+means' intervals suggest. ``--ablation`` adds each policy with ``--message-ablation zero`` and its
+paired change (positive: zeroing the vectors makes D longer, the messages carry what it uses).
+Use seeds that neither training (generated 8000+ for its evaluation) nor the test bench (9000) use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+
+def run_bench(ck: Path, out: Path, a, ablation: bool) -> dict[tuple[str, int], dict]:
+    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", str(a.generate), "--seed", str(a.seed),
+           "--robots", *map(str, a.robots), "--planners", "learned", "--checkpoint", str(ck), "--workers",
+           str(a.workers), "--out", str(out), "--no-oracle"] + (["--message-ablation", "zero"] if ablation else [])
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    rows = list(csv.DictReader(open(out / "episodes.csv")))
+    return {(r["map"], int(r["robots"])): r for r in rows if r["planner"] == "learned"}
+
+
+def interval(x: np.ndarray) -> tuple[float, float]:
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    h = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
+    return float(x.mean() - h), float(x.mean() + h)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoints", nargs="+", type=Path, required=True, help="the first is the reference")
+    ap.add_argument("--generate", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=5000)
+    ap.add_argument("--robots", type=int, nargs="+", default=[4, 8])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=Path("runs/select"))
+    ap.add_argument("--ablation", action="store_true")
+    a = ap.parse_args()
+    for ck in a.checkpoints:
+        if not ck.is_file():
+            sys.exit(f"error: {ck}: no such checkpoint")
+    a.out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for k, ck in enumerate(a.checkpoints):
+        name = f"{k:02d}_{ck.parent.parent.name}_{ck.stem}" if ck.parent.name == "policies" else f"{k:02d}_{ck.stem}"
+        print(f"[{k + 1}/{len(a.checkpoints)}] {ck}", file=sys.stderr)
+        results[ck] = {False: run_bench(ck, a.out / name, a, False)}
+        if a.ablation:
+            results[ck][True] = run_bench(ck, a.out / f"{name}_zero", a, True)
+    ref = results[a.checkpoints[0]][False]
+    head = "| policy | N | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI |"
+    if a.ablation:
+        head += " zero-vector change | 95 % CI |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    table = []
+    for ck in a.checkpoints:
+        for n in a.robots:
+            keys = sorted(k for k in ref if k[1] == n and k in results[ck][False])
+            d = np.array([float(results[ck][False][k]["D_m"]) for k in keys])
+            d0 = np.array([float(ref[k]["D_m"]) for k in keys])
+            ok = np.mean([results[ck][False][k]["success"] == "True" for k in keys])
+            lo, hi = interval(d)
+            plo, phi = interval(d - d0)
+            row = {"policy": str(ck), "N": n, "maps": len(keys), "success": ok, "D": d.mean(), "D_lo": lo, "D_hi": hi,
+                   "paired": (d - d0).mean(), "paired_lo": plo, "paired_hi": phi}
+            line = (f"| {ck} | {n} | {ok:.0%} | {d.mean():.1f} | {lo:.1f}-{hi:.1f} | {(d - d0).mean():+.1f} | "
+                    f"{plo:+.1f} to {phi:+.1f} |")
+            if a.ablation:
+                z = np.array([float(results[ck][True][k]["D_m"]) for k in keys])
+                rel = (z - d) / d.mean() * 100
+                zlo, zhi = interval(rel)
+                row |= {"zero_pct": rel.mean(), "zero_lo": zlo, "zero_hi": zhi}
+                line += f" {rel.mean():+.1f} % | {zlo:+.1f} to {zhi:+.1f} % |"
+            lines.append(line)
+            table.append(row)
+    text = "\n".join(lines)
+    print(text)
+    (a.out / "select.md").write_text(text + "\n")
+    with open(a.out / "select.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table)
+
+
+if __name__ == "__main__":
+    main()
