@@ -8,7 +8,8 @@ seeds (records keyed by the checkpoint's content hash, so a rerun reuses finishe
 retrained file is measured again). The table gives, per team size, success, D's mean with the t
 95 % interval of the mean, and D's mean paired difference from the first checkpoint (the
 reference) with its own interval: on the same maps, the paired interval is far tighter than the two
-means' intervals suggest. ``--ablation`` adds each policy with ``--message-ablation zero`` and its
+means' intervals suggest; select.md, select.csv and select.png (D per policy) go to --out.
+``--ablation`` adds each policy with ``--message-ablation zero`` and its
 paired change (positive: zeroing the vectors makes D longer, the messages carry what it uses).
 Use seeds that neither training (generated 8000+ for its evaluation) nor the test bench (9000) use.
 """
@@ -95,6 +96,36 @@ def main() -> None:
         w = csv.DictWriter(f, fieldnames=list(table[0]))
         w.writeheader()
         w.writerows(table)
+    plot(table, a.robots, a.out / "select.png")
+
+
+def plot(table: list[dict], robots: list[int], out: Path) -> None:
+    """D per policy (in the order given) with its 95 % interval, a line per team size; failed maps
+    count with their 128-step D, so a policy that fails maps stands out."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["policy"] for r in table))
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(names) + 2), 4))
+    for k, n in enumerate(robots):
+        rows = [next(r for r in table if r["policy"] == p and r["N"] == n) for p in names]
+        x = np.arange(len(names)) + (k - (len(robots) - 1) / 2) * 0.12
+        d = np.array([r["D"] for r in rows])
+        err = np.array([[r["D"] - r["D_lo"] for r in rows], [r["D_hi"] - r["D"] for r in rows]])
+        ax.errorbar(x, d, yerr=err, fmt="o-", capsize=3, label=f"N = {n}")
+        for xi, r in zip(x, rows):
+            if r["success"] < 1:
+                ax.annotate(f"{r['success']:.0%}", (xi, r["D_hi"]), fontsize=7, ha="center", va="bottom")
+    ax.set_xticks(np.arange(len(names)), [Path(p).stem for p in names], rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("D (m), mean and 95 % interval")
+    ax.set_title("held-out selection maps (labels: success where below 100 %)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
