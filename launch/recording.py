@@ -38,8 +38,9 @@ RERUN_BIN = _bundled_rerun()
 
 
 # frames queued for the recorder before the simulation waits for it: a frame holds the explored
-# mask and a belief and a frontier mask per robot (a byte a cell each), so the bound is in bytes; a short run's frames all fit, and the recorder
-# (which starts beside the simulation and needs ~0.8 s before its first frame) never holds it back
+# mask and a belief and a frontier mask per robot (a byte a cell each), so the bound is in bytes;
+# a short run's frames all fit, and the recorder (which starts beside the simulation and needs
+# ~0.8 s before its first frame) never holds it back
 FRAME_BACKLOG_BYTES = 256 * 2**20
 MIN_FRAME_BACKLOG = 8
 
@@ -53,8 +54,8 @@ class EpisodeRecorder:
 
     The simulation only extracts plain arrays per step (``agent.view_frame``) and queues them; a
     sender thread pickles them into a pipe to a recorder process (``launch.recorder_process``, a
-    fresh interpreter started here), which encodes them as Rerun columns and writes them. So recording costs the step path a copy,
-    and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
+    fresh interpreter started here), which encodes them as Rerun columns and writes them. So
+    recording costs the step path a copy, and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
     waits for the recorder and raises its error if it failed: a broken recording never passes
     silently, and a recorder that dies mid-run stops the run at the next step."""
 

@@ -103,16 +103,16 @@ class _Rows:
     Python converters and ``log`` cost ~0.3 ms a call, most of a step's recording."""
 
     def __init__(self, archetype, fields: tuple[str, ...]):
-        self.archetype, self.fields = archetype, fields
+        self.archetype = archetype
         self.steps: list[int] = []
         self.times: list[float | None] = []
         self.lengths: list[int] = []
-        self.values: dict[str, list] = {f: [] for f in fields}
+        self.values: dict[str, list] = {f: [] for f in fields}  # per field, each row's values
 
     def add(self, step: int, sim_time_s: float | None, fields: dict) -> None:
-        if tuple(fields) != self.fields:
+        if fields.keys() != self.values.keys():
             raise ValueError(f"a row of {self.archetype.__name__} with fields {sorted(fields)}, "
-                             f"the entity's first row had {sorted(self.fields)}")
+                             f"the entity's first row had {sorted(self.values)}")
         if self.times and (sim_time_s is None) != (self.times[0] is None):
             raise ValueError(f"{self.archetype.__name__}: rows with and without sim_time in one batch")
         row = {f: [v] if isinstance(v, (float, int, str, bytes, np.generic)) else v for f, v in fields.items()}
@@ -253,8 +253,7 @@ class Strips:
 
     @staticmethod
     def join(parts: list["Strips"]) -> "pa.ListArray":
-        return strips_arrow(np.concatenate([np.asarray(p.points, np.float32).reshape(-1, 2) for p in parts]),
-                            np.concatenate([p.lengths for p in parts]))
+        return strips_arrow(np.concatenate([p.points for p in parts]), np.concatenate([p.lengths for p in parts]))
 
 
 def strips_arrow(points: np.ndarray, lengths: np.ndarray) -> "pa.ListArray":
@@ -272,7 +271,7 @@ def strips_arrow(points: np.ndarray, lengths: np.ndarray) -> "pa.ListArray":
 
 
 def strips(points: np.ndarray, lengths: np.ndarray | list[int]) -> Strips:
-    return Strips(np.asarray(points, np.float64).reshape(-1, 2), np.asarray(lengths, np.int32))
+    return Strips(np.asarray(points).reshape(-1, 2), np.asarray(lengths, np.int32))  # float32 once, when joined
 
 
 def segments(a: np.ndarray, b: np.ndarray) -> Strips:
