@@ -79,12 +79,13 @@ def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int)
         with _no_sigterm():
             rec.close()
         results.send(("ok", ""))
-    except BaseException:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
+    except BaseException as exc:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
         if rec is not None:
             with contextlib.suppress(BaseException):
                 rec.close()
+        stopped = isinstance(exc, SystemExit)  # SIGTERM: a clean stop, whatever it interrupted
         with contextlib.suppress(OSError):
-            results.send(("error", traceback.format_exc()))
+            results.send(("ok", "") if stopped else ("error", traceback.format_exc()))
 
 
 class _WithoutPandas(importlib.abc.MetaPathFinder):

@@ -259,3 +259,26 @@ def test_goal_boxes_count_as_many_as_goals(tmp_path):
     rows = [(len(c), len(s)) for c, s in zip(centers, sizes) if c is not None]
     assert rows and all(nc == ns for nc, ns in rows), rows
     assert (0, 0) in rows  # step 0: no goal yet
+
+
+def test_a_recorder_stopped_mid_run_stops_the_run(tmp_path, dungeon):
+    """A recorder that ends before the run (here: SIGTERM to it alone, which closes its file
+    cleanly) stops the run at the next step with a clear error, never recording the rest into
+    nothing (checked to fail: without the raise in EpisodeRecorder.log, the run finished silently)."""
+    import signal
+
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners.greedy import GreedyPlanner
+    from launch.recording import EpisodeRecorder, RecorderError
+    from tests.waiting import wait_for
+    from world.recorder_config import RecorderConfig
+    from world.world import WorldConfig
+
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=2, seed=0, world=WorldConfig(max_steps=30)))
+    rec = EpisodeRecorder(RecorderConfig(path=str(tmp_path / "x.rrd")), 2).attach(ep, {})
+    wait_for(lambda: (tmp_path / "x.rrd").exists(), 60, "the recorder to open its file")  # its handlers are set
+    rec._proc.send_signal(signal.SIGTERM)
+    wait_for(lambda: rec._proc.poll() is not None, 60, "the recorder to exit")
+    with pytest.raises(RecorderError, match="ended before the run"):
+        ep.run()
+    assert ep.world.step_count <= 1
