@@ -734,6 +734,8 @@ def train(
     mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert) or sac (fine-tune with the privileged critic)."),
     init: Optional[Path] = typer.Option(None, "--init", help="Policy checkpoint to start from (e.g. agent/checkpoints/learned.pt); imitation then starts with DAgger."),
     updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
+    prior_data: str = typer.Option("", "--prior-data", help="imitation: earlier run folders (comma separated) whose data/ shards join the aggregate, read only."),
+    ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
 ) -> None:
     """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger), then
     optionally SAC with a privileged critic. Resumable: rerun the same command to continue."""
@@ -768,6 +770,14 @@ def train(
         raise UsageError(f"{maps}: no .png maps in it")
     if init is not None and not init.exists():
         raise UsageError(f"--init {init}: checkpoint not found")
+    priors = tuple(v for v in prior_data.replace(",", " ").split())
+    for run in priors:
+        if not any((Path(run) / "data").glob("iter_*.pt")):
+            raise UsageError(f"--prior-data {run}: no data/iter_*.pt shards in it")
+        if Path(run).resolve() == out.resolve():
+            raise UsageError(f"--prior-data {run}: that is --out itself (its own shards load anyway)")
+    if not 0 <= ema < 1:
+        raise UsageError(f"--ema must be in [0, 1), got {ema}")
     if mode == "sac":
         from agent.training.sac import SACConfig, train_sac
 
@@ -784,6 +794,7 @@ def train(
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
                           init=str(init) if init else None, device=device, message_format=message_format,
+                          prior_data=priors, ema=ema,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 

@@ -54,6 +54,8 @@ class ImitationConfig:
     ship_to: str | None = None  # copy the best policy here (e.g. agent/checkpoints/learned.pt)
     device: str = "cpu"  # the learner's device ("cuda" on a GPU machine); rollouts always run on CPUs
     init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
+    prior_data: tuple[str, ...] = ()  # earlier run folders whose data/ shards join the aggregate (read only)
+    ema: float = 0.0  # > 0: the policy rolled out, evaluated and saved is this exponential average of the weights
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
 
@@ -220,7 +222,9 @@ class ImitationTrainer:
             missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
             if unexpected or any(not k.startswith("intent.") for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
+        self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
         self._resume()
+        self.prior = self._load_prior()
         self.workers = self._start_workers()
 
     # ---------------------------------------------------------------- state
@@ -231,6 +235,8 @@ class ImitationTrainer:
             self.net.load_state_dict(blob["policy"])
             self.opt.load_state_dict(blob["optimizer"])
             self.iteration = blob["iteration"]
+            if self.ema is not None:
+                self.ema = blob.get("ema") or {k: v.detach().clone() for k, v in self.net.state_dict().items()}
             self.best = tuple(blob["best"]) if blob["best"] else None
             self.wall_before = blob.get("wall_s", 0.0)
             self.rng = np.random.default_rng(self.cfg.seed + 1000 * self.iteration)
@@ -243,10 +249,41 @@ class ImitationTrainer:
                 raise FileNotFoundError(f"{shard}: missing; the run folder lost the data of iteration {it}")
             self.data += torch.load(shard, weights_only=False)
 
+    def _load_prior(self) -> int:
+        """DAgger aggregates every labelled state it has seen: an earlier run's shards (the same
+        observation and label format) join this run's data. Returns the team steps added."""
+        before = len(self.data)
+        for run in self.cfg.prior_data:
+            shards = sorted((Path(run) / "data").glob("iter_*.pt"))
+            if not shards:
+                raise FileNotFoundError(f"{run}: no data/iter_*.pt shards to aggregate")
+            for shard in shards:
+                self.data += torch.load(shard, weights_only=False)
+        if self.cfg.prior_data:
+            print(f"aggregated {len(self.data) - before} team steps from {', '.join(self.cfg.prior_data)}")
+        return len(self.data) - before
+
+    def policy_state(self) -> dict:
+        """The weights that act: the running average when ``ema`` is set (a DAgger iterate trained
+        with small batches swings from map to map; its average over the last few hundred updates
+        does not), else the trained ones."""
+        src = self.ema if self.ema is not None else self.net.state_dict()
+        return {k: v.detach().cpu().clone() for k, v in src.items()}
+
+    def _update_ema(self) -> None:
+        if self.ema is None:
+            return
+        with torch.no_grad():
+            for k, v in self.net.state_dict().items():
+                if v.dtype.is_floating_point:
+                    self.ema[k].mul_(self.cfg.ema).add_(v, alpha=1 - self.cfg.ema)
+                else:
+                    self.ema[k].copy_(v)
+
     def _save(self) -> None:
         tmp = self.out / "ckpt.pt.tmp"
         torch.save({"policy": self.net.state_dict(), "optimizer": self.opt.state_dict(), "iteration": self.iteration,
-                    "best": self.best, "config": asdict(self.cfg), "net_config": self.cfg.net,
+                    "best": self.best, "config": asdict(self.cfg), "ema": self.ema, "net_config": self.cfg.net,
                     "wall_s": self.wall_before + time.time() - self.t_start}, tmp)
         tmp.replace(self.out / "ckpt.pt")
 
@@ -262,7 +299,7 @@ class ImitationTrainer:
         return [Actor.remote(asdict(self.cfg)) for _ in range(self.cfg.workers)]
 
     def _map(self, jobs: list, use_student: bool) -> list:
-        state = {k: v.detach().cpu().clone() for k, v in self.net.state_dict().items()}  # rollouts run on CPUs
+        state = self.policy_state()  # rollouts run on CPUs
         if self.cfg.workers <= 0:
             w = self.workers[0]
             w.set_weights(state)
@@ -321,6 +358,7 @@ class ImitationTrainer:
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
                 self.opt.step()
+                self._update_ema()
                 losses.append(loss.item())
                 accs.append(acc)
                 n += sum(len(self.data[j]["label"]) for j in batch)
@@ -352,12 +390,14 @@ class ImitationTrainer:
             row |= self.train_epochs()
             row |= self.evaluate()
             row["team_steps_total"] = len(self.data)
+            if self.prior:
+                row["team_steps_own"] = len(self.data) - self.prior
             row["wall_s"] = round(self.wall_before + time.time() - self.t_start, 1)
             score = (row["eval_success"], round(row["eval_explored"], 2), -row["eval_D"])
             improved = self.best is None or score > self.best
             if improved:
                 self.best = score
-                torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,
+                torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
                             "trained": {"method": "BC+DAgger from the mTSP expert", "iteration": it,
                                         "team_steps": len(self.data), "wall_s": row["wall_s"],
                                         "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}}},
@@ -367,7 +407,7 @@ class ImitationTrainer:
                     export_npz(Path(self.cfg.ship_to))  # the NumPy weights planners load without torch
             snap = self.out / "policies"
             snap.mkdir(exist_ok=True)
-            torch.save({"policy": self.net.state_dict(), "net_config": self.cfg.net,
+            torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
                         "trained": {"iteration": it, "team_steps": len(self.data), "wall_s": row["wall_s"]}},
                        snap / f"iter_{it:03d}.pt")  # every iteration: selection on a large held-out set happens after
             self.iteration += 1
