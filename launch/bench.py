@@ -75,8 +75,12 @@ def checkpoint_hash(path: str | None) -> str:
 
 
 def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: int, ck_hash: str | None) -> dict:
-    """Every setting that decides an episode's numbers (its identity for resuming)."""
-    return {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
+    """Every setting that decides an episode's numbers (its identity for resuming), the planner's
+    decision-logic version among them (from version 2 on: version-1 records keep their keys)."""
+    from agent.planners import planner_version
+
+    version = {"planner_version": planner_version(planner)} if planner_version(planner) > 1 else {}
+    return version | {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
             "message_ablation": spec.message_ablation if planner in LEARNED else None,

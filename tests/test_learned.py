@@ -309,3 +309,51 @@ def test_imitation_resume_counts_only_finished_iterations(tmp_path):
     torch.save([{"k": 1}, {"k": 1}], tmp_path / "run" / "data" / "iter_001.pt")  # the cut-short iteration's
     again = ImitationTrainer(cfg)
     assert again.iteration == 1 and again.data == [{"k": 0}]
+
+
+def test_a_two_node_cycle_is_broken_towards_the_nearest_utility():
+    """A, B, A, then B again: the second swing goes one step towards the nearest node with utility
+    instead; a swing that is not the second (steps not consecutive) is left alone."""
+    from types import SimpleNamespace
+
+    # compact nodes 0..3 = lattice 10..13; from A (0): B (1) and C (2) 8 m away, D (3) behind C has utility
+    obs = SimpleNamespace(node_ids=np.array([10, 11, 12, 13]), current=0, n_real=4, step=2,
+                          utility=np.array([0, 0, 0, 5]), dist_m=np.array([0.0, 8.0, 8.0, 16.0]),
+                          pred=np.array([-9999, 0, 0, 2]))
+    p = LearnedPlanner.__new__(LearnedPlanner)
+    p.cycles_broken = 0
+    p._trail = [(0, 10), (1, 11)]
+    assert p._break_cycle(obs, 11) == 12 and p.cycles_broken == 1
+    p._trail = [(0, 10), (1, 11)]
+    obs.step = 3  # the robot did not decide at step 2 (someone else chose): no cycle of its own
+    assert p._break_cycle(obs, 11) == 11
+    p._trail, obs.step, obs.utility = [(0, 10), (1, 11)], 2, np.zeros(4, int)
+    assert p._break_cycle(obs, 11) == 11  # nothing left to explore: the policy's choice stands
+
+
+@pytest.mark.parametrize("ema", [0.0, 0.9])
+def test_imitation_aggregates_prior_runs_and_acts_with_the_average(tmp_path, ema):
+    """--prior-data: an earlier run's shards join the data; --ema: the weights rolled out and saved
+    are the running average (checked to fail with policy_state returning the trained weights)."""
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+
+    (tmp_path / "old" / "data").mkdir(parents=True)
+    torch.save([{"k": 0}, {"k": 1}], tmp_path / "old" / "data" / "iter_000.pt")
+    cfg = ImitationConfig(out=str(tmp_path / "run"), robots=3, max_steps=10, workers=0, net=SMALL.to_dict(),
+                          prior_data=(str(tmp_path / "old"),), ema=ema)
+    t = ImitationTrainer(cfg)
+    assert t.data == [{"k": 0}, {"k": 1}] and t.prior == 2
+    before = {k: v.clone() for k, v in t.net.state_dict().items()}
+    with torch.no_grad():
+        for v in t.net.parameters():
+            v.add_(1.0)
+    t._update_ema()
+    k = next(iter(dict(t.net.named_parameters())))
+    acted = t.policy_state()[k]
+    expect = before[k] + (1 - ema) if ema else before[k] + 1
+    assert torch.allclose(acted, expect, atol=1e-6)
+    t._save()
+    assert torch.allclose(ImitationTrainer(cfg).policy_state()[k], expect, atol=1e-6)  # resumes the average too
+    with pytest.raises(FileNotFoundError):
+        ImitationTrainer(ImitationConfig(out=str(tmp_path / "run2"), workers=0, net=SMALL.to_dict(),
+                                         prior_data=(str(tmp_path / "none"),)))

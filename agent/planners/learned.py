@@ -88,6 +88,8 @@ class LearnedPlanner:
         self._last_mu: np.ndarray | None = None  # the state vector of the last decision: the next message
         self.ablation_rng = np.random.default_rng(seed + 1)  # its own stream: sampling stays as without ablation
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
+        self._trail: list[tuple[int, int]] = []  # (step, lattice node) of its last two decisions
+        self.cycles_broken = 0
 
     @classmethod
     def prepare_team(cls, planners: list["LearnedPlanner"], observations: list) -> None:
@@ -142,7 +144,26 @@ class LearnedPlanner:
         else:
             slot = int(np.argmax(logp))
         row = obs.neighbours[obs.current]
-        return int(obs.node_ids[row[slot]])
+        return self._break_cycle(obs, int(obs.node_ids[row[slot]]))
+
+    def _break_cycle(self, obs, target: int) -> int:
+        """A memoryless policy can settle into a two-node cycle (A, B, A, then B again) in which
+        nothing is sensed: B was just visited (its utility reads 0) and so was A. Seen on held-out
+        maps: a team one cell short of the coverage goal swinging between node pairs for 100 steps.
+        The second swing to B instead takes the first step towards the nearest node that still has
+        utility (what the guidepost feature marks); without one, the policy's choice stands."""
+        here = int(obs.node_ids[obs.current])
+        trail = self._trail
+        cycling = (target != here and len(trail) == 2 and trail[0] == (obs.step - 2, here)
+                   and trail[1] == (obs.step - 1, target))
+        self._trail = [*trail[-1:], (obs.step, here)]
+        if not cycling:
+            return target
+        step = _first_step_to_nearest_utility(obs)
+        if step is None or step == target:
+            return target
+        self.cycles_broken += 1
+        return step
 
     def _ablate(self, vecs: np.ndarray) -> np.ndarray:
         """The message ablation (a test of communication learning; positions are kept, they come
@@ -154,6 +175,21 @@ class LearnedPlanner:
             shift = 1 + int(self.ablation_rng.integers(len(vecs) - 1))  # a cyclic shift moves every vector
             return np.roll(vecs, shift, axis=0)
         return vecs
+
+
+def _first_step_to_nearest_utility(obs) -> int | None:
+    """The lattice node one step along the shortest path to the nearest node with utility left."""
+    n = obs.n_real
+    cand = np.flatnonzero((obs.utility[:n] > 0) & np.isfinite(obs.dist_m[:n]))
+    cand = cand[cand != obs.current]
+    if len(cand) == 0:
+        return None
+    j = int(cand[np.argmin(obs.dist_m[cand])])
+    while int(obs.pred[j]) != obs.current:
+        j = int(obs.pred[j])
+        if j < 0:
+            return None
+    return int(obs.node_ids[j])
 
 
 def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:
