@@ -114,3 +114,17 @@ def test_bench_bad_arguments(tmp_path, args, needle):
     r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", *args, "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_planner_whose_logic_changed_is_benchmarked_again(monkeypatch):
+    """Records are keyed by the planner's decision-logic version (from 2 on), so a bump is a new
+    episode; version-1 planners keep their old keys."""
+    from agent import planners
+    from launch.bench import BenchSpec, episode_key, episode_settings
+
+    spec = BenchSpec(maps=["generated:1"], planners=["learned", "mtsp"], robots=[4])
+    learned = episode_settings(spec, 0, "generated:1", "learned", 4, "abc")
+    mtsp = episode_settings(spec, 0, "generated:1", "mtsp", 4, None)
+    assert learned["planner_version"] == planners.planner_version("learned") >= 2 and "planner_version" not in mtsp
+    monkeypatch.setitem(planners.PLANNER_VERSIONS, "learned", 99)
+    assert episode_key(episode_settings(spec, 0, "generated:1", "learned", 4, "abc")) != episode_key(learned)

@@ -34,16 +34,3 @@ def test_a_lossy_slow_link_costs_learned_little(tmp_path):
     assert all(r["success"] == "True" for r in lossy)
     assert d(lossy) <= 1.15 * d(ideal)
 
-
-def test_a_planner_whose_logic_changed_is_benchmarked_again(monkeypatch):
-    """Records are keyed by the planner's decision-logic version (from 2 on), so a bump is a new
-    episode; version-1 planners keep their old keys."""
-    from agent import planners
-    from launch.bench import BenchSpec, episode_key, episode_settings
-
-    spec = BenchSpec(maps=["generated:1"], planners=["learned", "mtsp"], robots=[4])
-    learned = episode_settings(spec, 0, "generated:1", "learned", 4, "abc")
-    mtsp = episode_settings(spec, 0, "generated:1", "mtsp", 4, None)
-    assert learned["planner_version"] == planners.planner_version("learned") >= 2 and "planner_version" not in mtsp
-    monkeypatch.setitem(planners.PLANNER_VERSIONS, "learned", 99)
-    assert episode_key(episode_settings(spec, 0, "generated:1", "learned", 4, "abc")) != episode_key(learned)
