@@ -28,6 +28,16 @@ class TeamExpert:
         new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
         self.graph.update(new, self.union.merge(new))
 
+    def team_has_utility(self, node_ids: np.ndarray) -> np.ndarray:
+        """(n,) bool: does the team (the union belief, nodes any robot stood on excluded) still see
+        utility at these lattice nodes (-1: a node outside the graph, False)? Call after labels().
+        The coverage head's target: where a robot's own utility is not the team's."""
+        out = np.zeros(len(node_ids), bool)
+        ok = node_ids >= 0
+        ids = node_ids[ok]
+        out[ok] = (self.graph.utility[ids] > 0) & ~self.visited[ids]
+        return out
+
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
         """robot -> label slot (index into the robot's own action list). ``self.last_targets`` then
         holds each robot's target viewpoint (lattice node; absent when it has none)."""

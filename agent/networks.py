@@ -33,6 +33,7 @@ class NetConfig:
     ff: int = 512
     clip: float = 10.0
     intent_head: bool = False  # training aid: predict the sender's target direction from its message
+    coverage_head: bool = False  # training aid: from the team context, which own-utility nodes the team has covered
 
 
     def to_dict(self) -> dict:
@@ -174,6 +175,11 @@ class PolicyNet(_GraphStateNet):
         # auxiliary (training only): the message must say where its sender is heading -- what the
         # sender knows (its own map, its expert target) that a receiver does not
         self.intent = nn.Linear(MESSAGE_DIM, 2) if c.intent_head else None
+        # auxiliary (training only): from the team context (what the receiver decoded of the
+        # messages) and a node's own features, does utility the receiver still sees there remain
+        # for the team? Team mates' coverage is what a robot without map sharing lacks most.
+        self.coverage = (nn.Sequential(nn.Linear(2 * c.d, c.d), nn.ReLU(), nn.Linear(c.d, 1))
+                         if c.coverage_head else None)
 
     def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (node features (B, N, d), message mu (B, 64))."""
@@ -181,22 +187,31 @@ class PolicyNet(_GraphStateNet):
         mu = self.msg_proj(torch.cat([dec, cur], -1)).squeeze(1)
         return h, mu
 
-    def decide(self, g: GraphBatch, h: torch.Tensor, mu: torch.Tensor, received: torch.Tensor,
-               received_mask: torch.Tensor) -> torch.Tensor:
-        """Log-probabilities over the K action slots.
-
-        received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0).
-        """
+    def team_context(self, mu: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor) -> torch.Tensor:
+        """(B, 1, d): the robot's state attending over the received messages (and a null one)."""
         b = mu.shape[0]
         q = self.coop_in(mu)[:, None]
         keys = torch.cat([self.null_msg.expand(b, -1, -1), self.coop_in(received)], 1)
         mask = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=mu.device), received_mask], 1)[:, None, :]
-        f_co = self.coop_dec(q, keys, mask)  # (B, 1, d)
+        return self.coop_dec(q, keys, mask)
+
+    def coverage_logits(self, h: torch.Tensor, f_co: torch.Tensor) -> torch.Tensor:
+        """(B, N) logits that a node's utility remains for the team (the coverage head)."""
+        return self.coverage(torch.cat([h, f_co.expand(-1, h.shape[1], -1)], -1)).squeeze(-1)
+
+    def decide(self, g: GraphBatch, h: torch.Tensor, mu: torch.Tensor, received: torch.Tensor,
+               received_mask: torch.Tensor, return_context: bool = False):
+        """Log-probabilities over the K action slots (and the team context, if asked).
+
+        received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0).
+        """
+        f_co = self.team_context(mu, received, received_mask)  # (B, 1, d)
         k = self.ptr_k(_gather_nodes(h, g.slots))  # (B, K, d)
         logits = (self.ptr_q(f_co) * k).sum(-1) / math.sqrt(k.shape[-1])
         logits = self.config.clip * torch.tanh(logits)
         logits = logits.masked_fill(~g.slot_mask, float("-inf"))
-        return F.log_softmax(logits, -1)
+        logp = F.log_softmax(logits, -1)
+        return (logp, f_co) if return_context else logp
 
 
 class QNet(_GraphStateNet):

@@ -717,6 +717,7 @@ def train(
     device: str = typer.Option("cpu", "--device", help="The learner's torch device: cpu or cuda (rollouts always run on CPU cores)."),
     message_format: str = typer.Option("f32", "--message-format", help="Quantisation-aware training (imitation): receivers hear the team's vectors as f16, q8 or q4 decodes them (straight-through gradients), as deployed with the same --message-format."),
     intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
+    coverage_weight: float = typer.Option(0.0, "--coverage-weight", help="Auxiliary loss weight (> 0 adds a head): from the messages a robot received, predict which of the nodes it still sees utility at its team mates have covered (privileged: the union map)."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
     betas: str = typer.Option("1,0.5,0.3,0.2,0.1,0", "--betas", help="Probability the expert drives, per iteration (the last repeats)."),
@@ -755,8 +756,8 @@ def train(
         raise UsageError("--robots, --iterations, --epochs and --batch-teams must be >= 1")
     if robots_max is not None and robots_max < robots:
         raise UsageError(f"--robots-max must be >= --robots ({robots}), got {robots_max}")
-    if intent_weight < 0:
-        raise UsageError(f"--intent-weight must be >= 0, got {intent_weight}")
+    if intent_weight < 0 or coverage_weight < 0:
+        raise UsageError(f"--intent-weight and --coverage-weight must be >= 0, got {intent_weight}, {coverage_weight}")
     if message_format not in ("f32", "f16", "q8", "q4"):
         raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -794,8 +795,9 @@ def train(
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
                           init=str(init) if init else None, device=device, message_format=message_format,
-                          prior_data=priors, ema=ema,
-                          net=NetConfig(layers=layers, intent_head=intent_weight > 0).to_dict())
+                          prior_data=priors, ema=ema, coverage_weight=coverage_weight,
+                          net=NetConfig(layers=layers, intent_head=intent_weight > 0,
+                                        coverage_head=coverage_weight > 0).to_dict())
     ImitationTrainer(cfg).run()
 
 

@@ -36,6 +36,7 @@ class ImitationConfig:
     robots: int = 4  # robots per episode; with robots_max, the smallest of a range drawn per episode
     robots_max: int | None = None  # e.g. 3..8: one policy for N = 4 and 8
     intent_weight: float = 0.0  # > 0: auxiliary loss (the message predicts its sender's target direction)
+    coverage_weight: float = 0.0  # > 0: auxiliary loss (the team context predicts team mates' coverage)
     seed: int = 0
     iterations: int = 4
     episodes_per_iter: tuple[int, ...] = (120, 60, 60, 60)
@@ -108,6 +109,8 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                         "neigh": [obs[i].neighbours.astype(np.int16) for i in alive],
                         "current": [obs[i].current for i in alive], "label": [labels[i] for i in alive],
                         "intent": intent,
+                        # privileged: which of the robot's nodes still hold utility for the team
+                        "team_util": [expert.team_has_utility(obs[i].node_ids) for i in alive],
                         # what each robot's message this step was computed from: its last decision's
                         # observation (None before its first decision: it sent no vector)
                         "msg": [prev.get(i) for i in alive]})
@@ -141,7 +144,8 @@ class RolloutWorker:
 
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
-              rng: np.random.Generator | None, with_mu: bool = False, message_format: str = "f32"):
+              rng: np.random.Generator | None, with_mu: bool = False, message_format: str = "f32",
+              with_context: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
@@ -165,8 +169,10 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)
     rec, mask = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep)
-    logp = net.decide(g, h, mu, rec, mask)
+    logp, f_co = net.decide(g, h, mu, rec, mask, return_context=True)
     y = torch.tensor(labels, device=dev)
+    if with_context:  # for the auxiliary losses: the batch, its node states and team contexts
+        return logp, y, mu, (g, h, f_co)
     if with_mu:
         return logp, y, mu
     return logp, y
@@ -190,10 +196,44 @@ def size_bucketed_batches(sizes: np.ndarray, batch: int, rng: np.random.Generato
     return batches
 
 
+def coverage_loss(net: PolicyNet, teams: list[dict], h: torch.Tensor, f_co: torch.Tensor) -> torch.Tensor | None:
+    """Binary cross-entropy of the coverage head on the nodes where the robot itself still sees
+    utility (the only ones where its team mates' coverage can differ from its own), for the team
+    steps that carry the privileged target (older data does not). None when none do."""
+    rows, targets = [], []
+    k = 0
+    for t in teams:
+        tu = t.get("team_util")
+        for j, f in enumerate(t["feats"]):
+            if tu is not None:
+                rows.append((k, np.flatnonzero(f[:, 2] > 0)))
+                targets.append(tu[j][f[:, 2] > 0])
+            k += 1
+    rows = [(b, n) for b, n in rows if len(n)]
+    if not rows:
+        return None
+    b_idx = torch.from_numpy(np.concatenate([np.full(len(n), b) for b, n in rows]))
+    n_idx = torch.from_numpy(np.concatenate([n for _, n in rows]))
+    y = torch.from_numpy(np.concatenate([tg for tg in targets if len(tg)]).astype(np.float32))
+    b_idx, n_idx = b_idx.to(h.device), n_idx.to(h.device)
+    logits = net.coverage_logits(h[b_idx, n_idx][:, None], f_co[b_idx]).squeeze(1)  # only the nodes scored
+    return F.binary_cross_entropy_with_logits(logits, y.to(h.device))
+
+
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
-               intent_weight: float = 0.0, message_format: str = "f32") -> tuple[torch.Tensor, float]:
-    logp, y, mu = team_logp(net, teams, detach, 1.0 - link_drop, rng, with_mu=True, message_format=message_format)
+               intent_weight: float = 0.0, message_format: str = "f32",
+               coverage_weight: float = 0.0, stats: dict | None = None) -> tuple[torch.Tensor, float]:
+    """The imitation loss of a batch of team steps (cross-entropy on the expert's labels, plus the
+    weighted auxiliary losses) and the expert agreement; ``stats`` receives the auxiliary losses."""
+    logp, y, mu, (_, h, f_co) = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
+                                          with_context=True)
     loss = F.nll_loss(logp, y)
+    if coverage_weight > 0 and net.coverage is not None:
+        cov = coverage_loss(net, teams, h, f_co)
+        if cov is not None:
+            loss = loss + coverage_weight * cov
+            if stats is not None:
+                stats["coverage_bce"] = float(cov)
     acc = float((logp.argmax(-1) == y).float().mean())
     if intent_weight > 0 and net.intent is not None and all("intent" in t for t in teams):
         target = torch.from_numpy(np.stack([v for t in teams for v in t["intent"]])).to(mu.device)
@@ -220,7 +260,7 @@ class ImitationTrainer:
         if cfg.init and not (self.out / "ckpt.pt").exists():
             blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
             missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
-            if unexpected or any(not k.startswith("intent.") for k in missing):
+            if unexpected or any(not k.startswith(("intent.", "coverage.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
         self._resume()
@@ -341,7 +381,7 @@ class ImitationTrainer:
 
     def train_epochs(self) -> dict:
         self.net.train()
-        losses, accs, t0, n = [], [], time.time(), 0
+        losses, accs, covs, t0, n = [], [], [], time.time(), 0
         bt = self.cfg.batch_teams
         per_epoch = len(self.data) // bt
         total = per_epoch * self.cfg.epochs_per_iter
@@ -351,9 +391,12 @@ class ImitationTrainer:
         sizes = np.array([max(len(f) for f in t["feats"]) for t in self.data])
         while len(losses) < total:
             for batch in size_bucketed_batches(sizes, bt, self.rng)[: total - len(losses)]:
+                stats: dict = {}
                 loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
-                                       self.cfg.message_format)
+                                       self.cfg.message_format, self.cfg.coverage_weight, stats)
+                if "coverage_bce" in stats:
+                    covs.append(stats["coverage_bce"])
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
@@ -368,6 +411,7 @@ class ImitationTrainer:
         dt = time.time() - t0
         return {"loss": float(np.mean(losses[-200:])) if losses else float("nan"),
                 "accuracy": float(np.mean(accs[-200:])) if accs else float("nan"),
+                **({"coverage_bce": float(np.mean(covs[-200:]))} if self.cfg.coverage_weight > 0 else {}),
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:
