@@ -357,3 +357,44 @@ def test_imitation_aggregates_prior_runs_and_acts_with_the_average(tmp_path, ema
     with pytest.raises(FileNotFoundError):
         ImitationTrainer(ImitationConfig(out=str(tmp_path / "run2"), workers=0, net=SMALL.to_dict(),
                                          prior_data=(str(tmp_path / "none"),)))
+
+
+def test_coverage_target_and_head_reach_the_senders():
+    """Rollouts record, per robot node, whether utility remains for the team (union map, stood-on
+    nodes excluded): team mates cover part of what a robot still sees. The coverage loss trains
+    the head and, through the messages, the senders' message layer; with every link lost it
+    cannot reach them (checked to fail with the loss's gradient cut at the messages)."""
+    from agent.training.imitation import ImitationConfig, coverage_loss, rollout, team_logp
+
+    cfg = ImitationConfig(robots=3, max_steps=12, net=SMALL.to_dict())
+    samples, _ = rollout(None, cfg, 3, 1, 1.0)
+    own = np.concatenate([f[:, 2] > 0 for s in samples for f in s["feats"]])
+    team = np.concatenate([tu for s in samples for tu in s["team_util"]])
+    assert own.shape == team.shape and own.sum() > 0
+    assert team[own].mean() < 0.9  # some of what a robot still sees, its team mates have covered
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=2, coverage_head=True))
+    part = [s for s in samples if any(m is not None for m in s["msg"])][:6]
+    def grad(keep, detach):  # the coverage loss's gradient on the message layer
+        net.zero_grad()
+        _, _, _, (_, h, f_co) = team_logp(net, part, detach, keep, np.random.default_rng(0), with_context=True)
+        coverage_loss(net, part, h, f_co).backward()
+        return net.msg_proj.weight.grad.clone()
+
+    # the part of it that comes through the senders' vectors: present when links carry them,
+    # none when every link is lost
+    assert not torch.allclose(grad(None, False), grad(None, True))
+    assert torch.allclose(grad(0.0, False), grad(0.0, True))
+    opt = torch.optim.Adam(net.parameters(), 1e-3)
+    losses = []
+    for _ in range(15):
+        _, _, _, (_, h, f_co) = team_logp(net, part, False, None, None, with_context=True)
+        loss = coverage_loss(net, part, h, f_co)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0]
+    old = [{k: v for k, v in s.items() if k != "team_util"} for s in part]  # data from before the target
+    _, _, _, (_, h, f_co) = team_logp(net, old, False, None, None, with_context=True)
+    assert coverage_loss(net, old, h, f_co) is None

@@ -145,12 +145,13 @@ class RolloutWorker:
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
               rng: np.random.Generator | None, with_mu: bool = False, message_format: str = "f32",
-              with_context: bool = False):
+              with_context: bool = False, zero_messages: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
     all lost), and the expert labels. Gradients flow through the messages into the senders; with a
-    quantised ``message_format`` receivers hear the decoded vectors (straight-through gradient)."""
+    quantised ``message_format`` receivers hear the decoded vectors (straight-through gradient);
+    ``zero_messages`` hears every vector as zeros (the message ablation)."""
     items, team_ids, labels, sources = [], [], [], []
     for t, s in enumerate(teams):
         msgs = s.get("msg") or [(f, nb, c) for f, nb, c in zip(s["feats"], s["neigh"], s["current"])]  # old data
@@ -165,6 +166,8 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     b = len(items)
     sent, keep = sent_vectors(net, sources, dev)
     sent = fake_quantise(sent, message_format)
+    if zero_messages:  # the deployed --message-ablation zero: links and the null message stay
+        sent = torch.zeros_like(sent)
     if keep_p is not None and keep_p < 1:
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)

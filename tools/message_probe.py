@@ -1,0 +1,81 @@
+"""Probe (not a test): what do a policy's messages carry? On labelled team steps the policy was not
+trained on (e.g. the shard its own rollouts collected next), with the messages as deployed, with
+every vector zeroed, and with every link lost:
+
+- expert agreement (does the decision use the messages?),
+- the coverage head's cross-entropy (do the messages tell which nodes team mates have covered?),
+  beside the cross-entropy of the base rate (what a head without information reaches).
+
+    python tools/message_probe.py --checkpoint runs/train5/policies/iter_002.pt --data runs/train5/data/iter_003.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from agent.networks import NetConfig, PolicyNet
+from agent.training.imitation import coverage_loss, team_logp
+
+
+def load(checkpoint: str) -> PolicyNet:
+    blob = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    net = PolicyNet(NetConfig(**blob["net_config"]))
+    net.load_state_dict(blob["policy"])
+    return net.eval()
+
+
+@torch.no_grad()
+def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict:
+    """mode: 'deployed' (every message heard), 'zero' (vectors zeroed, the null message and
+    positions kept), 'lost' (every link dropped)."""
+    hits = total = 0
+    cov_sum = cov_n = 0.0
+    for k in range(0, len(teams), batch):
+        part = teams[k:k + batch]
+        logp, y, _, (_, h, f_co) = team_logp(net, part, False, 0.0 if mode == "lost" else None, None,
+                                             with_context=True, zero_messages=mode == "zero")
+        hits += int((logp.argmax(-1) == y).sum())
+        total += len(y)
+        if net.coverage is not None:
+            n = sum(int((f[:, 2] > 0).sum()) for t in part if "team_util" in t for f in t["feats"])
+            cov = coverage_loss(net, part, h, f_co)
+            if cov is not None:
+                cov_sum += float(cov) * n
+                cov_n += n
+    out = {"agreement": hits / max(total, 1)}
+    if cov_n:
+        out["coverage_bce"] = cov_sum / cov_n
+    return out
+
+
+def base_rate_bce(teams: list[dict]) -> float | None:
+    ys = [tu[f[:, 2] > 0] for t in teams if "team_util" in t for f, tu in zip(t["feats"], t["team_util"])]
+    ys = np.concatenate(ys) if ys else np.zeros(0)
+    if not len(ys):
+        return None
+    p = float(np.clip(ys.mean(), 1e-6, 1 - 1e-6))
+    return float(F.binary_cross_entropy(torch.full((len(ys),), p), torch.from_numpy(ys.astype(np.float32))))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="policy checkpoint (.pt)")
+    ap.add_argument("--data", required=True, nargs="+", help="labelled shards it was not trained on")
+    ap.add_argument("--max-teams", type=int, default=2000, help="team steps probed (the first ones)")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    teams = [t for d in a.data for t in torch.load(d, weights_only=False)][: a.max_teams]
+    net = load(a.checkpoint)
+    print(f"{len(teams)} team steps; coverage base-rate cross-entropy: {base_rate_bce(teams)}")
+    print("| messages | expert agreement | coverage cross-entropy |\n|---|---|---|")
+    for mode in ("deployed", "zero", "lost"):
+        r = probe(net, teams, mode)
+        print(f"| {mode} | {r['agreement']:.4f} | {r.get('coverage_bce', float('nan')):.4f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
