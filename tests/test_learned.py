@@ -398,3 +398,31 @@ def test_coverage_target_and_head_reach_the_senders():
     old = [{k: v for k, v in s.items() if k != "team_util"} for s in part]  # data from before the target
     _, _, _, (_, h, f_co) = team_logp(net, old, False, None, None, with_context=True)
     assert coverage_loss(net, old, h, f_co) is None
+
+
+def test_a_longer_loop_without_new_cells_is_left_for_the_nearest_utility():
+    """Six decisions without a new cell and a return to a node stood on: the robot follows the
+    path to the nearest utility (one step a decision) until something new is sensed; a return
+    while cells are still being gained is left alone (checked to fail with the known-cells test
+    removed from the stall condition)."""
+    from types import SimpleNamespace
+
+    # compact nodes 0..3 = lattice 10..13; the robot at 0, nearest utility at 3 via 2
+    obs = SimpleNamespace(node_ids=np.array([10, 11, 12, 13]), current=0, n_real=4, step=6,
+                          utility=np.array([0, 0, 0, 5]), dist_m=np.array([0.0, 8.0, 8.0, 16.0]),
+                          pred=np.array([-9999, 0, 0, 2]))
+    view = SimpleNamespace(belief=np.zeros((4, 4), np.int8))  # every cell known: 16, unchanging
+    p = LearnedPlanner.__new__(LearnedPlanner)
+    p._recovery, p.recoveries = None, 0
+    p._known = [(k, 11 if k % 2 else 10, 16) for k in range(6)]  # A, B, A, B ... without a new cell
+    assert p._unstall(obs, view, 11) == 12 and p.recoveries == 1
+    obs.step, obs.current, obs.dist_m, obs.pred = 7, 2, np.array([8.0, 11.3, 0.0, 8.0]), np.array([2, 0, -9999, 2])
+    assert p._unstall(obs, view, 10) == 13  # the recovery goes on to its goal
+    view.belief[0, 0] = -1  # ... until something new: the cell count changed, the policy decides
+    obs.step = 8
+    assert p._unstall(obs, view, 10) == 10 and p._recovery is None
+    q = LearnedPlanner.__new__(LearnedPlanner)
+    q._recovery, q.recoveries = None, 0
+    q._known = [(k, 11 if k % 2 else 10, 10 + k) for k in range(6)]  # cells gained every step
+    obs.step, obs.current, obs.dist_m, obs.pred = 6, 0, np.array([0.0, 8.0, 8.0, 16.0]), np.array([-9999, 0, 0, 2])
+    assert q._unstall(obs, view, 11) == 11 and q.recoveries == 0

@@ -54,8 +54,9 @@ REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _f
 # The version of each planner's decision logic: a change that alters its decisions on the same
 # inputs bumps it, so benchmark records made before are not reused (launch.bench keys episodes by
 # it). Version 1 is implicit (not written into a record's settings).
-# learned 2: a two-node cycle is broken towards the nearest utility (LearnedPlanner._break_cycle).
-PLANNER_VERSIONS: dict[str, int] = {"learned": 2, "learned-global": 2}
+# learned 2: a two-node cycle is broken towards the nearest utility (LearnedPlanner._break_cycle);
+# 3: a longer loop without a new cell is left for the nearest utility (LearnedPlanner._unstall).
+PLANNER_VERSIONS: dict[str, int] = {"learned": 3, "learned-global": 3}
 
 
 def planner_version(name: str) -> int:

@@ -20,6 +20,10 @@ from agent.inference import NumpyPolicy
 from agent.planners import DEFAULT_CHECKPOINT, MESSAGE_ABLATIONS, MESSAGE_FORMATS, CheckpointError
 from comms.schema import LEARNED_DIM as MESSAGE_DIM
 from comms.schema import VECTOR_KINDS, Payload
+from world.geometry import UNKNOWN
+
+STALL_STEPS = 6  # decisions without a new cell ...
+LOOP_MEMORY = 12  # ... and a return to a node of this many: a loop (LearnedPlanner._unstall)
 
 
 def load_policy(path: str | Path | None = None) -> NumpyPolicy:
@@ -90,6 +94,9 @@ class LearnedPlanner:
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
         self._trail: list[tuple[int, int]] = []  # (step, lattice node) of its last two decisions
         self.cycles_broken = 0
+        self._known: list[tuple[int, int, int]] = []  # (step, lattice node, known cells) of its last decisions
+        self._recovery: tuple[int, int] | None = None  # (goal lattice node, known cells when it began)
+        self.recoveries = 0
 
     @classmethod
     def prepare_team(cls, planners: list["LearnedPlanner"], observations: list) -> None:
@@ -144,7 +151,38 @@ class LearnedPlanner:
         else:
             slot = int(np.argmax(logp))
         row = obs.neighbours[obs.current]
-        return self._break_cycle(obs, int(obs.node_ids[row[slot]]))
+        return self._unstall(obs, view, self._break_cycle(obs, int(obs.node_ids[row[slot]])))
+
+    def _unstall(self, obs, view, target: int) -> int:
+        """Longer loops than two nodes (seen: three robots circling ~10 nodes with a period of 20
+        steps for 90 steps, the team's coverage flat): when the robot's belief gained no cell in
+        its last STALL_STEPS decisions and the policy would go to a node it stood on in its last
+        LOOP_MEMORY ones, it follows the shortest path to the nearest node that still has utility
+        until it gets there, that utility is gone, or it senses something new."""
+        here = int(obs.node_ids[obs.current])
+        known = int(np.count_nonzero(view.belief != UNKNOWN)) if view is not None else -1
+        hist = [h for h in self._known if h[0] >= obs.step - LOOP_MEMORY]
+        self._known = [*hist, (obs.step, here, known)]
+        if known < 0:
+            return target
+        if self._recovery is not None:
+            goal, known_then = self._recovery
+            step = _first_step_towards(obs, goal)
+            if step is not None and known == known_then:
+                return step
+            self._recovery = None
+        recent = [h for h in hist if h[0] >= obs.step - STALL_STEPS]
+        stalled = (len(recent) >= STALL_STEPS and recent[0][2] == known
+                   and target in {n for _, n, _ in hist})
+        if not stalled:
+            return target
+        goal = _nearest_utility(obs)
+        step = None if goal is None else _first_step_towards(obs, goal)
+        if step is None:
+            return target
+        self._recovery = (goal, known)
+        self.recoveries += 1
+        return step
 
     def _break_cycle(self, obs, target: int) -> int:
         """A memoryless policy can settle into a two-node cycle (A, B, A, then B again) in which
@@ -175,6 +213,28 @@ class LearnedPlanner:
             shift = 1 + int(self.ablation_rng.integers(len(vecs) - 1))  # a cyclic shift moves every vector
             return np.roll(vecs, shift, axis=0)
         return vecs
+
+
+def _nearest_utility(obs) -> int | None:
+    """The lattice node of the nearest node (by path) that still has utility, other than here."""
+    n = obs.n_real
+    cand = np.flatnonzero((obs.utility[:n] > 0) & np.isfinite(obs.dist_m[:n]))
+    cand = cand[cand != obs.current]
+    return None if len(cand) == 0 else int(obs.node_ids[cand[np.argmin(obs.dist_m[cand])]])
+
+
+def _first_step_towards(obs, goal: int) -> int | None:
+    """The lattice node one step along the shortest path to lattice node ``goal``; None when the
+    goal is here, not in this observation's graph, unreachable, or has no utility left."""
+    hit = np.flatnonzero(obs.node_ids[:obs.n_real] == goal)
+    if len(hit) == 0 or int(hit[0]) == obs.current or obs.utility[hit[0]] <= 0 or not np.isfinite(obs.dist_m[hit[0]]):
+        return None
+    j = int(hit[0])
+    while int(obs.pred[j]) != obs.current:
+        j = int(obs.pred[j])
+        if j < 0:
+            return None
+    return int(obs.node_ids[j])
 
 
 def _first_step_to_nearest_utility(obs) -> int | None:
