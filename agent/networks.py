@@ -33,7 +33,7 @@ class NetConfig:
     ff: int = 512
     clip: float = 10.0
     intent_head: bool = False  # training aid: predict the sender's target direction from its message
-    coverage_head: bool = False  # training aid: from the team context, which own-utility nodes the team has covered
+    coverage_head: bool = False  # training aid: from the team context, at which own-utility nodes utility remains for the team
 
 
     def to_dict(self) -> dict:

@@ -717,7 +717,7 @@ def train(
     device: str = typer.Option("cpu", "--device", help="The learner's torch device: cpu or cuda (rollouts always run on CPU cores)."),
     message_format: str = typer.Option("f32", "--message-format", help="Quantisation-aware training (imitation): receivers hear the team's vectors as f16, q8 or q4 decodes them (straight-through gradients), as deployed with the same --message-format."),
     intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
-    coverage_weight: float = typer.Option(0.0, "--coverage-weight", help="Auxiliary loss weight (> 0 adds a head): from the messages a robot received, predict which of the nodes it still sees utility at its team mates have covered (privileged: the union map)."),
+    coverage_weight: float = typer.Option(0.0, "--coverage-weight", help="Auxiliary loss weight (> 0 adds a head): from the messages a robot received, predict at which of the nodes where it still sees utility some remains for the team (privileged: the union map)."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
     betas: str = typer.Option("1,0.5,0.3,0.2,0.1,0", "--betas", help="Probability the expert drives, per iteration (the last repeats)."),

@@ -33,4 +33,3 @@ def test_a_lossy_slow_link_costs_learned_little(tmp_path):
     d = lambda rs: sum(float(r["D_m"]) for r in rs) / len(rs)  # noqa: E731
     assert all(r["success"] == "True" for r in lossy)
     assert d(lossy) <= 1.15 * d(ideal)
-

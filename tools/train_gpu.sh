@@ -25,11 +25,12 @@ INIT=()
 [ -f agent/checkpoints/learned.pt ] && INIT=(--init agent/checkpoints/learned.pt)
 if [ "$TINY" = 1 ]; then
   # the same code path, small enough for a CPU: 1 iteration, 2 episodes, a 1-layer network, no Ray
+  # (and the experimental options, so their path is checked too)
   exec bwexplore train --out "$OUT" --device "$DEV" --workers 0 --robots 2 --robots-max 3 --iterations 1 \
     --episodes 2 --epochs 1 --batch-teams 4 --batches-per-iter 4 --layers 1 --intent-weight 0.5 --coverage-weight 0.5 --ema 0.9 "${MAPS[@]}"
 fi
 echo "device $DEV, $WORKERS rollout workers on $CORES cores, output $OUT" >&2
 # 10-minute budget on 16 cores + one GPU: 3 DAgger iterations of 240 mixed-size episodes each
 exec timeout 580 bwexplore train --out "$OUT" --device "$DEV" --workers "$WORKERS" "${INIT[@]}" "${MAPS[@]}" \
-  --robots 3 --robots-max 8 --intent-weight 0.5 --coverage-weight 0.5 --ema 0.995 --lr 1e-4 --iterations 3 --episodes 240 --betas 0.3,0.2,0.1 \
+  --robots 3 --robots-max 8 --intent-weight 0.5 --iterations 3 --episodes 240 --betas 0.5,0.3,0.2 \
   --epochs 2 --batch-teams 64 --batches-per-iter 400

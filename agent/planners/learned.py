@@ -185,8 +185,8 @@ class LearnedPlanner:
         return step
 
     def _break_cycle(self, obs, target: int) -> int:
-        """A memoryless policy can settle into a two-node cycle (A, B, A, then B again) in which
-        nothing is sensed: B was just visited (its utility reads 0) and so was A. Seen on held-out
+        """A memoryless policy can settle into a two-node cycle (A, B, A, then B again) between
+        nodes it already stood on (their utility reads 0). Seen on held-out
         maps: a team one cell short of the coverage goal swinging between node pairs for 100 steps.
         The second swing to B instead takes the first step towards the nearest node that still has
         utility (what the guidepost feature marks); without one, the policy's choice stands."""
@@ -239,17 +239,8 @@ def _first_step_towards(obs, goal: int) -> int | None:
 
 def _first_step_to_nearest_utility(obs) -> int | None:
     """The lattice node one step along the shortest path to the nearest node with utility left."""
-    n = obs.n_real
-    cand = np.flatnonzero((obs.utility[:n] > 0) & np.isfinite(obs.dist_m[:n]))
-    cand = cand[cand != obs.current]
-    if len(cand) == 0:
-        return None
-    j = int(cand[np.argmin(obs.dist_m[cand])])
-    while int(obs.pred[j]) != obs.current:
-        j = int(obs.pred[j])
-        if j < 0:
-            return None
-    return int(obs.node_ids[j])
+    goal = _nearest_utility(obs)
+    return None if goal is None else _first_step_towards(obs, goal)
 
 
 def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:

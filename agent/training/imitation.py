@@ -279,7 +279,9 @@ class ImitationTrainer:
             self.opt.load_state_dict(blob["optimizer"])
             self.iteration = blob["iteration"]
             if self.ema is not None:
-                self.ema = blob.get("ema") or {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+                saved = blob.get("ema")  # loaded on the CPU: back to the learner's device
+                self.ema = ({k: v.to(self.cfg.device) for k, v in saved.items()} if saved
+                            else {k: v.detach().clone() for k, v in self.net.state_dict().items()})
             self.best = tuple(blob["best"]) if blob["best"] else None
             self.wall_before = blob.get("wall_s", 0.0)
             self.rng = np.random.default_rng(self.cfg.seed + 1000 * self.iteration)
@@ -308,8 +310,9 @@ class ImitationTrainer:
 
     def policy_state(self) -> dict:
         """The weights that act: the running average when ``ema`` is set (a DAgger iterate trained
-        with small batches swings from map to map; its average over the last few hundred updates
-        does not), else the trained ones."""
+        with small batches swings from map to map; an average with decay 0.995 weighs roughly the
+        last few hundred updates, and the starting weights fade as decay ** updates: no bias
+        correction, so use it to fine-tune, not from random weights), else the trained ones."""
         src = self.ema if self.ema is not None else self.net.state_dict()
         return {k: v.detach().cpu().clone() for k, v in src.items()}
 
@@ -414,7 +417,8 @@ class ImitationTrainer:
         dt = time.time() - t0
         return {"loss": float(np.mean(losses[-200:])) if losses else float("nan"),
                 "accuracy": float(np.mean(accs[-200:])) if accs else float("nan"),
-                **({"coverage_bce": float(np.mean(covs[-200:]))} if self.cfg.coverage_weight > 0 else {}),
+                **({"coverage_bce": float(np.mean(covs[-200:])) if covs else float("nan")}
+                   if self.cfg.coverage_weight > 0 else {}),
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:
@@ -460,8 +464,10 @@ class ImitationTrainer:
             self.iteration += 1
             self._save()
             new = not metrics_path.exists()
+            # a run resumed with other flags keeps its file's columns (a new one is left out)
+            fields = list(row) if new else next(csv.reader(open(metrics_path)))
             with open(metrics_path, "a", newline="") as f:
-                w = csv.DictWriter(f, list(row))
+                w = csv.DictWriter(f, fields, restval="", extrasaction="ignore")
                 if new:
                     w.writeheader()
                 w.writerow(row)
