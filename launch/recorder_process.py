@@ -29,14 +29,18 @@ FRAMES_PER_SEND = 256  # world and robot frames buffered at most before a send (
 
 
 @contextlib.contextmanager
-def _no_sigterm():
-    """SIGTERM waits while rows go out: a send takes the whole batch off the buffer, so a stop in
-    its middle would close the file without the entities not yet sent (it stops right after)."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])
+def _sigterm_allowed():
+    """SIGTERM is blocked except while the recorder waits for the next frame: a stop then lands in
+    our own code (the handler raises SystemExit in the wait) and never inside Rerun's SDK, where a
+    Python exception raised from a callback can be swallowed (the recorder then went on waiting for
+    frames that never came), nor in the middle of a send (which takes the whole batch off the buffer:
+    a stop there would close the file without the entities not yet sent). A SIGTERM that came while
+    it was blocked is delivered as soon as the wait begins."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGTERM])
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGTERM])
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])
 
 
 def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int) -> None:
@@ -46,18 +50,22 @@ def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int)
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, stop)
+    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])  # see _sigterm_allowed
     rec = None
     try:
         from agent.viz import log_robot_frame
         from world.viz import Recorder, WorldViz
 
-        rec = Recorder(cfg, n, blueprint_now=True)  # (while the simulation builds its world)
+        # a viewer this process spawns must not inherit a blocked SIGTERM (a signal mask survives exec)
+        with _sigterm_allowed() if cfg.spawn else contextlib.nullcontext():
+            rec = Recorder(cfg, n, blueprint_now=True)  # (while the simulation builds its world)
         wviz = None
         waiting = 0
         watched = bool(cfg.viewer_url or cfg.spawn)
         while True:
             try:
-                item = frames.recv()
+                with _sigterm_allowed():
+                    item = frames.recv()
             except (EOFError, OSError, SystemExit):  # the simulation died (a frame cut short counts as none)
                 break
             if item is None:
@@ -73,11 +81,9 @@ def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int)
                 log_robot_frame(rec, f)
             waiting += 1 + len(robots)
             if waiting >= FRAMES_PER_SEND or (watched and not frames.poll()):
-                with _no_sigterm():
-                    rec.send()
+                rec.send()
                 waiting = 0
-        with _no_sigterm():
-            rec.close()
+        rec.close()
         results.send(("ok", ""))
     except BaseException as exc:  # noqa: BLE001 -- reported to the simulation, which fails the run with it
         if rec is not None:
