@@ -55,8 +55,8 @@ class EpisodeRecorder:
     The simulation only extracts plain arrays per step (``agent.view_frame``) and queues them; a
     sender thread pickles them into a pipe to a recorder process (``launch.recorder_process``, a
     fresh interpreter started here), which encodes them as Rerun columns and writes them. So
-    recording costs the step path a copy, and the Rerun import and encoding run beside the simulation instead of inside it. ``close``
-    waits for the recorder and raises its error if it failed: a broken recording never passes
+    recording costs the step path a copy, and the Rerun import and encoding run beside the
+    simulation instead of inside it. ``close`` waits for the recorder and raises its error if it failed: a broken recording never passes
     silently, and a recorder that dies mid-run stops the run at the next step."""
 
     def __init__(self, cfg: RecorderConfig, n_robots: int):

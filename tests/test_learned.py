@@ -322,13 +322,12 @@ def test_a_two_node_cycle_is_broken_towards_the_nearest_utility():
                           pred=np.array([-9999, 0, 0, 2]))
     p = LearnedPlanner.__new__(LearnedPlanner)
     p.cycles_broken = 0
-    p._trail = [(0, 10), (1, 11)]
-    assert p._break_cycle(obs, 11) == 12 and p.cycles_broken == 1
-    p._trail = [(0, 10), (1, 11)]
+    hist = [(0, 10, 0), (1, 11, 0)]  # (step, lattice node, known cells) of its last decisions
+    assert p._break_cycle(obs, hist, 10, 11) == 12 and p.cycles_broken == 1
     obs.step = 3  # the robot did not decide at step 2 (someone else chose): no cycle of its own
-    assert p._break_cycle(obs, 11) == 11
-    p._trail, obs.step, obs.utility = [(0, 10), (1, 11)], 2, np.zeros(4, int)
-    assert p._break_cycle(obs, 11) == 11  # nothing left to explore: the policy's choice stands
+    assert p._break_cycle(obs, hist, 10, 11) == 11
+    obs.step, obs.utility = 2, np.zeros(4, int)
+    assert p._break_cycle(obs, hist, 10, 11) == 11  # nothing left to explore: the policy's choice stands
 
 
 @pytest.mark.parametrize("ema", [0.0, 0.9])
@@ -377,7 +376,7 @@ def test_coverage_target_and_head_reach_the_senders():
     part = [s for s in samples if any(m is not None for m in s["msg"])][:6]
     def grad(keep, detach):  # the coverage loss's gradient on the message layer
         net.zero_grad()
-        _, _, _, (_, h, f_co) = team_logp(net, part, detach, keep, np.random.default_rng(0), with_context=True)
+        _, _, _, h, f_co = team_logp(net, part, detach, keep, np.random.default_rng(0), with_context=True)
         coverage_loss(net, part, h, f_co).backward()
         return net.msg_proj.weight.grad.clone()
 
@@ -388,7 +387,7 @@ def test_coverage_target_and_head_reach_the_senders():
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     losses = []
     for _ in range(15):
-        _, _, _, (_, h, f_co) = team_logp(net, part, False, None, None, with_context=True)
+        _, _, _, h, f_co = team_logp(net, part, False, None, None, with_context=True)
         loss = coverage_loss(net, part, h, f_co)
         opt.zero_grad()
         loss.backward()
@@ -396,7 +395,7 @@ def test_coverage_target_and_head_reach_the_senders():
         losses.append(loss.item())
     assert losses[-1] < 0.7 * losses[0]
     old = [{k: v for k, v in s.items() if k != "team_util"} for s in part]  # data from before the target
-    _, _, _, (_, h, f_co) = team_logp(net, old, False, None, None, with_context=True)
+    _, _, _, h, f_co = team_logp(net, old, False, None, None, with_context=True)
     assert coverage_loss(net, old, h, f_co) is None
 
 
@@ -412,17 +411,19 @@ def test_a_longer_loop_without_new_cells_is_left_for_the_nearest_utility():
                           utility=np.array([0, 0, 0, 5]), dist_m=np.array([0.0, 8.0, 8.0, 16.0]),
                           pred=np.array([-9999, 0, 0, 2]))
     view = SimpleNamespace(belief=np.zeros((4, 4), np.int8))  # every cell known: 16, unchanging
-    p = LearnedPlanner.__new__(LearnedPlanner)
-    p._recovery, p.recoveries = None, 0
-    p._known = [(k, 11 if k % 2 else 10, 16) for k in range(6)]  # A, B, A, B ... without a new cell
-    assert p._unstall(obs, view, 11) == 12 and p.recoveries == 1
+    def planner(history):  # the loop rule alone (the two-node rule would take this A, B swing first)
+        p = LearnedPlanner.__new__(LearnedPlanner)
+        p._recovery, p.recoveries, p._history = None, 0, history
+        p._break_cycle = lambda obs, hist, here, target: target
+        return p
+
+    p = planner([(k, 11 if k % 2 else 10, 16) for k in range(6)])  # A, B, A, B ... without a new cell
+    assert p._leave_loops(obs, view, 11) == 12 and p.recoveries == 1
     obs.step, obs.current, obs.dist_m, obs.pred = 7, 2, np.array([8.0, 11.3, 0.0, 8.0]), np.array([2, 0, -9999, 2])
-    assert p._unstall(obs, view, 10) == 13  # the recovery goes on to its goal
+    assert p._leave_loops(obs, view, 10) == 13  # the recovery goes on to its goal
     view.belief[0, 0] = -1  # ... until something new: the cell count changed, the policy decides
     obs.step = 8
-    assert p._unstall(obs, view, 10) == 10 and p._recovery is None
-    q = LearnedPlanner.__new__(LearnedPlanner)
-    q._recovery, q.recoveries = None, 0
-    q._known = [(k, 11 if k % 2 else 10, 10 + k) for k in range(6)]  # cells gained every step
+    assert p._leave_loops(obs, view, 10) == 10 and p._recovery is None
+    q = planner([(k, 11 if k % 2 else 10, 10 + k) for k in range(6)])  # cells gained every step
     obs.step, obs.current, obs.dist_m, obs.pred = 6, 0, np.array([0.0, 8.0, 8.0, 16.0]), np.array([-9999, 0, 0, 2])
-    assert q._unstall(obs, view, 11) == 11 and q.recoveries == 0
+    assert q._leave_loops(obs, view, 11) == 11 and q.recoveries == 0

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from agent.networks import NetConfig, PolicyNet
-from agent.training.imitation import coverage_loss, team_logp
+from agent.training.imitation import coverage_loss, coverage_targets, team_logp
 
 
 def load(checkpoint: str) -> PolicyNet:
@@ -36,14 +36,14 @@ def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict
     cov_sum = cov_n = 0.0
     for k in range(0, len(teams), batch):
         part = teams[k:k + batch]
-        logp, y, _, (_, h, f_co) = team_logp(net, part, False, 0.0 if mode == "lost" else None, None,
-                                             with_context=True, zero_messages=mode == "zero")
+        logp, y, _, h, f_co = team_logp(net, part, False, 0.0 if mode == "lost" else None, None,
+                                        with_context=True, zero_messages=mode == "zero")
         hits += int((logp.argmax(-1) == y).sum())
         total += len(y)
         if net.coverage is not None:
-            n = sum(int((f[:, 2] > 0).sum()) for t in part if "team_util" in t for f in t["feats"])
             cov = coverage_loss(net, part, h, f_co)
-            if cov is not None:
+            if cov is not None:  # a mean over nodes: each batch weighs by its scored nodes
+                n = len(coverage_targets(part)[2])
                 cov_sum += float(cov) * n
                 cov_n += n
     out = {"agreement": hits / max(total, 1)}
@@ -53,12 +53,13 @@ def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict
 
 
 def base_rate_bce(teams: list[dict]) -> float | None:
-    ys = [tu[f[:, 2] > 0] for t in teams if "team_util" in t for f, tu in zip(t["feats"], t["team_util"])]
-    ys = np.concatenate(ys) if ys else np.zeros(0)
-    if not len(ys):
+    """The cross-entropy of predicting the targets' mean everywhere: a head without information."""
+    scored = coverage_targets(teams)
+    if scored is None:
         return None
+    ys = scored[2]
     p = float(np.clip(ys.mean(), 1e-6, 1 - 1e-6))
-    return float(F.binary_cross_entropy(torch.full((len(ys),), p), torch.from_numpy(ys.astype(np.float32))))
+    return float(F.binary_cross_entropy(torch.full((len(ys),), p), torch.from_numpy(ys)))
 
 
 def main() -> None:

@@ -92,9 +92,8 @@ class LearnedPlanner:
         self._last_mu: np.ndarray | None = None  # the state vector of the last decision: the next message
         self.ablation_rng = np.random.default_rng(seed + 1)  # its own stream: sampling stays as without ablation
         self.encoder_passes = 0  # one per step: compose encodes, decide reuses it (tested)
-        self._trail: list[tuple[int, int]] = []  # (step, lattice node) of its last two decisions
         self.cycles_broken = 0
-        self._known: list[tuple[int, int, int]] = []  # (step, lattice node, known cells) of its last decisions
+        self._history: list[tuple[int, int, int]] = []  # (step, lattice node, known cells) of its last decisions
         self._recovery: tuple[int, int] | None = None  # (goal lattice node, known cells when it began)
         self.recoveries = 0
 
@@ -151,18 +150,24 @@ class LearnedPlanner:
         else:
             slot = int(np.argmax(logp))
         row = obs.neighbours[obs.current]
-        return self._unstall(obs, view, self._break_cycle(obs, int(obs.node_ids[row[slot]])))
+        return self._leave_loops(obs, view, int(obs.node_ids[row[slot]]))
 
-    def _unstall(self, obs, view, target: int) -> int:
+    def _leave_loops(self, obs, view, target: int) -> int:
+        """The policy's choice, unless it keeps the robot in a loop (``_break_cycle``, ``_unstall``);
+        both read the robot's last decisions, kept here once per decision."""
+        here = int(obs.node_ids[obs.current])
+        known = int(np.count_nonzero(view.belief != UNKNOWN)) if view is not None else -1
+        hist = [h for h in self._history if h[0] >= obs.step - LOOP_MEMORY]
+        self._history = [*hist, (obs.step, here, known)]
+        return self._unstall(obs, hist, here, known, self._break_cycle(obs, hist, here, target))
+
+    def _unstall(self, obs, hist: list[tuple[int, int, int]], here: int, known: int, target: int) -> int:
         """Longer loops than two nodes (seen: three robots circling ~10 nodes with a period of 20
         steps for 90 steps, the team's coverage flat): when the robot's belief gained no cell in
         its last STALL_STEPS decisions and the policy would go to a node it stood on in its last
         LOOP_MEMORY ones, it follows the shortest path to the nearest node that still has utility
-        until it gets there, that utility is gone, or it senses something new."""
-        here = int(obs.node_ids[obs.current])
-        known = int(np.count_nonzero(view.belief != UNKNOWN)) if view is not None else -1
-        hist = [h for h in self._known if h[0] >= obs.step - LOOP_MEMORY]
-        self._known = [*hist, (obs.step, here, known)]
+        until it gets there, that utility is gone, or it senses something new (``known``: the
+        belief's known cells, -1 without a view: no stall can be seen)."""
         if known < 0:
             return target
         if self._recovery is not None:
@@ -184,17 +189,14 @@ class LearnedPlanner:
         self.recoveries += 1
         return step
 
-    def _break_cycle(self, obs, target: int) -> int:
+    def _break_cycle(self, obs, hist: list[tuple[int, int, int]], here: int, target: int) -> int:
         """A memoryless policy can settle into a two-node cycle (A, B, A, then B again) between
         nodes it already stood on (their utility reads 0). Seen on held-out
         maps: a team one cell short of the coverage goal swinging between node pairs for 100 steps.
         The second swing to B instead takes the first step towards the nearest node that still has
         utility (what the guidepost feature marks); without one, the policy's choice stands."""
-        here = int(obs.node_ids[obs.current])
-        trail = self._trail
-        cycling = (target != here and len(trail) == 2 and trail[0] == (obs.step - 2, here)
-                   and trail[1] == (obs.step - 1, target))
-        self._trail = [*trail[-1:], (obs.step, here)]
+        cycling = (target != here and len(hist) >= 2 and hist[-2][:2] == (obs.step - 2, here)
+                   and hist[-1][:2] == (obs.step - 1, target))
         if not cycling:
             return target
         step = _first_step_to_nearest_utility(obs)

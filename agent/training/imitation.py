@@ -144,14 +144,15 @@ class RolloutWorker:
 
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
-              rng: np.random.Generator | None, with_mu: bool = False, message_format: str = "f32",
+              rng: np.random.Generator | None, message_format: str = "f32",
               with_context: bool = False, zero_messages: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
     all lost), and the expert labels. Gradients flow through the messages into the senders; with a
     quantised ``message_format`` receivers hear the decoded vectors (straight-through gradient);
-    ``zero_messages`` hears every vector as zeros (the message ablation)."""
+    ``zero_messages`` hears every vector as zeros (the message ablation). ``with_context`` also
+    returns what the auxiliary losses read: the messages sent, the node states and team contexts."""
     items, team_ids, labels, sources = [], [], [], []
     for t, s in enumerate(teams):
         msgs = s.get("msg") or [(f, nb, c) for f, nb, c in zip(s["feats"], s["neigh"], s["current"])]  # old data
@@ -174,10 +175,8 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     rec, mask = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep)
     logp, f_co = net.decide(g, h, mu, rec, mask, return_context=True)
     y = torch.tensor(labels, device=dev)
-    if with_context:  # for the auxiliary losses: the batch, its node states and team contexts
-        return logp, y, mu, (g, h, f_co)
-    if with_mu:
-        return logp, y, mu
+    if with_context:
+        return logp, y, mu, h, f_co
     return logp, y
 
 
@@ -199,28 +198,34 @@ def size_bucketed_batches(sizes: np.ndarray, batch: int, rng: np.random.Generato
     return batches
 
 
-def coverage_loss(net: PolicyNet, teams: list[dict], h: torch.Tensor, f_co: torch.Tensor) -> torch.Tensor | None:
-    """Binary cross-entropy of the coverage head on the nodes where the robot itself still sees
-    utility (the only ones where its team mates' coverage can differ from its own), for the team
-    steps that carry the privileged target (older data does not). None when none do."""
-    rows, targets = [], []
+def coverage_targets(teams: list[dict]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The coverage head's scored nodes and targets: (robot index in the batch, node index, does
+    utility remain for the team) for every node where the robot itself still sees utility (the only
+    ones where its team mates' coverage can differ from its own), in the team steps that carry the
+    privileged target (older data does not). None when there are none."""
+    b_idx, n_idx, y = [], [], []
     k = 0
     for t in teams:
-        tu = t.get("team_util")
         for j, f in enumerate(t["feats"]):
-            if tu is not None:
-                rows.append((k, np.flatnonzero(f[:, 2] > 0)))
-                targets.append(tu[j][f[:, 2] > 0])
+            if "team_util" in t:
+                own = np.flatnonzero(f[:, 2] > 0)
+                b_idx.append(np.full(len(own), k))
+                n_idx.append(own)
+                y.append(t["team_util"][j][own])
             k += 1
-    rows = [(b, n) for b, n in rows if len(n)]
-    if not rows:
+    if not b_idx or not sum(map(len, y)):
         return None
-    b_idx = torch.from_numpy(np.concatenate([np.full(len(n), b) for b, n in rows]))
-    n_idx = torch.from_numpy(np.concatenate([n for _, n in rows]))
-    y = torch.from_numpy(np.concatenate([tg for tg in targets if len(tg)]).astype(np.float32))
-    b_idx, n_idx = b_idx.to(h.device), n_idx.to(h.device)
+    return np.concatenate(b_idx), np.concatenate(n_idx), np.concatenate(y).astype(np.float32)
+
+
+def coverage_loss(net: PolicyNet, teams: list[dict], h: torch.Tensor, f_co: torch.Tensor) -> torch.Tensor | None:
+    """Binary cross-entropy of the coverage head on ``coverage_targets`` (None when there are none)."""
+    scored = coverage_targets(teams)
+    if scored is None:
+        return None
+    b_idx, n_idx, y = (torch.from_numpy(a).to(h.device) for a in scored)
     logits = net.coverage_logits(h[b_idx, n_idx][:, None], f_co[b_idx]).squeeze(1)  # only the nodes scored
-    return F.binary_cross_entropy_with_logits(logits, y.to(h.device))
+    return F.binary_cross_entropy_with_logits(logits, y)
 
 
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
@@ -228,8 +233,8 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
                coverage_weight: float = 0.0, stats: dict | None = None) -> tuple[torch.Tensor, float]:
     """The imitation loss of a batch of team steps (cross-entropy on the expert's labels, plus the
     weighted auxiliary losses) and the expert agreement; ``stats`` receives the auxiliary losses."""
-    logp, y, mu, (_, h, f_co) = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
-                                          with_context=True)
+    logp, y, mu, h, f_co = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
+                                     with_context=True)
     loss = F.nll_loss(logp, y)
     if coverage_weight > 0 and net.coverage is not None:
         cov = coverage_loss(net, teams, h, f_co)
