@@ -25,6 +25,28 @@ N_FEATURES = 5  # dx, dy, utility, guidepost, occupancy
 K_ACTIONS = N_STENCIL + 1  # an action is a slot of the current node's neighbour list: stay + 24 stencil neighbours
 
 
+def team_positions(features: list[np.ndarray]) -> np.ndarray | None:
+    """Where the robots of one team step stand, (n, 2) in POS_SCALE_M units relative to the first,
+    read back from their observations' features alone (so training data recorded before positions
+    mattered still has them): each robot's occupancy feature marks the nodes its team mates stand
+    on (``observe``), so its set of team positions relative to itself, with itself at 0, is the
+    team's set shifted by its own position; a finite set equals its shift only at one offset,
+    hence that offset is unique. None when no offset fits (observations not of one team at one
+    step, or team mates not all heard)."""
+    def team_set(f: np.ndarray) -> set[tuple[int, int]]:
+        mates = np.rint(f[f[:, 4] == 1, :2] * (POS_SCALE_M * 10)).astype(np.int64)  # 0.1 m grid
+        return {(int(a), int(b)) for a, b in mates} | {(0, 0)}
+
+    sets = [team_set(f) for f in features]
+    out = np.zeros((len(features), 2), np.float32)
+    for i in range(1, len(features)):
+        hits = [c for c in sets[0] if {(a - c[0], b - c[1]) for a, b in sets[0]} == sets[i]]
+        if len(hits) != 1:
+            return None
+        out[i] = hits[0]
+    return out / np.float32(POS_SCALE_M * 10)
+
+
 @nb.njit(cache=True, nogil=True)
 def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out):
     h, w = belief.shape

@@ -241,6 +241,7 @@ class NumpyPolicy:
         self.coop_dec = _Block(sd, "coop_dec.", c["heads"])
         self.null_msg = sd["null_msg"].reshape(1, -1)
         self.ptr_q, self.ptr_k = lin("ptr_q"), lin("ptr_k")
+        self.msg_pos = (lin("msg_pos.0"), lin("msg_pos.2")) if c.get("message_positions") else None
 
     @classmethod
     def load(cls, checkpoint: str | Path) -> "NumpyPolicy":
@@ -273,13 +274,24 @@ class NumpyPolicy:
         mu = self.msg_proj(np.concatenate([dec, cur], -1))
         return [(h[starts[g]:starts[g + 1]], mu[g]) for g in range(len(items))]
 
-    def decide(self, h: np.ndarray, mu: np.ndarray, slots: np.ndarray, received: np.ndarray) -> np.ndarray:
+    def decide(self, h: np.ndarray, mu: np.ndarray, slots: np.ndarray, received: np.ndarray,
+               received_rel: np.ndarray | None = None) -> np.ndarray:
         """Log-probabilities over the K action slots (-inf where ``slots`` is -1), as PolicyNet.decide.
-        h (n, d) one robot's node features, mu (64,), slots (K,) node index per slot, received (M, 64)."""
+        h (n, d) one robot's node features, mu (64,), slots (K,) node index per slot, received (M, 64),
+        received_rel (M, 2) their senders' offsets from this robot / POS_SCALE_M (read when the
+        policy was trained with ``message_positions``)."""
         blk = self.coop_dec
         q0 = self.coop_in(mu[None])
-        keys = np.concatenate([self.null_msg, self.coop_in(received.astype(np.float32, copy=False))]) \
-            if len(received) else self.null_msg
+        keys = self.null_msg
+        if len(received):
+            msgs = self.coop_in(received.astype(np.float32, copy=False))
+            if self.msg_pos is not None:
+                if received_rel is None or len(received_rel) != len(received):
+                    raise ValueError("this policy reads where messages come from: pass received_rel, one per message")
+                hid = self.msg_pos[0](received_rel.astype(np.float32, copy=False))
+                np.maximum(hid, 0, out=hid)
+                msgs += self.msg_pos[1](hid)
+            keys = np.concatenate([self.null_msg, msgs])
         kv = blk.kv(_layer_norm(keys, *blk.ln_kv))
         att = blk.attend(blk.q(_layer_norm(q0, *blk.ln_q)), kv[:, :self.d], kv[:, self.d:], None)
         f_co = blk.feed_forward(q0 + blk.o(att))  # (1, d)

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from agent.graph import K_ACTIONS, N_FEATURES, Observation
+from agent.graph import K_ACTIONS, N_FEATURES, Observation, team_positions
 from comms.schema import LEARNED_DIM as MESSAGE_DIM  # one constant: the wire format fixes it
 
 
@@ -34,7 +34,7 @@ class NetConfig:
     clip: float = 10.0
     intent_head: bool = False  # training aid: predict the sender's target direction from its message
     coverage_head: bool = False  # training aid: from the team context, at which own-utility nodes utility remains for the team
-
+    message_positions: bool = False  # a received message's key also holds where its sender is, relative to the receiver
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -180,6 +180,17 @@ class PolicyNet(_GraphStateNet):
         # for the team? Team mates' coverage is what a robot without map sharing lacks most.
         self.coverage = (nn.Sequential(nn.Linear(2 * c.d, c.d), nn.ReLU(), nn.Linear(c.d, 1))
                          if c.coverage_head else None)
+        # where a message comes from: a sender's vector is computed in its own frame (its graph is
+        # relative to itself), so without its position a receiver cannot place what it says (which
+        # part of the map that sender has covered, where it heads). The sender's offset (the header's
+        # position minus the receiver's, / POS_SCALE_M) is embedded and added to the message's key
+        # and value; the last layer starts at zero, so a policy fine-tuned from one without it
+        # starts out deciding exactly as that one.
+        self.msg_pos = (nn.Sequential(nn.Linear(2, c.d), nn.ReLU(), nn.Linear(c.d, c.d))
+                        if c.message_positions else None)
+        if self.msg_pos is not None:
+            nn.init.zeros_(self.msg_pos[2].weight)
+            nn.init.zeros_(self.msg_pos[2].bias)
 
     def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (node features (B, N, d), message mu (B, 64))."""
@@ -187,11 +198,19 @@ class PolicyNet(_GraphStateNet):
         mu = self.msg_proj(torch.cat([dec, cur], -1)).squeeze(1)
         return h, mu
 
-    def team_context(self, mu: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor) -> torch.Tensor:
-        """(B, 1, d): the robot's state attending over the received messages (and a null one)."""
+    def team_context(self, mu: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor,
+                     received_rel: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 1, d): the robot's state attending over the received messages (and a null one);
+        ``received_rel`` (B, M, 2): each sender's offset from the receiver (read with
+        ``message_positions``)."""
         b = mu.shape[0]
         q = self.coop_in(mu)[:, None]
-        keys = torch.cat([self.null_msg.expand(b, -1, -1), self.coop_in(received)], 1)
+        msgs = self.coop_in(received)
+        if self.msg_pos is not None:
+            if received_rel is None:
+                raise ValueError("this policy reads where messages come from: pass received_rel")
+            msgs = msgs + self.msg_pos(received_rel)
+        keys = torch.cat([self.null_msg.expand(b, -1, -1), msgs], 1)
         mask = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=mu.device), received_mask], 1)[:, None, :]
         return self.coop_dec(q, keys, mask)
 
@@ -200,12 +219,13 @@ class PolicyNet(_GraphStateNet):
         return self.coverage(torch.cat([h, f_co.expand(-1, h.shape[1], -1)], -1)).squeeze(-1)
 
     def decide(self, g: GraphBatch, h: torch.Tensor, mu: torch.Tensor, received: torch.Tensor,
-               received_mask: torch.Tensor, return_context: bool = False):
+               received_mask: torch.Tensor, received_rel: torch.Tensor | None = None, return_context: bool = False):
         """Log-probabilities over the K action slots (and the team context, if asked).
 
-        received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0).
+        received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0),
+        received_rel (B, M, 2) their senders' offsets (``team_messages``).
         """
-        f_co = self.team_context(mu, received, received_mask)  # (B, 1, d)
+        f_co = self.team_context(mu, received, received_mask, received_rel)  # (B, 1, d)
         k = self.ptr_k(_gather_nodes(h, g.slots))  # (B, K, d)
         logits = (self.ptr_q(f_co) * k).sum(-1) / math.sqrt(k.shape[-1])
         logits = self.config.clip * torch.tanh(logits)
@@ -260,10 +280,27 @@ def sent_vectors(net: "PolicyNet", sources: list[tuple | None], device=None) -> 
     return sent, has[None, :].expand(b, b).clone()
 
 
-def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def team_placement(teams: list[list[np.ndarray]], device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """For training batches of team steps (each a list of its robots' observation features): every
+    robot's position (B, 2), as ``team_messages`` takes it, read back from the features
+    (``agent.graph.team_positions``), and (B,) whether its team's positions read back (where they do
+    not, its robots should hear nothing rather than a wrong offset: AND it into ``keep``'s rows)."""
+    pos, placed = [], []
+    for feats in teams:
+        p = team_positions(feats)
+        placed += [p is not None] * len(feats)
+        pos.append(p if p is not None else np.zeros((len(feats), 2), np.float32))
+    return (torch.from_numpy(np.concatenate(pos)).to(device) if pos else torch.zeros(0, 2, device=device),
+            torch.tensor(placed, dtype=torch.bool, device=device))
+
+
+def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | None = None,
+                  pos: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """For a batch of robots grouped into teams (``team`` (B,) long, equal id = same team step),
-    the messages each robot receives from its team mates: (B, M, 64) and mask (B, M), M = max team
-    size - 1. ``keep`` (B, B) bool optionally drops links (simulated loss during training)."""
+    the messages each robot receives from its team mates: (B, M, 64), mask (B, M), M = max team
+    size - 1, and each sender's offset from the receiver (B, M, 2) from robot positions ``pos``
+    (B, 2) (zeros without). ``keep`` (B, B) bool optionally drops links (simulated loss during
+    training)."""
     b = mu.shape[0]
     same = (team[:, None] == team[None, :]) & ~torch.eye(b, dtype=torch.bool, device=mu.device)
     if keep is not None:
@@ -271,4 +308,5 @@ def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | Non
     m = int(same.sum(1).max().item()) if b else 0
     order = torch.argsort((~same).to(torch.int8), dim=1, stable=True)[:, :m]  # senders first
     mask = torch.gather(same, 1, order)
-    return mu[order], mask
+    rel = (pos[order] - pos[:, None]) if pos is not None else mu.new_zeros(b, m, 2)
+    return mu[order], mask, rel

@@ -737,6 +737,7 @@ def train(
     updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
     prior_data: str = typer.Option("", "--prior-data", help="imitation: earlier run folders (comma separated) whose data/ shards join the aggregate, read only."),
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
+    message_positions: bool = typer.Option(False, "--message-positions", help="imitation: a received message's key also holds its sender's position relative to the receiver (from the header; added to a policy given with --init at zero, so it starts deciding as that one)."),
 ) -> None:
     """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger), then
     optionally SAC with a privileged critic. Resumable: rerun the same command to continue."""
@@ -796,8 +797,8 @@ def train(
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
                           init=str(init) if init else None, device=device, message_format=message_format,
                           prior_data=priors, ema=ema, coverage_weight=coverage_weight,
-                          net=NetConfig(layers=layers, intent_head=intent_weight > 0,
-                                        coverage_head=coverage_weight > 0).to_dict())
+                          net=NetConfig(layers=layers, intent_head=intent_weight > 0, coverage_head=coverage_weight > 0,
+                                        message_positions=message_positions).to_dict())
     ImitationTrainer(cfg).run()
 
 

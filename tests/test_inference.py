@@ -17,38 +17,49 @@ def team_steps(dungeon):
     return greedy_team_steps(dungeon, 4, 3, 8, max_steps=12)
 
 
-def _torch_team(net, obs, received):
+def _torch_team(net, obs, received, rel=None):
     with torch.no_grad():
         g = collate([obs_item(o) for o in obs])
         h, mu = net.encode(g)
         rec = torch.from_numpy(received).expand(len(obs), -1, -1)
-        logp = net.decide(g, h, mu, rec, torch.ones(rec.shape[:2], dtype=torch.bool))
+        rel_t = None if rel is None else torch.from_numpy(rel)[None].expand(len(obs), -1, -1)
+        logp = net.decide(g, h, mu, rec, torch.ones(rec.shape[:2], dtype=torch.bool), rel_t)
     return h.numpy(), mu.numpy(), logp.numpy()
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_numpy_policy_equals_torch(team_steps, seed):
+@pytest.mark.parametrize("seed,positions", [(0, False), (1, False), (2, True)])
+def test_numpy_policy_equals_torch(team_steps, seed, positions):
     torch.manual_seed(seed)
-    net = PolicyNet(NetConfig()).eval()  # the shipped architecture, random weights
+    net = PolicyNet(NetConfig(message_positions=positions)).eval()  # the shipped architecture, random weights
+    rng = np.random.default_rng(seed)
+    rel = None
+    if positions:  # its position embedding starts at zero: made to matter, or the test could not fail
+        with torch.no_grad():
+            net.msg_pos[2].weight.normal_(0, 0.5)
+            net.msg_pos[2].bias.normal_(0, 0.5)
+        rel = rng.normal(size=(3, 2)).astype(np.float32)
     pol = _numpy_of(net)
-    received = np.random.default_rng(seed).normal(size=(3, 64)).astype(np.float32)
+    received = rng.normal(size=(3, 64)).astype(np.float32)
     for obs in team_steps:
-        h, mu, logp = _torch_team(net, obs, received)
+        h, mu, logp = _torch_team(net, obs, received, rel)
         packed = pol.encode([obs_item(o) for o in obs])
         for j, (o, (hn, mun)) in enumerate(zip(obs, packed)):
             n = len(o.features)
             assert np.allclose(hn, h[j, :n], atol=1e-4) and np.allclose(mun, mu[j], atol=1e-4)
             alone_h, alone_mu = pol.encode([obs_item(o)])[0]  # packing does not change a robot's result
             assert np.allclose(alone_h, hn, atol=1e-5) and np.allclose(alone_mu, mun, atol=1e-5)
-            lp = pol.decide(hn, mun, _slots(o), received)
+            lp = pol.decide(hn, mun, _slots(o), received, rel)
             fin = np.isfinite(logp[j])
             assert np.array_equal(np.isfinite(lp), fin)  # masked slots stay masked
             assert np.allclose(lp[fin], logp[j][fin], atol=1e-4)
             assert lp.argmax() == logp[j].argmax()
         none = np.zeros((0, 64), np.float32)  # no messages heard: only the learned null key
-        alone = pol.decide(packed[0][0], packed[0][1], _slots(obs[0]), none)
-        ref = _torch_team(net, obs[:1], none)[2][0]
+        alone = pol.decide(packed[0][0], packed[0][1], _slots(obs[0]), none, None if rel is None else rel[:0])
+        ref = _torch_team(net, obs[:1], none, None if rel is None else rel[:0])[2][0]
         assert np.allclose(alone[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
+    if positions:  # the offsets change the decision: where a message comes from is read
+        moved = pol.decide(hn, mun, _slots(o), received, rel + 1.0)
+        assert not np.allclose(moved[fin], lp[fin], atol=1e-3)
 
 
 def test_weights_follow_training_updates():

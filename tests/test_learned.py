@@ -82,7 +82,7 @@ def test_team_messages_route_and_gradients_reach_senders(observations):
     g = collate(items)
     team = torch.tensor([0, 0, 0, 1, 1, 1])
     h, mu = net.encode(g)
-    rec, mask = team_messages(mu, team)
+    rec, mask, _ = team_messages(mu, team)
     assert rec.shape == (6, 2, 64) and mask.all()
     assert torch.allclose(rec[0], mu[[1, 2]])
     logp = net.decide(g, h, mu, rec, mask)
@@ -427,3 +427,82 @@ def test_a_longer_loop_without_new_cells_is_left_for_the_nearest_utility():
     q = planner([(k, 11 if k % 2 else 10, 10 + k) for k in range(6)])  # cells gained every step
     obs.step, obs.current, obs.dist_m, obs.pred = 6, 0, np.array([0.0, 8.0, 8.0, 16.0]), np.array([-9999, 0, 0, 2])
     assert q._leave_loops(obs, view, 11) == 11 and q.recoveries == 0
+
+
+def test_team_positions_read_back_from_the_features(dungeon):
+    """Old training data recorded no positions: they are read back from the occupancy features, and
+    must be the robots' true ones (and refuse observations that are not one team at one step)."""
+    from agent.graph import POS_SCALE_M, team_positions
+
+    from agent.planners.greedy import GreedyPlanner
+
+    steps = []  # each step's observations, as rollout stores them (built after receiving)
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=4, seed=2, world=WorldConfig(max_steps=12)))
+    ep.run(choose=lambda ep, obs, latest: steps.append([obs[i] for i in sorted(obs)]) or {})
+    assert len(steps) > 6
+    for obs in steps:
+        truth = np.stack([(o.xy[o.current] - obs[0].xy[obs[0].current]) / POS_SCALE_M for o in obs])
+        got = team_positions([o.features for o in obs])
+        assert got is not None and np.allclose(got, truth, atol=0.05 / POS_SCALE_M)
+    moved = [o for o in steps[-1]]
+    moved[1] = steps[0][1]  # robot 1 from another step: its view of the team does not fit
+    assert not np.allclose(steps[0][1].xy[steps[0][1].current], steps[-1][1].xy[steps[-1][1].current])
+    assert team_positions([o.features for o in moved]) is None
+
+
+def test_training_hears_each_message_from_where_deployment_does(dungeon):
+    """With message positions, a receiver's decision reads each sender's offset. Deployment takes it
+    from the message header, training from the stored features: the log-probabilities every robot
+    computed in an episode are the ones team_logp recomputes from the stored team steps."""
+    from agent.planners.learned import _numpy_of
+    from agent.training.imitation import team_logp
+
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=2, message_positions=True)).eval()
+    with torch.no_grad():  # it starts at zero (a fine-tune decides as before): make it matter
+        net.msg_pos[2].weight.normal_(0, 1.0)
+    pol = _numpy_of(net)
+    deployed: list[np.ndarray] = []
+    decide = pol.decide
+    pol.decide = lambda *a: deployed.append(decide(*a)) or deployed[-1]
+    ep = Episode(dungeon, lambda i: LearnedPlanner(pol), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=8)))
+    teams, prev = [], {}
+
+    def choose(ep, obs, latest):  # what rollout stores
+        alive = sorted(obs)
+        teams.append({"feats": [obs[i].features for i in alive], "neigh": [obs[i].neighbours for i in alive],
+                      "current": [obs[i].current for i in alive], "label": [0] * len(alive),
+                      "msg": [prev.get(i) for i in alive]})
+        prev.update({i: (obs[i].features, obs[i].neighbours, obs[i].current) for i in alive})
+        return {}
+
+    ep.run(choose=choose)
+    with torch.no_grad():
+        logp, _ = team_logp(net, teams, False, None, None)
+    assert len(deployed) == len(logp) > 6
+    ours = np.stack(deployed)
+    fin = np.isfinite(ours)
+    assert np.array_equal(fin, np.isfinite(logp.numpy()))
+    assert np.allclose(ours[fin], logp.numpy()[fin], atol=1e-4)
+    with torch.no_grad():  # and the offsets matter: heard from nowhere, the decisions differ
+        net.msg_pos[2].bias.fill_(0.0)
+        far = team_logp(net, [{**t, "feats": [f * np.array([3, 3, 1, 1, 1], np.float32) for f in t["feats"]]}
+                              for t in teams], False, None, None)[0]
+    assert not np.allclose(far.numpy()[fin], logp.numpy()[fin], atol=1e-3)
+
+
+def test_a_policy_given_message_positions_starts_deciding_as_before(observations):
+    from agent.training.imitation import batch_loss
+
+    torch.manual_seed(0)
+    old = PolicyNet(SMALL).eval()
+    new = PolicyNet(NetConfig(**{**SMALL.to_dict(), "message_positions": True})).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("msg_pos.") for k in missing)
+    g = collate([obs_item(o) for o in observations[:3]])
+    with torch.no_grad():
+        h, mu = old.encode(g)
+        rec, mask, rel = team_messages(mu, torch.zeros(3, dtype=torch.long), pos=torch.randn(3, 2))
+        assert torch.allclose(old.decide(g, h, mu, rec, mask), new.decide(g, h, mu, rec, mask, rel))
+    with pytest.raises(ValueError):
+        new.decide(g, h, mu, rec, mask)  # a policy that reads positions is never run without them

@@ -102,7 +102,7 @@ def main() -> None:
             g = collate(batch)
             t0 = time.perf_counter()
             h, mu = net.encode(g)
-            rec, m = team_messages(mu, torch.arange(64) // 4)
+            rec, m, _ = team_messages(mu, torch.arange(64) // 4)
             loss = -net.decide(g, h, mu, rec, m)[:, 0].mean()
             opt.zero_grad()
             loss.backward()

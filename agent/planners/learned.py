@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from agent.graph import POS_SCALE_M
 from agent.inference import NumpyPolicy
 from agent.planners import DEFAULT_CHECKPOINT, MESSAGE_ABLATIONS, MESSAGE_FORMATS, CheckpointError
 from comms.schema import LEARNED_DIM as MESSAGE_DIM
@@ -140,9 +141,12 @@ class LearnedPlanner:
             self._encode(obs)  # decide without compose (e.g. a caller that drives decide alone)
         _, h, mu = self._cache
         self._last_mu = mu.copy()
-        vecs = np.array([m.vector() for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot],
-                        np.float32).reshape(-1, MESSAGE_DIM)
-        logp = self.net.decide(h, mu, _slots(obs), self._ablate(vecs))
+        heard = [m for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot]
+        vecs = np.array([m.vector() for m in heard], np.float32).reshape(-1, MESSAGE_DIM)
+        # where each vector comes from: the header's position (kept by every ablation), from here
+        rel = (np.array([(m.x, m.y) for m in heard], np.float32).reshape(-1, 2)
+               - obs.xy[obs.current].astype(np.float32)) / np.float32(POS_SCALE_M)
+        logp = self.net.decide(h, mu, _slots(obs), self._ablate(vecs), rel)
         if self.sample:
             p = np.exp(logp - logp.max())
             p /= p.sum()

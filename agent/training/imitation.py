@@ -26,7 +26,8 @@ from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M
 from agent.inference import export_npz
-from agent.networks import NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages
+from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
+                            team_placement)
 
 
 @dataclass
@@ -172,8 +173,11 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     if keep_p is not None and keep_p < 1:
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)
-    rec, mask = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep)
-    logp, f_co = net.decide(g, h, mu, rec, mask, return_context=True)
+    pos, placed = team_placement([s["feats"] for s in teams], dev)  # where each message is heard from
+    if net.msg_pos is not None:
+        keep &= placed[:, None]
+    rec, mask, rel = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep, pos)
+    logp, f_co = net.decide(g, h, mu, rec, mask, rel, return_context=True)
     y = torch.tensor(labels, device=dev)
     if with_context:
         return logp, y, mu, h, f_co
@@ -268,7 +272,7 @@ class ImitationTrainer:
         if cfg.init and not (self.out / "ckpt.pt").exists():
             blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
             missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
-            if unexpected or any(not k.startswith(("intent.", "coverage.")) for k in missing):
+            if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
         self._resume()

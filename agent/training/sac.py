@@ -14,7 +14,7 @@ import copy
 import csv
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent.networks import GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages
+from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
+                            team_placement)
 
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
 
@@ -219,13 +220,19 @@ class SACLearner:
                 m = sent[j] if sent is not None and j < len(sent) else None
                 msgs.append(None if m is None else (m[0], m[1].astype(np.int64), m[2]))
         g = collate(s_items)
-        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team), msgs
+        place = team_placement([[s[0] for s in tr[key_s]] for tr in teams])
+        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team), (msgs, place)
 
-    def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool, msgs: list) -> torch.Tensor:
+    def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool, msgs: tuple) -> torch.Tensor:
+        """``msgs``: what ``_batch`` returns of the messages (their source observations, and where
+        each robot stands)."""
+        sources, (pos, placed) = msgs
         h, mu = self.actor.encode(g)
-        sent, keep = sent_vectors(self.actor, msgs)
-        rec, mask = team_messages(sent.detach() if detach else sent, team, keep)
-        return self.actor.decide(g, h, mu, rec, mask)
+        sent, keep = sent_vectors(self.actor, sources)
+        if self.actor.msg_pos is not None:
+            keep &= placed[:, None]
+        rec, mask, rel = team_messages(sent.detach() if detach else sent, team, keep, pos)
+        return self.actor.decide(g, h, mu, rec, mask, rel)
 
     def _critic_terms(self, teams: list[dict]):
         """Q(s, a) of both critics and the soft Bellman target y (no gradient through y)."""
@@ -299,6 +306,10 @@ def train_sac(cfg: SACConfig) -> None:
     """Rounds of: rollouts on Ray actors with the latest policy -> replay -> SAC updates."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    if cfg.init:  # the actor is the policy it starts from: its architecture, not the defaults
+        net = torch.load(cfg.init, map_location="cpu", weights_only=False).get("net_config")
+        if net:
+            cfg = replace(cfg, net=dict(net))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     learner = SACLearner(cfg)
