@@ -108,4 +108,4 @@ class Episode:
 
     def summary(self) -> dict:
         return summarize(self.core, [r.mean_planning_time_s() for r in self.robots],
-                         planner=getattr(self.robots[0].planner, "name", "?"))
+                         [r.planner_events() for r in self.robots], planner=getattr(self.robots[0].planner, "name", "?"))

@@ -114,7 +114,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                         tl.mark("inbox_rx", step, robot, last)
                     msgs = [m for m in map(_decoded, raw) if m is not None]
                     target = agent.decide(agent.receive(msgs))
-                    out = encode_action(robot, step, target, agent.mean_planning_time_s())
+                    out = encode_action(robot, step, target, agent.mean_planning_time_s(), agent.planner_events())
                     if tl is not None:
                         tl.mark("action_put", step, robot)
                     s.put(Z.key_action(robot), out)

@@ -137,3 +137,8 @@ class RobotAgent:
 
     def mean_planning_time_s(self) -> float:
         return self.planning_time_s / max(self.decisions, 1)
+
+    def planner_events(self) -> dict[str, int]:
+        """The planner's event counts so far (``Planner.events``; none for planners without)."""
+        events = getattr(self.planner, "events", None)
+        return dict(events()) if events is not None else {}

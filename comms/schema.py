@@ -460,20 +460,24 @@ def decode_scan(data: bytes) -> ScanMessage:
         raise MessageError(f"malformed scan message: {exc}") from None
 
 
-def encode_action(robot: int, step: int, node: int, planning_time_s: float = 0.0) -> bytes:
-    """Robot -> world: the chosen waypoint, and the robot's mean planning time so far (for metrics)."""
-    return msgpack.packb([SCHEMA_VERSION, "a", int(robot), int(step), int(node), float(planning_time_s)],
-                         use_bin_type=True)
+def encode_action(robot: int, step: int, node: int, planning_time_s: float = 0.0,
+                  events: dict[str, int] | None = None) -> bytes:
+    """Robot -> world: the chosen waypoint, the robot's mean planning time so far and its planner's
+    event counts so far (e.g. how often the learned planner's loop rules overrode the policy), for
+    metrics."""
+    return msgpack.packb([SCHEMA_VERSION, "a", int(robot), int(step), int(node), float(planning_time_s),
+                          {str(k): int(v) for k, v in (events or {}).items()}], use_bin_type=True)
 
 
-def decode_action(data: bytes) -> tuple[int, int, int, float]:
+def decode_action(data: bytes) -> tuple[int, int, int, float, dict[str, int]]:
     try:
-        ver, tag, robot, step, node, plan = msgpack.unpackb(data, raw=False)
+        ver, tag, robot, step, node, plan, events = msgpack.unpackb(data, raw=False)
     except Exception as exc:
         raise MessageError(f"malformed action: {exc}") from None
-    if ver != SCHEMA_VERSION or tag != "a" or not all(isinstance(x, int) for x in (robot, step, node)):
+    if ver != SCHEMA_VERSION or tag != "a" or not all(isinstance(x, int) for x in (robot, step, node)) \
+            or not isinstance(events, dict) or not all(isinstance(k, str) and isinstance(v, int) for k, v in events.items()):
         raise MessageError("malformed action")
-    return robot, step, node, float(plan)
+    return robot, step, node, float(plan), events
 
 
 def encode_inbox(step: int, messages: list[bytes]) -> bytes:

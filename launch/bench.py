@@ -40,8 +40,9 @@ PAPER = {
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
               "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines",
-              "D_oracle_m", "D_over_oracle"]
+              "rule_overrides", "D_oracle_m", "D_over_oracle"]
 ORACLE_FIELDS = ("D_oracle_m", "D_over_oracle")  # empty in the CSV when the oracle is off
+BLANK_WHEN_MISSING = (*ORACLE_FIELDS, "rule_overrides")  # records made before it was counted: empty, not 0
 
 
 class BenchError(ValueError):
@@ -179,6 +180,8 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
         "T_ms": round(float(np.mean(s["planning_time_s_per_robot"])) * 1e3, 4),
         "sim_time_s": s["sim_time_s"], "wall_s": round(wall, 3),
         "missed_deadlines": int(sum(s["missed_deadlines"])),  # 0 in-process; kept so CSVs of runs line up
+        # how often the planner's rules overrode its policy, all robots (learned: loop rules; others 0)
+        "rule_overrides": int(sum(sum(e.values()) for e in s["planner_events_per_robot"])),
     }
 
 
@@ -275,7 +278,7 @@ def write_outputs(records: list[dict], spec: BenchSpec, out: Path) -> None:
         w = csv.DictWriter(f, CSV_FIELDS)
         w.writeheader()
         for r in records:
-            w.writerow({k: r.get(k, "" if k in ORACLE_FIELDS else 0) for k in CSV_FIELDS})
+            w.writerow({k: r.get(k, "" if k in BLANK_WHEN_MISSING else 0) for k in CSV_FIELDS})
     (out / "table.md").write_text(table_markdown(records, spec))
     plot(records, spec, out)
 

@@ -198,6 +198,10 @@ def print_summary(summary: dict) -> None:
                       "positions spread over most of this map (too many robots for its start area); use fewer robots")
     if any(summary.get("outages") or []):
         console.print(f"outages (lost, then rejoined) per robot: {summary['outages']}")
+    events = summary.get("planner_events_per_robot") or []
+    if any(any(e.values()) for e in events):
+        console.print("planner rule overrides per robot: " + "; ".join(
+            f"{i}: " + ", ".join(f"{k} {v}" for k, v in e.items()) for i, e in enumerate(events)))
     if any(missed):
         console.print(f"[yellow]warning:[/] {sum(missed)} missed deadlines (robots held position): D depends on this "
                       "machine's load; a longer --deadline or fewer robots per core avoids it")

@@ -84,6 +84,7 @@ def test_distributed_equals_in_process(tmp_path, planner, steps):
     assert d["upload_bytes"] == s["upload_bytes"] and d["download_bytes"] == s["download_bytes"]
     assert d["messages"] == s["messages"] and d["messages_per_robot"] == s["messages_per_robot"]
     assert d["explored_rate"] == s["explored_rate"] and d["success"] == s["success"]
+    assert d["planner_events_per_robot"] == s["planner_events_per_robot"]  # the learned loop rules' counts
     assert sum(d["messages"]["dropped"].values()) > 0  # the lossy link really dropped (and both drivers agree)
 
 

@@ -43,14 +43,14 @@ def interval(x: np.ndarray) -> tuple[float, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoints", nargs="+", type=Path, required=True, help="the first is the reference")
-    ap.add_argument("--generate", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=5000)
-    ap.add_argument("--robots", type=int, nargs="+", default=[4, 8])
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", type=Path, default=Path("runs/select"))
-    ap.add_argument("--ablation", action="store_true")
+    ap = argparse.ArgumentParser(description="Compare policies on the same held-out generated maps, paired.")
+    ap.add_argument("--checkpoints", nargs="+", type=Path, required=True, help="policy .pt files; the first is the reference")
+    ap.add_argument("--generate", type=int, default=50, help="number of generated maps (default 50)")
+    ap.add_argument("--seed", type=int, default=5000, help="first map seed (maps seed..seed+generate-1; default 5000)")
+    ap.add_argument("--robots", type=int, nargs="+", default=[4, 8], help="team sizes (default 4 8)")
+    ap.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
+    ap.add_argument("--out", type=Path, default=Path("runs/select"), help="folder for records and tables (reused)")
+    ap.add_argument("--ablation", action="store_true", help="also run each policy with the message vectors zeroed")
     a = ap.parse_args()
     for ck in a.checkpoints:
         if not ck.is_file():
@@ -64,7 +64,7 @@ def main() -> None:
         if a.ablation:
             results[ck][True] = run_bench(ck, a.out / f"{name}_zero", a, True)
     ref = results[a.checkpoints[0]][False]
-    head = "| policy | N | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI |"
+    head = "| policy | N | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI | median paired (m) | shorter on |"
     if a.ablation:
         head += " zero-vector change | 95 % CI |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -77,10 +77,13 @@ def main() -> None:
             ok = np.mean([results[ck][False][k]["success"] == "True" for k in keys])
             lo, hi = interval(d)
             plo, phi = interval(d - d0)
+            # one failed episode (~1000 m) moves a 50-map mean by 20 m: the median paired difference
+            # and the share of maps where this policy is shorter than the reference are not moved by it
+            med, wins = float(np.median(d - d0)), float(np.mean(d < d0 - 1e-6))
             row = {"policy": str(ck), "N": n, "maps": len(keys), "success": ok, "D": d.mean(), "D_lo": lo, "D_hi": hi,
-                   "paired": (d - d0).mean(), "paired_lo": plo, "paired_hi": phi}
+                   "paired": (d - d0).mean(), "paired_lo": plo, "paired_hi": phi, "paired_median": med, "shorter": wins}
             line = (f"| {ck} | {n} | {ok:.0%} | {d.mean():.1f} | {lo:.1f}-{hi:.1f} | {(d - d0).mean():+.1f} | "
-                    f"{plo:+.1f} to {phi:+.1f} |")
+                    f"{plo:+.1f} to {phi:+.1f} | {med:+.1f} | {wins:.0%} |")
             if a.ablation:
                 z = np.array([float(results[ck][True][k]["D_m"]) for k in keys])
                 rel = (z - d) / d.mean() * 100

@@ -123,8 +123,10 @@ def progress(core: WorldStep, missed_deadlines: int = 0) -> dict:
             "dropped": sum(m["dropped"].values()), "missed": missed_deadlines}
 
 
-def summarize(core: WorldStep, planning_time_s_per_robot: list[float], **extra: object) -> dict:
-    """The one run summary: world metrics, traffic per robot, trajectories, the link settings."""
+def summarize(core: WorldStep, planning_time_s_per_robot: list[float], planner_events_per_robot: list[dict],
+              **extra: object) -> dict:
+    """The one run summary: world metrics, traffic per robot, trajectories, the link settings, and
+    what each robot's planner counted (its rules' overrides: ``Planner.events``)."""
     w, ch = core.world, core.channel
     m = w.metrics()
     c = ch.counters
@@ -133,6 +135,7 @@ def summarize(core: WorldStep, planning_time_s_per_robot: list[float], **extra: 
         threshold=w.config.threshold,
         max_steps=w.config.max_steps,
         planning_time_s_per_robot=[round(float(p), 6) for p in planning_time_s_per_robot],
+        planner_events_per_robot=[dict(e) for e in planner_events_per_robot],
         upload_bytes=[k.upload_bytes for k in c],
         download_bytes=[k.download_bytes for k in c],
         messages=ch.summary(),

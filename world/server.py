@@ -70,6 +70,7 @@ class WorldServer:
         self.world, self.channel = self.core.world, self.core.channel
         self.spec = wcfg.lattice_spec
         self.planning = [0.0] * n
+        self.planner_events: list[dict[str, int]] = [{} for _ in range(n)]
         self.missed = [0] * n  # phases (message or action) a live robot missed its deadline in
         self.outages = [0] * n  # times a robot was lost (liveliness lapsed) and came back
         self._scanned_at: dict[int, int] = {}  # robot -> step of the last scan it was sent
@@ -125,7 +126,7 @@ class WorldServer:
             tl.mark("closed")
         if self.viz is not None:
             self.viz.rec.close()
-        summary = summarize(self.core, self.planning, step_loop_s=round(wall, 3), missed_deadlines=self.missed,
+        summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed,
                             outages=self.outages)
         if any(self.missed):
             self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
@@ -272,12 +273,13 @@ class WorldServer:
 
     def _parse_action(self, i: int, data: bytes):
         try:
-            r, step, node, plan = decode_action(data)
+            r, step, node, plan, events = decode_action(data)
         except MessageError:
             return None
         if r != i or step != self.world.step_count:
             return None  # stale (a stalled robot's late answer) or forged
         self.planning[i] = plan
+        self.planner_events[i] = events
         return node
 
     def log_step(self) -> None:

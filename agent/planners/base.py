@@ -55,6 +55,9 @@ class Planner(Protocol):
 
     def compose(self, view: RobotView) -> Payload: ...
 
+    # optional: ``events() -> dict[str, int]``, counts of what the planner did beyond its policy
+    # (the learned planner's loop rules); summaries report them per robot
+
     def decide(self, obs: "Observation", inbox: list[RobotMessage], view: RobotView) -> int:
         """Return the lattice node id of the next waypoint (one of ``obs.action_nodes()``)."""
         ...

@@ -98,6 +98,11 @@ class LearnedPlanner:
         self._recovery: tuple[int, int] | None = None  # (goal lattice node, known cells when it began)
         self.recoveries = 0
 
+    def events(self) -> dict[str, int]:
+        """How often the loop rules overrode the policy (``_break_cycle``, ``_unstall``): a reader
+        of a run's summary can see how much of a learned run the rules steered."""
+        return {"cycles_broken": self.cycles_broken, "recoveries": self.recoveries}
+
     @classmethod
     def prepare_team(cls, planners: list["LearnedPlanner"], observations: list) -> None:
         """In-process teams: one packed encoder pass for every robot's observation of this step
