@@ -28,11 +28,12 @@ K_ACTIONS = N_STENCIL + 1  # an action is a slot of the current node's neighbour
 def team_positions(features: list[np.ndarray]) -> np.ndarray | None:
     """Where the robots of one team step stand, (n, 2) in POS_SCALE_M units relative to the first,
     read back from their observations' features alone (so training data recorded before positions
-    mattered still has them): each robot's occupancy feature marks the nodes its team mates stand
-    on (``observe``), so its set of team positions relative to itself, with itself at 0, is the
-    team's set shifted by its own position; a finite set equals its shift only at one offset,
-    hence that offset is unique. None when no offset fits (observations not of one team at one
-    step, or team mates not all heard)."""
+    mattered still has them): each robot's occupancy feature marks the nodes its team mates were
+    last heard at (``observe``), so, when every robot heard every team mate this step, its set of
+    team positions relative to itself, with itself at 0, is the team's set shifted by its own
+    position; a finite set equals its shift only at one offset, hence that offset is unique. None
+    when no offset fits (observations not of one team at one step, or robots holding different,
+    stale views of where team mates are: messages lost)."""
     def team_set(f: np.ndarray) -> set[tuple[int, int]]:
         mates = np.rint(f[f[:, 4] == 1, :2] * (POS_SCALE_M * 10)).astype(np.int64)  # 0.1 m grid
         return {(int(a), int(b)) for a, b in mates} | {(0, 0)}

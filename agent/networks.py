@@ -182,10 +182,11 @@ class PolicyNet(_GraphStateNet):
                          if c.coverage_head else None)
         # where a message comes from: a sender's vector is computed in its own frame (its graph is
         # relative to itself), so without its position a receiver cannot place what it says (which
-        # part of the map that sender has covered, where it heads). The sender's offset (the header's
-        # position minus the receiver's, / POS_SCALE_M) is embedded and added to the message's key
-        # and value; the last layer starts at zero, so a policy fine-tuned from one without it
-        # starts out deciding exactly as that one.
+        # part of the map that sender has covered, where it heads). The sender's offset (its header's
+        # position, where it stands now, one move on from where it computed the vector, minus the
+        # receiver's, / POS_SCALE_M) is embedded and added to the message's key and value; the last
+        # layer starts at zero, so a policy fine-tuned from one without it starts out deciding
+        # exactly as that one.
         self.msg_pos = (nn.Sequential(nn.Linear(2, c.d), nn.ReLU(), nn.Linear(c.d, c.d))
                         if c.message_positions else None)
         if self.msg_pos is not None:

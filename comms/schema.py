@@ -469,13 +469,21 @@ def encode_action(robot: int, step: int, node: int, planning_time_s: float = 0.0
                           {str(k): int(v) for k, v in (events or {}).items()}], use_bin_type=True)
 
 
+MAX_EVENT_KINDS = 16  # a planner reports a few counters; more is garbage (it goes into the summary)
+
+
 def decode_action(data: bytes) -> tuple[int, int, int, float, dict[str, int]]:
+    """(robot, step, node, planning time, planner events); an action without events (a robot of
+    the version before they were sent) reads as none."""
     try:
-        ver, tag, robot, step, node, plan, events = msgpack.unpackb(data, raw=False)
+        ver, tag, robot, step, node, plan, *rest = msgpack.unpackb(data, raw=False)
     except Exception as exc:
         raise MessageError(f"malformed action: {exc}") from None
-    if ver != SCHEMA_VERSION or tag != "a" or not all(isinstance(x, int) for x in (robot, step, node)) \
-            or not isinstance(events, dict) or not all(isinstance(k, str) and isinstance(v, int) for k, v in events.items()):
+    events = rest[0] if rest else {}
+    if ver != SCHEMA_VERSION or tag != "a" or len(rest) > 1 or not all(isinstance(x, int) for x in (robot, step, node)) \
+            or isinstance(plan, bool) or not isinstance(plan, (int, float)) or not isinstance(events, dict) \
+            or len(events) > MAX_EVENT_KINDS \
+            or not all(isinstance(k, str) and len(k) <= 64 and type(v) is int for k, v in events.items()):
         raise MessageError("malformed action")
     return robot, step, node, float(plan), events
 

@@ -787,6 +787,8 @@ def train(
     if mode == "sac":
         from agent.training.sac import SACConfig, train_sac
 
+        if init is not None and (layers != 6 or message_positions):
+            console.print("note: sac takes the network's architecture from --init; --layers and --message-positions are ignored")
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,

@@ -210,3 +210,18 @@ def test_hostile_bytes_raise_only_message_errors():
             decode_inbox(data)
     ok = decode_message(msgpack.packb(head + ["map_z", zlib.compress(bytes(4)), [2, 2]]))
     assert ok.belief().shape == (2, 2)
+
+
+def test_actions_carry_planner_events_and_refuse_garbage():
+    import msgpack
+
+    from comms.schema import SCHEMA_VERSION, decode_action, encode_action
+
+    assert decode_action(encode_action(2, 5, 17, 0.004, {"cycles_broken": 3})) == (2, 5, 17, 0.004, {"cycles_broken": 3})
+    old = msgpack.packb([SCHEMA_VERSION, "a", 2, 5, 17, 0.004])  # a robot from before events were sent
+    assert decode_action(old) == (2, 5, 17, 0.004, {})
+    head = [SCHEMA_VERSION, "a", 2, 5, 17]
+    for bad in (head + [None, {}], head + [True, {}], head + [0.1, {"k": "v"}], head + [0.1, {"k": 1.5}],
+                head + [0.1, {f"k{j}": 1 for j in range(17)}], head + [0.1, {}, 0], head + [0.1, []]):
+        with pytest.raises(MessageError):
+            decode_action(msgpack.packb(bad))

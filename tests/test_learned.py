@@ -492,8 +492,6 @@ def test_training_hears_each_message_from_where_deployment_does(dungeon):
 
 
 def test_a_policy_given_message_positions_starts_deciding_as_before(observations):
-    from agent.training.imitation import batch_loss
-
     torch.manual_seed(0)
     old = PolicyNet(SMALL).eval()
     new = PolicyNet(NetConfig(**{**SMALL.to_dict(), "message_positions": True})).eval()

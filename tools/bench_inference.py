@@ -70,12 +70,14 @@ def main() -> None:
         n = len(st)
         rec = mu[None].expand(n, -1, -1)
         keep = ~torch.eye(n, dtype=torch.bool)
-        return net.decide(g, h, mu, rec, keep).argmax(-1).tolist()
+        rel = torch.zeros(n, n, 2)  # senders' offsets (timing only: where they stand does not change the cost)
+        return net.decide(g, h, mu, rec, keep, rel).argmax(-1).tolist()
 
     def numpy_step(st):
         out = npol.encode(st)
         mus = np.stack([m for _, m in out])
-        return [int(np.argmax(npol.decide(h, mu, _slots_of(it), np.delete(mus, k, 0))))
+        rel = np.zeros((len(st) - 1, 2), np.float32)
+        return [int(np.argmax(npol.decide(h, mu, _slots_of(it), np.delete(mus, k, 0), rel)))
                 for k, ((h, mu), it) in enumerate(zip(out, st))]
 
     def _slots_of(it):

@@ -148,8 +148,10 @@ class LearnedPlanner:
         self._last_mu = mu.copy()
         heard = [m for m in inbox if m.kind in VECTOR_KINDS and m.sender != self.robot]
         vecs = np.array([m.vector() for m in heard], np.float32).reshape(-1, MESSAGE_DIM)
-        # where each vector comes from: the header's position (kept by every ablation), from here
-        rel = (np.array([(m.x, m.y) for m in heard], np.float32).reshape(-1, 2)
+        # where each vector comes from (kept by every ablation): the header's node, the one the
+        # receiver marks as the sender's (training reads offsets back from those marks), from here;
+        # its (x, y) only for a node outside the lattice (compact formats carry x, y as float16)
+        rel = (np.array([_header_xy(m, view) for m in heard], np.float32).reshape(-1, 2)
                - obs.xy[obs.current].astype(np.float32)) / np.float32(POS_SCALE_M)
         logp = self.net.decide(h, mu, _slots(obs), self._ablate(vecs), rel)
         if self.sample:
@@ -252,6 +254,13 @@ def _first_step_to_nearest_utility(obs) -> int | None:
     """The lattice node one step along the shortest path to the nearest node with utility left."""
     goal = _nearest_utility(obs)
     return None if goal is None else _first_step_towards(obs, goal)
+
+
+def _header_xy(m, view) -> tuple[float, float]:
+    """A message's sender position (metres): its header node's, else its header (x, y)."""
+    if view is not None and 0 <= m.node < len(view.node_xy):
+        return tuple(view.node_xy[m.node])
+    return m.x, m.y
 
 
 def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent.graph import POS_SCALE_M
+from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             team_placement)
@@ -389,7 +389,9 @@ class ImitationTrainer:
         shard.with_suffix(".tmp").replace(shard)   # resumes by collecting this iteration again
         self.data += new
         eps = [r for _, r in results]
-        return {"collect_s": time.time() - t0, "new_team_steps": len(new), "beta": beta,
+        # team steps whose positions do not read back (stale views): trained without messages
+        unplaced = sum(team_positions(s["feats"]) is None for s in new) / max(len(new), 1)
+        return {"collect_s": time.time() - t0, "new_team_steps": len(new), "beta": beta, "unplaced": unplaced,
                 "rollout_success": float(np.mean([e["success"] for e in eps])),
                 "env_steps_per_s": sum(e["steps"] * e["robots"] for e in eps) / max(time.time() - t0, 1e-9),
                 "team_steps_per_s": len(new) / max(time.time() - t0, 1e-9)}
