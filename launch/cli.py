@@ -796,6 +796,17 @@ def train(
         return
     if mode != "imitation":
         raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
+    if init is not None:  # the network to fine-tune must hold the policy (checked now, not after loading data)
+        import torch
+
+        try:
+            given = torch.load(init, map_location="cpu", weights_only=False).get("net_config") or {}
+        except Exception as exc:  # noqa: BLE001 -- any unreadable file
+            raise UsageError(f"--init {init}: not a policy checkpoint ({exc})") from None
+        if given.get("layers", 6) != layers:
+            raise UsageError(f"--init {init} has {given.get('layers')} encoder layers: pass --layers {given.get('layers')}")
+        if given.get("message_positions") and not message_positions:
+            raise UsageError(f"--init {init} reads message positions: pass --message-positions too")
     cfg = ImitationConfig(out=str(out), maps=str(maps) if maps else None, robots=robots, seed=seed, iterations=iterations,
                           episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
                           batches_per_iter=batches_per_iter,

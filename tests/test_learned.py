@@ -504,3 +504,20 @@ def test_a_policy_given_message_positions_starts_deciding_as_before(observations
         assert torch.allclose(old.decide(g, h, mu, rec, mask), new.decide(g, h, mu, rec, mask, rel))
     with pytest.raises(ValueError):
         new.decide(g, h, mu, rec, mask)  # a policy that reads positions is never run without them
+
+
+def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
+    """Checked before any data loads, with a one-line error: a policy that reads message positions
+    fine-tuned without --message-positions (or with other --layers)."""
+    import subprocess
+    import sys
+
+    ck = tmp_path / "p.pt"
+    cfg = NetConfig(layers=1, message_positions=True)
+    torch.save({"policy": PolicyNet(cfg).state_dict(), "net_config": cfg.to_dict()}, ck)
+    for extra, says in (([], "--message-positions"), (["--message-positions"], "--layers 1")):
+        layers = [] if says == "--layers 1" else ["--layers", "1"]
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "train", "--init", str(ck), "--out", str(tmp_path / "o"),
+                            "--workers", "0", *layers, *extra], capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0 and says in r.stderr + r.stdout, r.stderr[-800:]
+        assert "Traceback" not in r.stderr and not (tmp_path / "o" / "data").exists()
