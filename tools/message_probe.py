@@ -1,8 +1,10 @@
 """Probe (not a test): what do a policy's messages carry? On labelled team steps the policy was not
 trained on (e.g. the shard its own rollouts collected next), with the messages as deployed, with
-every vector zeroed, and with every link lost:
+every vector zeroed, with every sender's offset zeroed (a policy that reads message positions), and
+with every link lost:
 
-- expert agreement (does the decision use the messages?),
+- expert agreement and the share of greedy decisions that differ from the deployed ones (does the
+  decision use the messages?),
 - the coverage head's cross-entropy (do the messages tell which nodes team mates have covered?),
   beside the cross-entropy of the base rate (what a head without information reaches).
 
@@ -31,13 +33,17 @@ def load(checkpoint: str) -> PolicyNet:
 @torch.no_grad()
 def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict:
     """mode: 'deployed' (every message heard), 'zero' (vectors zeroed, the null message and
-    positions kept), 'lost' (every link dropped)."""
-    hits = total = 0
+    positions kept), 'here' (vectors kept, every sender's offset zeroed: only for a policy that reads
+    message positions), 'lost' (every link dropped). Also counts how often the greedy decision
+    differs from the deployed one."""
+    hits = total = changed = 0
     cov_sum = cov_n = 0.0
     for k in range(0, len(teams), batch):
         part = teams[k:k + batch]
         logp, y, _, h, f_co = team_logp(net, part, False, 0.0 if mode == "lost" else None, None,
-                                        with_context=True, zero_messages=mode == "zero")
+                                        with_context=True, zero_messages=mode == "zero", zero_offsets=mode == "here")
+        ref = logp if mode == "deployed" else team_logp(net, part, False, None, None)[0]
+        changed += int((logp.argmax(-1) != ref.argmax(-1)).sum())
         hits += int((logp.argmax(-1) == y).sum())
         total += len(y)
         if net.coverage is not None:
@@ -46,7 +52,7 @@ def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict
                 n = len(coverage_targets(part)[2])
                 cov_sum += float(cov) * n
                 cov_n += n
-    out = {"agreement": hits / max(total, 1)}
+    out = {"agreement": hits / max(total, 1), "changed": changed / max(total, 1)}
     if cov_n:
         out["coverage_bce"] = cov_sum / cov_n
     return out
@@ -72,10 +78,12 @@ def main() -> None:
     teams = [t for d in a.data for t in torch.load(d, weights_only=False)][: a.max_teams]
     net = load(a.checkpoint)
     print(f"{len(teams)} team steps; coverage base-rate cross-entropy: {base_rate_bce(teams)}")
-    print("| messages | expert agreement | coverage cross-entropy |\n|---|---|---|")
-    for mode in ("deployed", "zero", "lost"):
+    print("| messages | expert agreement | decisions changed | coverage cross-entropy |\n|---|---|---|---|")
+    modes = ("deployed", "zero", "here", "lost") if net.msg_pos is not None else ("deployed", "zero", "lost")
+    for mode in modes:
         r = probe(net, teams, mode)
-        print(f"| {mode} | {r['agreement']:.4f} | {r.get('coverage_bce', float('nan')):.4f} |", flush=True)
+        print(f"| {mode} | {r['agreement']:.4f} | {r['changed']:.3f} | {r.get('coverage_bce', float('nan')):.4f} |",
+              flush=True)
 
 
 if __name__ == "__main__":

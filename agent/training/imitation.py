@@ -146,13 +146,14 @@ class RolloutWorker:
 # ------------------------------------------------------------------------------ learner
 def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | None,
               rng: np.random.Generator | None, message_format: str = "f32",
-              with_context: bool = False, zero_messages: bool = False):
+              with_context: bool = False, zero_messages: bool = False, zero_offsets: bool = False):
     """Log-probabilities of every robot of a batch of team steps, each robot hearing its team
     mates' messages recomputed from the observations they were computed from in deployment (each
     sender's previous decision; each link kept with probability ``keep_p``; None = all kept, 0 =
     all lost), and the expert labels. Gradients flow through the messages into the senders; with a
     quantised ``message_format`` receivers hear the decoded vectors (straight-through gradient);
-    ``zero_messages`` hears every vector as zeros (the message ablation). ``with_context`` also
+    ``zero_messages`` hears every vector as zeros (the message ablation), ``zero_offsets`` every
+    sender as if it stood where the receiver does (a probe of what positions carry). ``with_context`` also
     returns what the auxiliary losses read: the messages sent, the node states and team contexts."""
     items, team_ids, labels, sources = [], [], [], []
     for t, s in enumerate(teams):
@@ -174,6 +175,8 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)
     pos, placed = team_placement([s["feats"] for s in teams], dev)  # where each message is heard from
+    if zero_offsets:
+        pos = torch.zeros_like(pos)
     if net.msg_pos is not None:
         keep &= placed[:, None]
     rec, mask, rel = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep, pos)
