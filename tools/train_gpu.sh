@@ -32,5 +32,5 @@ fi
 echo "device $DEV, $WORKERS rollout workers on $CORES cores, output $OUT" >&2
 # 10-minute budget on 16 cores + one GPU: 3 DAgger iterations of 240 mixed-size episodes each
 exec timeout 580 bwexplore train --out "$OUT" --device "$DEV" --workers "$WORKERS" "${INIT[@]}" "${MAPS[@]}" \
-  --robots 3 --robots-max 8 --intent-weight 0.5 --iterations 3 --episodes 240 --betas 0.5,0.3,0.2 \
+  --robots 3 --robots-max 8 --intent-weight 0.5 --message-positions --iterations 3 --episodes 240 --betas 0.5,0.3,0.2 \
   --epochs 2 --batch-teams 64 --batches-per-iter 400
