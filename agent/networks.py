@@ -281,18 +281,22 @@ def sent_vectors(net: "PolicyNet", sources: list[tuple | None], device=None) -> 
     return sent, has[None, :].expand(b, b).clone()
 
 
-def team_placement(teams: list[list[np.ndarray]], device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """For training batches of team steps (each a list of its robots' observation features): every
-    robot's position (B, 2), as ``team_messages`` takes it, read back from the features
-    (``agent.graph.team_positions``), and (B,) whether its team's positions read back (where they do
-    not, its robots should hear nothing rather than a wrong offset: AND it into ``keep``'s rows)."""
+def where_heard(net: "PolicyNet", teams: list[list[np.ndarray]], keep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """For training batches of team steps (each a list of its robots' observation features), what
+    ``team_messages`` needs of where messages come from: for a policy that reads message positions,
+    every robot's position (B, 2), read back from the features (``agent.graph.team_positions``),
+    and ``keep`` with the rows of robots whose team's positions do not read back cleared (they hear
+    nothing rather than a wrong offset); for any other policy ``keep`` as it is and None (nothing
+    read back: no work)."""
+    if net.msg_pos is None:
+        return keep, None
     pos, placed = [], []
     for feats in teams:
         p = team_positions(feats)
         placed += [p is not None] * len(feats)
         pos.append(p if p is not None else np.zeros((len(feats), 2), np.float32))
-    return (torch.from_numpy(np.concatenate(pos)).to(device) if pos else torch.zeros(0, 2, device=device),
-            torch.tensor(placed, dtype=torch.bool, device=device))
+    placed_t = torch.tensor(placed, dtype=torch.bool, device=keep.device)
+    return keep & placed_t[:, None], torch.from_numpy(np.concatenate(pos)).to(keep.device)
 
 
 def team_messages(mu: torch.Tensor, team: torch.Tensor, keep: torch.Tensor | None = None,

@@ -30,31 +30,48 @@ def load(checkpoint: str) -> PolicyNet:
     return net.eval()
 
 
+MODES = {  # team_logp's arguments per probe mode
+    "deployed": {},  # every message heard
+    "zero": {"zero_messages": True},  # vectors zeroed, the null message and positions kept
+    "here": {"zero_offsets": True},  # vectors kept, every sender's offset zeroed (a position-reading policy)
+    "lost": {"keep_p": 0.0},  # every link dropped
+}
+
+
 @torch.no_grad()
-def probe(net: PolicyNet, teams: list[dict], mode: str, batch: int = 16) -> dict:
-    """mode: 'deployed' (every message heard), 'zero' (vectors zeroed, the null message and
-    positions kept), 'here' (vectors kept, every sender's offset zeroed: only for a policy that reads
-    message positions), 'lost' (every link dropped). Also counts how often the greedy decision
-    differs from the deployed one."""
-    hits = total = changed = 0
-    cov_sum = cov_n = 0.0
+def probe(net: PolicyNet, teams: list[dict], modes: tuple[str, ...], batch: int = 16) -> dict[str, dict]:
+    """Per mode (``MODES``): expert agreement, the share of greedy decisions that differ from the
+    deployed ones (each batch's deployed pass computed once and shared), and the coverage head's
+    cross-entropy where it has one."""
+    acc = {m: {"hits": 0, "changed": 0, "cov_sum": 0.0, "cov_n": 0} for m in modes}
+    total = 0
     for k in range(0, len(teams), batch):
         part = teams[k:k + batch]
-        logp, y, _, h, f_co = team_logp(net, part, False, 0.0 if mode == "lost" else None, None,
-                                        with_context=True, zero_messages=mode == "zero", zero_offsets=mode == "here")
-        ref = logp if mode == "deployed" else team_logp(net, part, False, None, None)[0]
-        changed += int((logp.argmax(-1) != ref.argmax(-1)).sum())
-        hits += int((logp.argmax(-1) == y).sum())
+        deployed = None
+        for mode in ("deployed", *(m for m in modes if m != "deployed")):
+            args = MODES[mode]
+            logp, y, _, h, f_co = team_logp(net, part, False, args.get("keep_p"), None, with_context=True,
+                                            zero_messages=args.get("zero_messages", False),
+                                            zero_offsets=args.get("zero_offsets", False))
+            choice = logp.argmax(-1)
+            deployed = choice if mode == "deployed" else deployed
+            if mode not in acc:
+                continue
+            a = acc[mode]
+            a["changed"] += int((choice != deployed).sum())
+            a["hits"] += int((choice == y).sum())
+            if net.coverage is not None:
+                cov = coverage_loss(net, part, h, f_co)
+                if cov is not None:  # a mean over nodes: each batch weighs by its scored nodes
+                    n = len(coverage_targets(part)[2])
+                    a["cov_sum"] += float(cov) * n
+                    a["cov_n"] += n
         total += len(y)
-        if net.coverage is not None:
-            cov = coverage_loss(net, part, h, f_co)
-            if cov is not None:  # a mean over nodes: each batch weighs by its scored nodes
-                n = len(coverage_targets(part)[2])
-                cov_sum += float(cov) * n
-                cov_n += n
-    out = {"agreement": hits / max(total, 1), "changed": changed / max(total, 1)}
-    if cov_n:
-        out["coverage_bce"] = cov_sum / cov_n
+    out = {}
+    for mode, a in acc.items():
+        out[mode] = {"agreement": a["hits"] / max(total, 1), "changed": a["changed"] / max(total, 1)}
+        if a["cov_n"]:
+            out[mode]["coverage_bce"] = a["cov_sum"] / a["cov_n"]
     return out
 
 
@@ -80,8 +97,7 @@ def main() -> None:
     print(f"{len(teams)} team steps; coverage base-rate cross-entropy: {base_rate_bce(teams)}")
     print("| messages | expert agreement | decisions changed | coverage cross-entropy |\n|---|---|---|---|")
     modes = ("deployed", "zero", "here", "lost") if net.msg_pos is not None else ("deployed", "zero", "lost")
-    for mode in modes:
-        r = probe(net, teams, mode)
+    for mode, r in probe(net, teams, modes).items():
         print(f"| {mode} | {r['agreement']:.4f} | {r['changed']:.3f} | {r.get('coverage_bce', float('nan')):.4f} |",
               flush=True)
 

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
-                            team_placement)
+                            where_heard)
 
 
 @dataclass
@@ -174,11 +174,9 @@ def team_logp(net: PolicyNet, teams: list[dict], detach: bool, keep_p: float | N
     if keep_p is not None and keep_p < 1:
         drop = torch.from_numpy(rng.random((b, b)) < keep_p) if keep_p > 0 else torch.zeros(b, b, dtype=torch.bool)
         keep &= drop.to(dev)
-    pos, placed = team_placement([s["feats"] for s in teams], dev)  # where each message is heard from
-    if zero_offsets:
+    keep, pos = where_heard(net, [s["feats"] for s in teams], keep)
+    if zero_offsets and pos is not None:
         pos = torch.zeros_like(pos)
-    if net.msg_pos is not None:
-        keep &= placed[:, None]
     rec, mask, rel = team_messages(sent.detach() if detach else sent, torch.tensor(team_ids, device=dev), keep, pos)
     logp, f_co = net.decide(g, h, mu, rec, mask, rel, return_context=True)
     y = torch.tensor(labels, device=dev)

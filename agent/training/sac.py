@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
-                            team_placement)
+                            where_heard)
 
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
 
@@ -220,17 +220,16 @@ class SACLearner:
                 m = sent[j] if sent is not None and j < len(sent) else None
                 msgs.append(None if m is None else (m[0], m[1].astype(np.int64), m[2]))
         g = collate(s_items)
-        place = team_placement([[s[0] for s in tr[key_s]] for tr in teams])
-        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team), (msgs, place)
+        feats = [[s[0] for s in tr[key_s]] for tr in teams]  # where each robot stands, read back if needed
+        return g, collate_truth(t_items, g.slots.shape[1]), torch.tensor(team), (msgs, feats)
 
     def _policy(self, g: GraphBatch, team: torch.Tensor, detach: bool, msgs: tuple) -> torch.Tensor:
-        """``msgs``: what ``_batch`` returns of the messages (their source observations, and where
-        each robot stands)."""
-        sources, (pos, placed) = msgs
+        """``msgs``: what ``_batch`` returns of the messages (their source observations, and each
+        team's observation features, where positions are read back from)."""
+        sources, feats = msgs
         h, mu = self.actor.encode(g)
         sent, keep = sent_vectors(self.actor, sources)
-        if self.actor.msg_pos is not None:
-            keep &= placed[:, None]
+        keep, pos = where_heard(self.actor, feats, keep)
         rec, mask, rel = team_messages(sent.detach() if detach else sent, team, keep, pos)
         return self.actor.decide(g, h, mu, rec, mask, rel)
 
