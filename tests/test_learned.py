@@ -311,15 +311,22 @@ def test_imitation_resume_counts_only_finished_iterations(tmp_path):
     assert again.iteration == 1 and again.data == [{"k": 0}]
 
 
+def _four_node_observation(step: int):
+    """Compact nodes 0..3 = lattice 10..13: B (1) and C (2) 8 m from the robot at A (0), D (3)
+    behind C the only node with utility."""
+    from agent.graph import Observation
+
+    xy = np.array([[0.0, 0.0], [-8.0, 0.0], [8.0, 0.0], [16.0, 0.0]])
+    neigh = np.array([[0, 1, 2], [1, 0, -1], [2, 0, 3], [3, 2, -1]])
+    return Observation(0, step, np.array([10, 11, 12, 13]), xy, np.zeros((4, 5), np.float32), neigh, 0,
+                       np.array([0, 0, 0, 5]), np.array([0.0, 8.0, 8.0, 16.0]), np.array([-9999, 0, 0, 2]))
+
+
 def test_a_two_node_cycle_is_broken_towards_the_nearest_utility():
     """A, B, A, then B again: the second swing goes one step towards the nearest node with utility
     instead; a swing that is not the second (steps not consecutive) is left alone."""
-    from types import SimpleNamespace
-
     # compact nodes 0..3 = lattice 10..13; from A (0): B (1) and C (2) 8 m away, D (3) behind C has utility
-    obs = SimpleNamespace(node_ids=np.array([10, 11, 12, 13]), current=0, n_real=4, step=2,
-                          utility=np.array([0, 0, 0, 5]), dist_m=np.array([0.0, 8.0, 8.0, 16.0]),
-                          pred=np.array([-9999, 0, 0, 2]))
+    obs = _four_node_observation(step=2)
     p = LearnedPlanner.__new__(LearnedPlanner)
     p.cycles_broken = 0
     hist = [(0, 10, 0), (1, 11, 0)]  # (step, lattice node, known cells) of its last decisions
@@ -407,9 +414,7 @@ def test_a_longer_loop_without_new_cells_is_left_for_the_nearest_utility():
     from types import SimpleNamespace
 
     # compact nodes 0..3 = lattice 10..13; the robot at 0, nearest utility at 3 via 2
-    obs = SimpleNamespace(node_ids=np.array([10, 11, 12, 13]), current=0, n_real=4, step=6,
-                          utility=np.array([0, 0, 0, 5]), dist_m=np.array([0.0, 8.0, 8.0, 16.0]),
-                          pred=np.array([-9999, 0, 0, 2]))
+    obs = _four_node_observation(step=6)
     view = SimpleNamespace(belief=np.zeros((4, 4), np.int8))  # every cell known: 16, unchanging
     def planner(history):  # the loop rule alone (the two-node rule would take this A, B swing first)
         p = LearnedPlanner.__new__(LearnedPlanner)

@@ -242,12 +242,7 @@ def _first_step_towards(obs, goal: int) -> int | None:
     hit = np.flatnonzero(obs.node_ids[:obs.n_real] == goal)
     if len(hit) == 0 or int(hit[0]) == obs.current or obs.utility[hit[0]] <= 0 or not np.isfinite(obs.dist_m[hit[0]]):
         return None
-    j = int(hit[0])
-    while int(obs.pred[j]) != obs.current:
-        j = int(obs.pred[j])
-        if j < 0:
-            return None
-    return int(obs.node_ids[j])
+    return int(obs.node_ids[obs.path_to(int(hit[0]))[1]])  # the path's first node after here
 
 
 def _first_step_to_nearest_utility(obs) -> int | None:
