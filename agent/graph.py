@@ -49,7 +49,51 @@ def team_positions(features: list[np.ndarray]) -> np.ndarray | None:
 
 
 @nb.njit(cache=True, nogil=True)
-def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out):
+def _sight_unblocked(grid, r0, c0, r1, c1) -> bool:
+    """True when no cell on the Bresenham line r0,c0 -> r1,c1 is known occupied (unknown cells
+    let the line through: what a team mate there could see, as far as this belief can tell)."""
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    err = dc - dr
+    r, c = r0, c0
+    while True:
+        if grid[r, c] == 1:
+            return False
+        if r == r1 and c == c1:
+            return True
+        e2 = 2 * err
+        if e2 > -dr:
+            err -= dr
+            c += sc
+        if e2 < dc:
+            err += dc
+            r += sr
+
+
+@nb.njit(cache=True, nogil=True)
+def _mark_seen_kernel(belief, frontier, seen, r0, c0, radius) -> int:
+    """Mark the cells a team mate standing at cell (r0, c0) would have seen within ``radius``
+    cells, as far as this robot's belief can tell (known walls block, unknown cells do not).
+    Returns how many of them were frontier cells not marked before (0: no utility changes)."""
+    h, w = belief.shape
+    rad = int(radius)
+    r2max = radius * radius
+    newly = 0
+    for r in range(max(r0 - rad, 0), min(r0 + rad + 1, h)):
+        dr = r - r0
+        for c in range(max(c0 - rad, 0), min(c0 + rad + 1, w)):
+            dc = c - c0
+            if not seen[r, c] and dr * dr + dc * dc <= r2max and _sight_unblocked(belief, r0, c0, r, c):
+                seen[r, c] = True
+                if frontier[r, c]:
+                    newly += 1
+    return newly
+
+
+@nb.njit(cache=True, nogil=True)
+def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out, seen, out_raw):
     h, w = belief.shape
     rad = int(radius)
     r2max = radius * radius
@@ -60,14 +104,18 @@ def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out)
             continue
         r0, c0 = node_cells[i, 0], node_cells[i, 1]
         count = 0
+        raw = 0
         for r in range(max(r0 - rad, 0), min(r0 + rad + 1, h)):
             dr = r - r0
             for c in range(max(c0 - rad, 0), min(c0 + rad + 1, w)):
                 if frontier[r, c]:
                     dc = c - c0
                     if dr * dr + dc * dc <= r2max and segment_free(belief, r0, c0, r, c):
-                        count += 1
+                        raw += 1
+                        if not seen[r, c]:
+                            count += 1
         out[i] = count if count > 1 else 0  # tiny utilities (<= 1) count as 0
+        out_raw[i] = raw if raw > 1 else 0
 
 
 @dataclass(frozen=True)
@@ -223,8 +271,10 @@ class InformativeGraph:
         n = lattice.n_nodes
         self.node_free = np.zeros(n, bool)
         self.edges = np.zeros((n, N_STENCIL), bool)
-        self.utility = np.zeros(n, np.int64)
+        self.utility = np.zeros(n, np.int64)  # frontier cells no team mate has presumably seen
+        self.utility_raw = self.utility  # all frontier cells (a separate array once team mates are heard)
         self.frontier = np.zeros(lattice.shape, bool)
+        self.team_seen = np.zeros(lattice.shape, bool)  # cells a team mate presumably saw (``presume_seen``)
         self.radius_cells = utility_radius_m / lattice.cell_size
         self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
         self.version = 0  # bumped on every change, so cached structures know they are stale
@@ -237,7 +287,7 @@ class InformativeGraph:
         """A graph over given node/edge/utility arrays (e.g. the ground-truth graph), so the critic's
         observation is built by the very same code as the robots'."""
         g = cls(lattice, utility_radius_m)
-        g.node_free, g.edges, g.utility = node_free, edges, utility
+        g.node_free, g.edges, g.utility, g.utility_raw = node_free, edges, utility, utility
         return g
 
     # ---------------------------------------------------------------- updates
@@ -263,7 +313,7 @@ class InformativeGraph:
         self.node_free[near_edges] = belief[self.node_cells[near_edges, 0], self.node_cells[near_edges, 1]] == 0
         update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges, near_edges)
         near_util = self._nodes_near(bbox, self.radius_cells + 1)
-        _utility_kernel(belief, self.frontier, self.node_cells, self.node_free, near_util, self.radius_cells, self.utility)
+        self._utilities(belief, near_util)
         if timings is not None:
             timings["frontier"] = t1 - t0
             timings["graph"] = time.perf_counter() - t1
@@ -274,10 +324,32 @@ class InformativeGraph:
         self.frontier = frontier_mask(belief)
         self.node_free = belief[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
         update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges)
-        _utility_kernel(
-            belief, self.frontier, self.node_cells, self.node_free,
-            np.arange(self.lattice.n_nodes, dtype=np.int64), self.radius_cells, self.utility,
-        )
+        self._utilities(belief, np.arange(self.lattice.n_nodes, dtype=np.int64))
+
+    def _utilities(self, belief: np.ndarray, nodes: np.ndarray) -> None:
+        _utility_kernel(belief, self.frontier, self.node_cells, self.node_free, nodes, self.radius_cells,
+                        self.utility, self.team_seen, self.utility_raw)
+
+    def presume_seen(self, belief: np.ndarray, nodes) -> None:
+        """Team mates stood on these lattice ``nodes``: the cells they would have seen from there
+        (within the utility radius, through whatever this belief does not know to be a wall) stop
+        counting towards utility. Robots that do not share maps still hear where their team mates
+        are; without this, every frontier a team mate has already explored keeps pulling this robot
+        there (seen on held-out maps: teams of 4 wandering 10-36 steps through each other's
+        explored rooms while the team's coverage stood still). A guess can be wrong (a wall this
+        robot has not seen), so ``observe`` falls back to every frontier cell when no presumably
+        unseen one is left in its component."""
+        if self.utility_raw is self.utility:
+            self.utility_raw = self.utility.copy()
+        rad = int(np.ceil(self.radius_cells))
+        boxes = []
+        for node in nodes:
+            r0, c0 = (int(v) for v in self.node_cells[node])
+            if _mark_seen_kernel(belief, self.frontier, self.team_seen, r0, c0, self.radius_cells):
+                boxes.append((r0 - rad, c0 - rad, r0 + rad + 1, c0 + rad + 1))
+        if boxes:  # utilities change only within the utility radius of newly marked frontier cells
+            near = np.unique(np.concatenate([self._nodes_near(b, self.radius_cells + 1) for b in boxes]))
+            self._utilities(belief, near)
 
     # ---------------------------------------------------------------- observation
     def structure(self, current_node: int) -> GraphStructure:
@@ -336,6 +408,10 @@ class InformativeGraph:
         util[:n_real] = self.utility[ids]
         if visited is not None:
             util[:n_real][visited[ids]] = 0
+        if not util.any() and self.utility_raw is not self.utility:  # only presumed-seen frontiers left
+            util[:n_real] = self.utility_raw[ids]
+            if visited is not None:
+                util[:n_real][visited[ids]] = 0
         dist = np.concatenate([st.dist_m, np.full(len(extra), np.inf)]) if extra else st.dist_m
         pred = np.concatenate([st.pred, np.full(len(extra), -9999)]) if extra else st.pred
         guide = self._guidepost(dist, pred, util, cur, guidepost_targets)

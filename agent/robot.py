@@ -3,7 +3,9 @@
 The in-process episode and the distributed robot process both drive this class, in one order:
 ``sense`` (pose + scan) -> ``compose`` (from what it knows before this step's messages) ->
 ``receive`` (what the channel delivered) -> ``decide``. The step's one observation is built at
-the decision, after receiving (fresh team positions, shared maps), and kept for the step. The
+the decision, after receiving (fresh team positions, shared maps), and kept for the step. A robot
+that does not share maps counts, in its utilities, only frontiers no team mate has presumably seen
+from where it was heard (``InformativeGraph.presume_seen``). The
 learned planner's message is the state vector of its last decision, so one encoder pass per step
 serves the decision and the next message, and training recomputes a message from exactly the
 stored observation it came from. A robot sees only its own scans and its inbox.
@@ -40,6 +42,9 @@ class RobotAgent:
         self.graph = InformativeGraph(lattice, spec.utility_radius_m)
         self.node_xy = lattice.node_xy()
         self.visited = np.zeros(lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
+        # a robot that never receives maps presumes team mates saw what lies around where they were
+        # heard (``InformativeGraph.presume_seen``); one that merges their maps knows it instead
+        self.presumes_team_sight = not planner.shares_map
         self.belief_changed = True  # did the last scan add anything (visualisation logs only changes)
         self.obs: Observation | None = None  # this step's observation (None until compose)
         self.decided_obs: Observation | None = None  # the observation of the last decision (what a recording shows)
@@ -101,10 +106,15 @@ class RobotAgent:
                 continue
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
+        fresh = []  # nodes no robot was heard on before
         for s, m in latest.items():
             if 0 <= m.node < self.lattice.n_nodes:
                 self.others[s] = m.node
+                if not self.visited[m.node]:
+                    fresh.append(m.node)
                 self.visited[m.node] = True
+        if fresh and self.presumes_team_sight:
+            self.graph.presume_seen(self.belief.grid, fresh)
         # every shared map in the inbox, not only each sender's newest: under queueing an older map
         # (or map delta) can arrive with a newer one, and merging only adds knowledge (order-free)
         for m in inbox:

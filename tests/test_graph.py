@@ -146,3 +146,90 @@ def test_observation_structure(explored):
     # the cached graph part is reused for a new overlay and gives the same observation
     again = g.observe(0, 3, node, {1: far_node, 0: node})
     assert again.structure is obs.structure and np.array_equal(again.features, obs.features)
+
+
+def sight_unblocked(grid, r0, c0, r1, c1):
+    """Reference: no known wall on the Bresenham line traced from (r0, c0)."""
+    dr, dc = abs(r1 - r0), abs(c1 - c0)
+    sr, sc = (1 if r1 > r0 else -1), (1 if c1 > c0 else -1)
+    err, r, c = dc - dr, r0, c0
+    while True:
+        if grid[r, c] == 1:
+            return False
+        if (r, c) == (r1, c1):
+            return True
+        e2 = 2 * err
+        if e2 > -dr:
+            err -= dr
+            c += sc
+        if e2 < dc:
+            err += dc
+            r += sr
+
+
+def _fresh_graph(lat, belief):
+    g = InformativeGraph(lat, 16.0)
+    g.rebuild(belief.grid)
+    return g
+
+
+def test_presumed_seen_frontiers_leave_utility_against_reference(explored):
+    """A team mate heard on a node: cells within the utility radius that no known wall hides from
+    it are presumed seen, and frontier cells among them stop counting (the raw count stays)."""
+    _, lat, belief, g0, _ = explored
+    g = _fresh_graph(lat, belief)
+    cells = lat.node_cells()
+    mate = int(np.argmax(np.where(g.node_free, g.utility, -1)))  # where a team mate would see the most
+    before = g.utility.copy()
+    g.presume_seen(belief.grid, [mate])
+    R = 16.0 / lat.cell_size
+    r0, c0 = cells[mate]
+    h, w = belief.grid.shape
+    seen = np.zeros_like(g.team_seen)
+    for r in range(max(int(r0 - R), 0), min(int(r0 + R) + 1, h)):
+        for c in range(max(int(c0 - R), 0), min(int(c0 + R) + 1, w)):
+            if (r - r0) ** 2 + (c - c0) ** 2 <= R * R and sight_unblocked(belief.grid, r0, c0, r, c):
+                seen[r, c] = True
+    assert np.array_equal(g.team_seen, seen)
+    in_range = sum(1 for r in range(h) for c in range(w) if (r - r0) ** 2 + (c - c0) ** 2 <= R * R)
+    assert 0 < seen.sum() < in_range  # known walls hide some cells in range
+    fr = np.argwhere(g.frontier & ~seen)
+    changed = 0
+    for i in np.flatnonzero(g.node_free):
+        r1, c1 = cells[i]
+        if (r1 - r0) ** 2 + (c1 - c0) ** 2 > (2 * R + 2) ** 2:
+            continue
+        cnt = sum(1 for (r, c) in fr if (r - r1) ** 2 + (c - c1) ** 2 <= R * R and bresenham_free(belief.grid, r1, c1, r, c))
+        assert g.utility[i] == (cnt if cnt > 1 else 0)
+        changed += g.utility[i] != before[i]
+    assert changed > 0 and g.utility[mate] < before[mate]
+    assert np.array_equal(g.utility_raw, before) and np.array_equal(g0.utility, before)
+
+
+def test_presumed_seen_survives_incremental_updates(explored):
+    """Marks stay: a later belief change updates utilities as a full rebuild with the marks does."""
+    dungeon, lat, belief0, _, node = explored
+    belief = Belief(belief0.grid.copy())
+    g = _fresh_graph(lat, belief)
+    obs = g.observe(0, 0, node)
+    g.presume_seen(belief.grid, [int(np.argmax(np.where(g.node_free, g.utility, -1)))])
+    far = int(obs.node_ids[obs.action_nodes()[-1]])
+    g.update(belief.grid, belief.apply(RangeSensor().scan(dungeon.occupied, tuple(lat.node_cells()[far]))))
+    full = InformativeGraph(lat, 16.0)
+    full.team_seen = g.team_seen.copy()
+    full.utility_raw = full.utility.copy()
+    full.rebuild(belief.grid)
+    assert np.array_equal(full.utility, g.utility) and np.array_equal(full.utility_raw, g.utility_raw)
+    assert (g.utility != g.utility_raw).any()
+
+
+def test_observation_falls_back_to_all_frontiers_when_all_are_presumed_seen(explored):
+    """A guess can be wrong: with every frontier presumed seen the observation counts them all
+    (else a team would stop short of its coverage goal)."""
+    _, lat, belief, _, node = explored
+    g = _fresh_graph(lat, belief)
+    g.presume_seen(belief.grid, np.flatnonzero(g.node_free))
+    assert not g.utility.any() and g.utility_raw.any()
+    obs = g.observe(0, 0, node)
+    assert np.array_equal(obs.utility[:obs.n_real], g.utility_raw[obs.node_ids[:obs.n_real]])
+    assert obs.utility.any()
