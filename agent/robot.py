@@ -114,7 +114,10 @@ class RobotAgent:
                     fresh.append(m.node)
                 self.visited[m.node] = True
         if fresh and self.presumes_team_sight:
+            t0 = time.perf_counter()
             self.graph.presume_seen(self.belief.grid, fresh)
+            if self.timings is not None:
+                self._time("presumed seen", time.perf_counter() - t0)
         # every shared map in the inbox, not only each sender's newest: under queueing an older map
         # (or map delta) can arrive with a newer one, and merging only adds knowledge (order-free)
         for m in inbox:

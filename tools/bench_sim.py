@@ -4,7 +4,8 @@
 
 1. Phases, for N = 4 and 8 robots driven by the greedy planner through ``Episode.step`` (the one
    step loop): one scan + belief update, the frontier update, the graph update (nodes, edges,
-   utilities; steps where the belief grew), building the observation, and the whole team step.
+   utilities; steps where the belief grew), marking what team mates presumably saw (receive; steps
+   where a team mate was heard on a new node), building the observation, and the whole team step.
 2. Whole in-process episodes per planner (wall seconds, median of ``--repeats``, after a warm-up),
    using only ``Episode(gmap, factory, EpisodeConfig(...)).run()``, so the same script times an
    older checkout too: ``PYTHONPATH=/path/to/old python tools/bench_sim.py --only-episodes``.
