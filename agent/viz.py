@@ -1,4 +1,5 @@
-"""Rerun logging of one robot's view: belief, frontiers, graph (nodes coloured by utility,
+"""Rerun logging of one robot's view: belief, frontiers (grey: those it presumes team mates saw,
+which count for no utility), graph (nodes coloured by utility,
 guidepost nodes enlarged, edges: the graph the robot last decided on), and its goal (a hollow
 square of the robot's colour, shown in the world view too) for planners that keep one (an int
 ``goal`` attribute: a lattice node id, -1 for none). Entity paths ``robots/{i}/...`` on the ``step`` timeline.
@@ -41,6 +42,10 @@ def log_robot_frame(rec: Recorder, f: dict) -> None:
         fr = np.argwhere(f["frontier"])
         rec.row(f"{base}/frontiers", rr.Points2D, positions=fr[:, ::-1] + 0.5,
                 constant=lambda: rr.Points2D.from_fields(colors=[(255, 40, 40)], radii=[0.5]))
+        if "frontier_presumed_seen" in f:  # grey: frontiers team mates presumably saw (no utility)
+            fr = np.argwhere(f["frontier_presumed_seen"])
+            rec.row(f"{base}/frontiers_presumed_seen", rr.Points2D, positions=fr[:, ::-1] + 0.5,
+                    constant=lambda: rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=[0.5]))
         a, b = f["edges"]
         rec.row(f"{base}/graph/edges", rr.LineStrips2D, strips=segments(pts[a], pts[b]),
                 constant=lambda: rr.LineStrips2D.from_fields(colors=[(120, 160, 255)], radii=[0.15]))

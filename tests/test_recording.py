@@ -49,12 +49,15 @@ def test_sim_recording_verifies_and_has_one_row_per_step(sim_recording):
     found = entities(t)
     for e in WORLD + ["/channel/links", "/channel/bytes", "/channel/drops", "/settings",
                       "/robots/0/belief", "/robots/1/graph/nodes", "/robots/1/graph/edges", "/robots/0/frontiers",
+                      "/robots/1/frontiers_presumed_seen",
                       "/channel/bytes/upload", "/channel/bytes/download", "/channel/drops/loss"]:  # the viewer's panels
         assert e in found, e
     assert "/world/explored:SegmentationImage:buffer" in t.column_names  # the mask that dims the unexplored
     for e in ("/world/robots:Points2D:positions", "/world/explored_rate:Scalars:scalars",
               "/robots/0/graph/nodes:Points2D:positions", "/channel/bytes:Scalars:scalars"):
         assert all(v is not None for v in t.column(e).to_pylist()), e  # one entry per step
+    presumed = [p for p in t.column("/robots/1/frontiers_presumed_seen:Points2D:positions").to_pylist() if p]
+    assert presumed  # greedy robots do not share maps: some frontier is presumed seen by the team mate
     beliefs = [b is not None for b in t.column("/robots/0/belief:Image:buffer").to_pylist()]
     assert beliefs[0] and sum(beliefs) >= 3  # logged whenever a scan added to it
     labels = [l for row in t.column("/channel/links:LineStrips2D:labels").to_pylist() if row for l in row]
