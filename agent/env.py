@@ -3,7 +3,8 @@
 Each agent ``robot_i`` observes its informative graph padded to a fixed node count (lattice nodes
 plus one temporary node per other robot) and acts by picking an index into its current node's
 neighbour list (0 = stay). Robots broadcast position-only messages through the channel model, so
-other robots appear in observations exactly as far as the radio lets them. Rewards are the
+other robots appear in observations exactly as far as the radio lets them, and so do the frontiers
+a robot presumes they saw (``InformativeGraph.presume_seen``: no utility). Rewards are the
 paper's (``agent.reward``) with the privileged r_o term computed on the true map.
 """
 

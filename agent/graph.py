@@ -101,6 +101,7 @@ def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out,
         i = nodes[t]
         if not node_free[i]:
             out[i] = 0
+            out_raw[i] = 0
             continue
         r0, c0 = node_cells[i, 0], node_cells[i, 1]
         count = 0
@@ -275,6 +276,7 @@ class InformativeGraph:
         self.utility_raw = self.utility  # all frontier cells (a separate array once team mates are heard)
         self.frontier = np.zeros(lattice.shape, bool)
         self.team_seen = np.zeros(lattice.shape, bool)  # cells a team mate presumably saw (``presume_seen``)
+        self.presumes = False  # True once ``presume_seen`` ran: ``utility`` then leaves team_seen out
         self.radius_cells = utility_radius_m / lattice.cell_size
         self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
         self.version = 0  # bumped on every change, so cached structures know they are stale
@@ -332,15 +334,17 @@ class InformativeGraph:
 
     def presume_seen(self, belief: np.ndarray, nodes) -> None:
         """Team mates stood on these lattice ``nodes``: the cells they would have seen from there
-        (within the utility radius, through whatever this belief does not know to be a wall) stop
-        counting towards utility. Robots that do not share maps still hear where their team mates
+        (within the utility radius, through whatever this belief did not know to be a wall when
+        they were heard; a mark is not taken back when a wall turns up later) stop counting
+        towards utility. Robots that do not share maps still hear where their team mates
         are; without this, every frontier a team mate has already explored keeps pulling this robot
         there (seen on held-out maps: teams of 4 wandering 10-36 steps through each other's
         explored rooms while the team's coverage stood still). A guess can be wrong (a wall this
         robot has not seen), so ``observe`` falls back to every frontier cell when no presumably
         unseen one is left in its component."""
-        if self.utility_raw is self.utility:
-            self.utility_raw = self.utility.copy()
+        if not self.presumes:
+            self.utility_raw = self.utility.copy()  # equal so far: nothing was presumed seen
+            self.presumes = True
         rad = int(np.ceil(self.radius_cells))
         boxes = []
         for node in nodes:
@@ -408,7 +412,7 @@ class InformativeGraph:
         util[:n_real] = self.utility[ids]
         if visited is not None:
             util[:n_real][visited[ids]] = 0
-        if not util.any() and self.utility_raw is not self.utility:  # only presumed-seen frontiers left
+        if self.presumes and not util.any():  # only presumed-seen frontiers left
             util[:n_real] = self.utility_raw[ids]
             if visited is not None:
                 util[:n_real][visited[ids]] = 0

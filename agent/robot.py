@@ -45,6 +45,7 @@ class RobotAgent:
         # a robot that never receives maps presumes team mates saw what lies around where they were
         # heard (``InformativeGraph.presume_seen``); one that merges their maps knows it instead
         self.presumes_team_sight = not planner.shares_map
+        self.presumed_from = np.zeros(lattice.n_nodes, bool)  # nodes it sensed from or presumed from
         self.belief_changed = True  # did the last scan add anything (visualisation logs only changes)
         self.obs: Observation | None = None  # this step's observation (None until compose)
         self.decided_obs: Observation | None = None  # the observation of the last decision (what a recording shows)
@@ -58,6 +59,7 @@ class RobotAgent:
         self.node = int(node)
         self.step = int(step)
         self.visited[self.node] = True
+        self.presumed_from[self.node] = True  # what it saw from here it knows: nothing to presume
         t0 = time.perf_counter()
         bbox = self.belief.apply(scan)
         self.belief_changed = bbox is not None
@@ -106,18 +108,12 @@ class RobotAgent:
                 continue
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
-        fresh = []  # nodes no robot was heard on before
         for s, m in latest.items():
             if 0 <= m.node < self.lattice.n_nodes:
                 self.others[s] = m.node
-                if not self.visited[m.node]:
-                    fresh.append(m.node)
                 self.visited[m.node] = True
-        if fresh and self.presumes_team_sight:
-            t0 = time.perf_counter()
-            self.graph.presume_seen(self.belief.grid, fresh)
-            if self.timings is not None:
-                self._time("presumed seen", time.perf_counter() - t0)
+        if self.presumes_team_sight:
+            self._presume(inbox)
         # every shared map in the inbox, not only each sender's newest: under queueing an older map
         # (or map delta) can arrive with a newer one, and merging only adds knowledge (order-free)
         for m in inbox:
@@ -128,6 +124,22 @@ class RobotAgent:
                     continue
                 self.graph.update(self.belief.grid, bbox)
         return [latest[s] for s in sorted(latest)]
+
+    def _presume(self, inbox: list[RobotMessage]) -> None:
+        """Team mates presumably saw what lies around every node they were heard on: every position
+        in the inbox, not only each sender's newest (a delayed message still tells where its sender
+        stood). Nodes this robot sensed from itself or presumed from before are skipped."""
+        fresh = []
+        for m in inbox:
+            if m.sender != self.robot and 0 <= m.sender < self.n_robots and 0 <= m.node < self.lattice.n_nodes \
+                    and not self.presumed_from[m.node]:
+                self.presumed_from[m.node] = True
+                fresh.append(m.node)
+        if fresh:
+            t0 = time.perf_counter()
+            self.graph.presume_seen(self.belief.grid, fresh)
+            if self.timings is not None:
+                self._time("presumed seen", time.perf_counter() - t0)
 
     def decide(self, latest: list[RobotMessage]) -> int:
         """The next waypoint, from this step's observation and the (already received) messages."""

@@ -26,12 +26,12 @@ def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
     if changed:
         frame["belief"] = agent.belief.grid.copy()
         frame["frontier"] = agent.graph.frontier.copy()  # the mask: its cells are found by the recorder
-        if agent.presumes_team_sight:  # those of them it presumes team mates saw (they count for no utility)
-            frame["frontier_presumed_seen"] = agent.graph.frontier & agent.graph.team_seen
         rows, cols = np.nonzero(obs.neighbours[:, 1:] >= 0)
         dst = obs.neighbours[rows, cols + 1]
         keep = rows < dst  # each undirected edge once
         frame["edges"] = (rows[keep], dst[keep])
+    if agent.presumes_team_sight:  # every step: hearing team mates grows it without a scan
+        frame["frontier_presumed_seen"] = agent.graph.frontier & agent.graph.team_seen
     goal = getattr(agent.planner, "goal", None)
     if isinstance(goal, (int, np.integer)):  # planners that keep a goal (a lattice node id, -1 for none)
         frame["goal_px"] = agent.node_xy[goal] / cs if 0 <= goal < len(agent.node_xy) else None

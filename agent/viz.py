@@ -1,5 +1,5 @@
 """Rerun logging of one robot's view: belief, frontiers (grey: those it presumes team mates saw,
-which count for no utility), graph (nodes coloured by utility,
+which count for no utility while another frontier is left), graph (nodes coloured by utility,
 guidepost nodes enlarged, edges: the graph the robot last decided on), and its goal (a hollow
 square of the robot's colour, shown in the world view too) for planners that keep one (an int
 ``goal`` attribute: a lattice node id, -1 for none). Entity paths ``robots/{i}/...`` on the ``step`` timeline.
@@ -16,6 +16,7 @@ from world.images import robot_colour
 from world.viz import Z_GOAL, Recorder, grid_image, image_format, segments
 
 GOAL_HALF_SIZE = 4.0  # cells
+Z_PRESUMED = 30.5  # above the red frontiers (Rerun draws Points2D at 30 by default)
 
 
 def _utility_colours(u: np.ndarray) -> np.ndarray:
@@ -42,13 +43,13 @@ def log_robot_frame(rec: Recorder, f: dict) -> None:
         fr = np.argwhere(f["frontier"])
         rec.row(f"{base}/frontiers", rr.Points2D, positions=fr[:, ::-1] + 0.5,
                 constant=lambda: rr.Points2D.from_fields(colors=[(255, 40, 40)], radii=[0.5]))
-        if "frontier_presumed_seen" in f:  # grey: frontiers team mates presumably saw (no utility)
-            fr = np.argwhere(f["frontier_presumed_seen"])
-            rec.row(f"{base}/frontiers_presumed_seen", rr.Points2D, positions=fr[:, ::-1] + 0.5,
-                    constant=lambda: rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=[0.5]))
         a, b = f["edges"]
         rec.row(f"{base}/graph/edges", rr.LineStrips2D, strips=segments(pts[a], pts[b]),
                 constant=lambda: rr.LineStrips2D.from_fields(colors=[(120, 160, 255)], radii=[0.15]))
+    if "frontier_presumed_seen" in f:  # grey, over the red: frontiers team mates presumably saw
+        fr = np.argwhere(f["frontier_presumed_seen"])
+        rec.row(f"{base}/frontiers_presumed_seen", rr.Points2D, positions=fr[:, ::-1] + 0.5,
+                constant=lambda: rr.Points2D.from_fields(colors=[(150, 150, 150)], radii=[0.5], draw_order=Z_PRESUMED))
     radii = np.where(f["guidepost"], 1.6, 0.9)
     radii[f["current"]] = 2.5  # the robot itself
     rec.row(f"{base}/graph/nodes", rr.Points2D, positions=pts, colors=_utility_colours(f["utility"]), radii=radii)

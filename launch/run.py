@@ -176,6 +176,7 @@ def warm_robot_code(server) -> None:
     agent = RobotAgent(0, server.n, Lattice(g.shape, g.cell_size, spec.spacing_m), make_planner("greedy"), spec)
     agent.sense(w.sensor.scan(g.occupied, w.cell_of(0)), int(w.nodes[0]), 0)
     agent.compose().encode()
+    agent.graph.presume_seen(agent.belief.grid, [agent.node])  # the presumed-seen kernel (robots that do not share maps)
     agent.decide(agent.receive([]))
 
 

@@ -129,3 +129,36 @@ def test_sim_progress_line_on_a_terminal_only():
            "greedy"]
     tty = subprocess.run(["script", "-qec", " ".join(run), "/dev/null"], capture_output=True, text=True, timeout=120)
     assert tty.returncode == 0 and "step    4/4" in tty.stdout and "missed deadlines 0" in tty.stdout  # from the world
+
+
+@pytest.mark.parametrize("planner,presumes", [("greedy", True), ("mtsp", False)])
+def test_only_robots_without_map_sharing_presume_what_team_mates_saw(dungeon, planner, presumes):
+    """Every node a team mate was heard on is presumed from (positions in any message of the inbox,
+    not only the newest); a map-sharing robot knows what its team mates saw and presumes nothing."""
+    ep = Episode(dungeon, lambda i: make_planner(planner), EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=6)))
+    positions = [list(map(int, ep.world.nodes))]  # where each robot stood when it composed a message
+    ep.on_step.append(lambda e, rec: positions.append(list(rec.nodes)))
+    ep.run()
+    heard = [{p[j] for p in positions[:-1] for j in range(3) if j != i} for i in range(3)]  # the last: never sent
+    for i, r in enumerate(ep.robots):
+        assert r.presumes_team_sight == presumes
+        if presumes:
+            assert r.graph.team_seen.any() and all(r.presumed_from[n] for n in heard[i])
+        else:
+            assert not r.graph.team_seen.any() and r.graph.utility_raw is r.graph.utility
+
+
+def test_a_delayed_position_is_presumed_from_too(dungeon):
+    """Two messages of one sender in one inbox (a delayed one and the newest): both positions."""
+    from comms.schema import Payload, RobotMessage
+
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=2, seed=0))
+    r = ep.robots[0]
+    lat = ep.world.lattice
+    free = np.flatnonzero(ep.world.truth.node_free)
+    a, b = (int(n) for n in free[[len(free) // 3, 2 * len(free) // 3]])
+    xy = lat.node_xy()
+    inbox = [RobotMessage.of(1, 5, *map(float, xy[a]), a, Payload()), RobotMessage.of(1, 6, *map(float, xy[b]), b, Payload())]
+    latest = r.receive(inbox)
+    assert [m.node for m in latest] == [b] and r.others[1] == b
+    assert r.presumed_from[a] and r.presumed_from[b]

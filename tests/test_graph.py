@@ -233,3 +233,8 @@ def test_observation_falls_back_to_all_frontiers_when_all_are_presumed_seen(expl
     obs = g.observe(0, 0, node)
     assert np.array_equal(obs.utility[:obs.n_real], g.utility_raw[obs.node_ids[:obs.n_real]])
     assert obs.utility.any()
+    visited = np.zeros(lat.n_nodes, bool)  # nodes robots stood on read 0 in the fallback too
+    visited[obs.node_ids[np.argmax(obs.utility)]] = True
+    obs_v = g.observe(0, 0, node, visited=visited)
+    want = np.where(visited[obs.node_ids[:obs.n_real]], 0, g.utility_raw[obs.node_ids[:obs.n_real]])
+    assert np.array_equal(obs_v.utility[:obs.n_real], want) and obs_v.utility.any()

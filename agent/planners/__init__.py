@@ -57,8 +57,9 @@ REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _f
 # learned 2: a two-node cycle is broken towards the nearest utility (LearnedPlanner._break_cycle);
 # 3: a longer loop without a new cell is left for the nearest utility (LearnedPlanner._unstall).
 # learned 4, greedy and frontier 2 (the planners that do not share maps): their utilities leave out
-# frontiers presumably seen by team mates (agent.robot, InformativeGraph.presume_seen).
-PLANNER_VERSIONS: dict[str, int] = {"learned": 4, "learned-global": 3, "greedy": 2, "frontier": 2}
+# frontiers presumably seen by team mates (agent.robot, InformativeGraph.presume_seen); learned 5,
+# greedy and frontier 3: from every position in the inbox, not only each sender's newest.
+PLANNER_VERSIONS: dict[str, int] = {"learned": 5, "learned-global": 3, "greedy": 3, "frontier": 3}
 
 
 def planner_version(name: str) -> int:
