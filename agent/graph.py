@@ -16,7 +16,7 @@ import numpy as np
 
 from agent.belief import BBox
 from agent.frontier import frontier_mask, update_frontier
-from world.geometry import segment_free  # used inside the compiled utility kernel
+from world.geometry import segment_free, sight_unblocked  # used inside the compiled kernels
 from world.lattice import N_STENCIL, Lattice, reachable_from, update_edges
 
 POS_SCALE_M = 40.0  # node positions are given relative to the robot, divided by this
@@ -49,30 +49,6 @@ def team_positions(features: list[np.ndarray]) -> np.ndarray | None:
 
 
 @nb.njit(cache=True, nogil=True)
-def _sight_unblocked(grid, r0, c0, r1, c1) -> bool:
-    """True when no cell on the Bresenham line r0,c0 -> r1,c1 is known occupied (unknown cells
-    let the line through: what a team mate there could see, as far as this belief can tell)."""
-    dr = abs(r1 - r0)
-    dc = abs(c1 - c0)
-    sr = 1 if r1 > r0 else -1
-    sc = 1 if c1 > c0 else -1
-    err = dc - dr
-    r, c = r0, c0
-    while True:
-        if grid[r, c] == 1:
-            return False
-        if r == r1 and c == c1:
-            return True
-        e2 = 2 * err
-        if e2 > -dr:
-            err -= dr
-            c += sc
-        if e2 < dc:
-            err += dc
-            r += sr
-
-
-@nb.njit(cache=True, nogil=True)
 def _mark_seen_kernel(belief, frontier, seen, r0, c0, radius) -> int:
     """Mark the cells a team mate standing at cell (r0, c0) would have seen within ``radius``
     cells, as far as this robot's belief can tell (known walls block, unknown cells do not).
@@ -85,7 +61,7 @@ def _mark_seen_kernel(belief, frontier, seen, r0, c0, radius) -> int:
         dr = r - r0
         for c in range(max(c0 - rad, 0), min(c0 + rad + 1, w)):
             dc = c - c0
-            if not seen[r, c] and dr * dr + dc * dc <= r2max and _sight_unblocked(belief, r0, c0, r, c):
+            if not seen[r, c] and dr * dr + dc * dc <= r2max and sight_unblocked(belief, r0, c0, r, c):
                 seen[r, c] = True
                 if frontier[r, c]:
                     newly += 1

@@ -22,9 +22,8 @@ def brute_frontier(b):
     return out
 
 
-def bresenham_free(grid, r0, c0, r1, c1):
-    if (r0, c0) > (r1, c1):
-        r0, c0, r1, c1 = r1, c1, r0, c0
+def bresenham_cells(r0, c0, r1, c1):
+    """Reference: the Bresenham line's cells traced from (r0, c0), both ends included."""
     cells = []
     dr, dc = abs(r1 - r0), abs(c1 - c0)
     sr, sc = (1 if r1 > r0 else -1), (1 if c1 > c0 else -1)
@@ -32,7 +31,7 @@ def bresenham_free(grid, r0, c0, r1, c1):
     while True:
         cells.append((r, c))
         if (r, c) == (r1, c1):
-            break
+            return cells
         e2 = 2 * err
         if e2 > -dr:
             err -= dr
@@ -40,7 +39,12 @@ def bresenham_free(grid, r0, c0, r1, c1):
         if e2 < dc:
             err += dc
             r += sr
-    return all(grid[p] == 0 for p in cells)
+
+
+def bresenham_free(grid, r0, c0, r1, c1):
+    if (r0, c0) > (r1, c1):
+        r0, c0, r1, c1 = r1, c1, r0, c0
+    return all(grid[p] == 0 for p in bresenham_cells(r0, c0, r1, c1))
 
 
 def test_frontier_definition_and_incremental_update():
@@ -150,21 +154,7 @@ def test_observation_structure(explored):
 
 def sight_unblocked(grid, r0, c0, r1, c1):
     """Reference: no known wall on the Bresenham line traced from (r0, c0)."""
-    dr, dc = abs(r1 - r0), abs(c1 - c0)
-    sr, sc = (1 if r1 > r0 else -1), (1 if c1 > c0 else -1)
-    err, r, c = dc - dr, r0, c0
-    while True:
-        if grid[r, c] == 1:
-            return False
-        if (r, c) == (r1, c1):
-            return True
-        e2 = 2 * err
-        if e2 > -dr:
-            err -= dr
-            c += sc
-        if e2 < dc:
-            err += dc
-            r += sr
+    return all(grid[p] != 1 for p in bresenham_cells(r0, c0, r1, c1))
 
 
 def _fresh_graph(lat, belief):

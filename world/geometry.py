@@ -18,14 +18,9 @@ FREE, OCCUPIED, UNKNOWN = 0, 1, -1
 
 
 @nb.njit(cache=True, nogil=True)
-def segment_free(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
-    """True when every cell on the Bresenham line r0,c0 -> r1,c1 (both ends included) is free.
-
-    Traced from the lexicographically smaller end, so the answer is symmetric: Bresenham's cells
-    depend on the direction, and an asymmetric test would give one-way graph edges.
-    """
-    if r0 > r1 or (r0 == r1 and c0 > c1):
-        r0, c0, r1, c1 = r1, c1, r0, c0
+def _line_clear(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int, walls_only: bool) -> bool:
+    """Walk the Bresenham line traced from r0,c0 to r1,c1 (both ends included): False at the first
+    cell outside the grid, or not free (``walls_only``: known occupied; unknown cells pass)."""
     dr = abs(r1 - r0)
     dc = abs(c1 - c0)
     sr = 1 if r1 > r0 else -1
@@ -34,7 +29,10 @@ def segment_free(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
     r, c = r0, c0
     h, w = grid.shape
     while True:
-        if r < 0 or c < 0 or r >= h or c >= w or grid[r, c] != 0:
+        if r < 0 or c < 0 or r >= h or c >= w:
+            return False
+        v = grid[r, c]
+        if (v == OCCUPIED) if walls_only else (v != FREE):
             return False
         if r == r1 and c == c1:
             return True
@@ -45,6 +43,25 @@ def segment_free(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
         if e2 < dc:
             err += dc
             r += sr
+
+
+@nb.njit(cache=True, nogil=True)
+def segment_free(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
+    """True when every cell on the Bresenham line r0,c0 -> r1,c1 (both ends included) is free.
+
+    Traced from the lexicographically smaller end, so the answer is symmetric: Bresenham's cells
+    depend on the direction, and an asymmetric test would give one-way graph edges.
+    """
+    if r0 > r1 or (r0 == r1 and c0 > c1):
+        return _line_clear(grid, r1, c1, r0, c0, False)
+    return _line_clear(grid, r0, c0, r1, c1, False)
+
+
+@nb.njit(cache=True, nogil=True)
+def sight_unblocked(grid: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> bool:
+    """True when no cell on the Bresenham line traced from r0,c0 to r1,c1 is known occupied: what
+    an observer at r0,c0 could see, as far as a belief can tell (unknown cells let the line pass)."""
+    return _line_clear(grid, r0, c0, r1, c1, True)
 
 
 @lru_cache(maxsize=8)
