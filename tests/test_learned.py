@@ -148,6 +148,25 @@ def test_sac_updates_reduce_critic_loss():
     assert learner.critic_loss(trans) < 0.5 * before
 
 
+def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
+    """Rounds before the updates start have no losses: their row still has the columns (blank),
+    else the header (written from the first row) would not name the later rows' values."""
+    import csv
+
+    from agent.training.sac import UPDATE_STATS, SACConfig, train_sac
+
+    cfg = SACConfig(out=str(tmp_path / "sac"), robots=2, max_steps=5, updates=2, episodes_per_round=1,
+                    updates_per_round=2, start_after=6, batch_teams=2, net=SMALL.to_dict(), workers=0)
+    train_sac(cfg)
+    with open(tmp_path / "sac" / "metrics.csv") as f:
+        header = next(csv.reader(f))
+        rows = list(csv.reader(f))
+    assert set(UPDATE_STATS) <= set(header) and len(rows) >= 2
+    assert all(len(r) == len(header) for r in rows)
+    loss = [r[header.index("loss_q")] for r in rows]
+    assert loss[0] == "" and loss[-1] != ""
+
+
 def test_tiny_ray_rollout():
     ray = pytest.importorskip("ray")
     from agent.training.imitation import ImitationConfig, RolloutWorker

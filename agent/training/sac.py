@@ -25,6 +25,7 @@ from tqdm import tqdm
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 
+UPDATE_STATS = ("loss_q", "loss_pi", "alpha", "entropy")  # what SACLearner.update returns: metrics.csv columns
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
 
 
@@ -277,7 +278,7 @@ class SACLearner:
             for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t)):
                 for p_, pt in zip(net.parameters(), tgt.parameters()):
                     pt.mul_(1 - cfg.tau).add_(cfg.tau * p_)
-        return {"loss_q": loss_q.item(), "loss_pi": loss_pi.item(), "alpha": float(alpha), "entropy": float(entropy.mean())}
+        return dict(zip(UPDATE_STATS, (loss_q.item(), loss_pi.item(), float(alpha), float(entropy.mean()))))
 
     def critic_loss(self, teams: list[dict]) -> float:
         """Critic loss on a batch without updating (for tests and logging)."""
@@ -363,8 +364,8 @@ def train_sac(cfg: SACConfig) -> None:
                "rollout_success": float(np.mean([e["success"] for _, e in res])),
                "rollout_D": float(np.mean([e["D"] for _, e in res])),
                "rollout_return": float(np.mean([e["return"] for _, e in res]))}
-        if stats:
-            row |= {k: float(np.mean([s[k] for s in stats])) for k in stats[0]}
+        # every row has every column (blank before updates start): the header is the first row's keys
+        row |= {k: float(np.mean([s[k] for s in stats])) if stats else "" for k in UPDATE_STATS}
         new = not (out / "metrics.csv").exists()
         with open(out / "metrics.csv", "a", newline="") as f:
             wcsv = csv.DictWriter(f, list(row))
