@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz
+from agent.training.metrics import append_metrics_row
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
 
@@ -475,14 +476,7 @@ class ImitationTrainer:
                        snap / f"iter_{it:03d}.pt")  # every iteration: selection on a large held-out set happens after
             self.iteration += 1
             self._save()
-            new = not metrics_path.exists()
-            # a run resumed with other flags keeps its file's columns (a new one is left out)
-            fields = list(row) if new else next(csv.reader(open(metrics_path)))
-            with open(metrics_path, "a", newline="") as f:
-                w = csv.DictWriter(f, fields, restval="", extrasaction="ignore")
-                if new:
-                    w.writeheader()
-                w.writerow(row)
+            append_metrics_row(metrics_path, row)  # a run resumed with other flags keeps its file's columns
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
             plot_curve(metrics_path, self.out / "curve.png")
 

@@ -11,7 +11,6 @@ Rollouts run on Ray actors with the latest weights; the learner samples team tra
 from __future__ import annotations
 
 import copy
-import csv
 import json
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -24,6 +23,7 @@ from tqdm import tqdm
 
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
+from agent.training.metrics import append_metrics_row
 
 UPDATE_STATS = ("loss_q", "loss_pi", "alpha", "entropy")  # what SACLearner.update returns: metrics.csv columns
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
@@ -364,14 +364,9 @@ def train_sac(cfg: SACConfig) -> None:
                "rollout_success": float(np.mean([e["success"] for _, e in res])),
                "rollout_D": float(np.mean([e["D"] for _, e in res])),
                "rollout_return": float(np.mean([e["return"] for _, e in res]))}
-        # every row has every column (blank before updates start): the header is the first row's keys
+        # every row has every column (blank before updates start): a new file's header is the first row's keys
         row |= {k: float(np.mean([s[k] for s in stats])) if stats else "" for k in UPDATE_STATS}
-        new = not (out / "metrics.csv").exists()
-        with open(out / "metrics.csv", "a", newline="") as f:
-            wcsv = csv.DictWriter(f, list(row))
-            if new:
-                wcsv.writeheader()
-            wcsv.writerow(row)
+        append_metrics_row(out / "metrics.csv", row)
         tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
         shards.append(new_trans)  # only this round's transitions are written (the buffer is never rewritten)
         blob = learner.state() | {"updates": done_updates, "config": asdict(cfg)}
