@@ -385,13 +385,13 @@ class InformativeGraph:
             neigh, all_ids = st.neighbours, ids
         xy = self.node_xy[all_ids]
         util = np.zeros(n, self.utility.dtype)
-        util[:n_real] = self.utility[ids]
-        if visited is not None:
-            util[:n_real][visited[ids]] = 0
-        if self.presumes and not util.any():  # only presumed-seen frontiers left
-            util[:n_real] = self.utility_raw[ids]
+        # the frontiers no team mate presumably saw; when only presumed-seen ones are left, all of them
+        for source in (self.utility, self.utility_raw) if self.presumes else (self.utility,):
+            util[:n_real] = source[ids]
             if visited is not None:
                 util[:n_real][visited[ids]] = 0
+            if util.any():
+                break
         dist = np.concatenate([st.dist_m, np.full(len(extra), np.inf)]) if extra else st.dist_m
         pred = np.concatenate([st.pred, np.full(len(extra), -9999)]) if extra else st.pred
         guide = self._guidepost(dist, pred, util, cur, guidepost_targets)

@@ -102,10 +102,9 @@ class RobotAgent:
         """Take in delivered messages: team mates' positions and shared maps merged into the belief
         (this step's observation, built after this, sees them). Returns the newest message per
         team mate, by sender."""
+        inbox = [m for m in inbox if m.sender != self.robot and 0 <= m.sender < self.n_robots]  # team mates'
         latest: dict[int, RobotMessage] = {}
         for m in inbox:
-            if m.sender == self.robot or not (0 <= m.sender < self.n_robots):
-                continue
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
         for s, m in latest.items():
@@ -117,7 +116,7 @@ class RobotAgent:
         # every shared map in the inbox, not only each sender's newest: under queueing an older map
         # (or map delta) can arrive with a newer one, and merging only adds knowledge (order-free)
         for m in inbox:
-            if m.kind in MAP_KINDS and m.sender != self.robot and 0 <= m.sender < self.n_robots:
+            if m.kind in MAP_KINDS:
                 try:
                     bbox = self.belief.merge(m.belief())
                 except ValueError:  # a map of another shape than this robot's: its position still counts
@@ -126,13 +125,12 @@ class RobotAgent:
         return [latest[s] for s in sorted(latest)]
 
     def _presume(self, inbox: list[RobotMessage]) -> None:
-        """Team mates presumably saw what lies around every node they were heard on: every position
+        """(``inbox``: team mates' messages.) Team mates presumably saw what lies around every node they were heard on: every position
         in the inbox, not only each sender's newest (a delayed message still tells where its sender
         stood). Nodes this robot sensed from itself or presumed from before are skipped."""
         fresh = []
         for m in inbox:
-            if m.sender != self.robot and 0 <= m.sender < self.n_robots and 0 <= m.node < self.lattice.n_nodes \
-                    and not self.presumed_from[m.node]:
+            if 0 <= m.node < self.lattice.n_nodes and not self.presumed_from[m.node]:
                 self.presumed_from[m.node] = True
                 fresh.append(m.node)
         if fresh:
