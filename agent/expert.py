@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from agent.belief import Belief
-from agent.graph import InformativeGraph, Observation
+from agent.graph import POS_SCALE_M, InformativeGraph, Observation
+from agent.planners.learned import _slots as action_slots
 from agent.planners.mtsp import plan_team
 from world.lattice import Lattice
 
@@ -40,13 +41,19 @@ class TeamExpert:
 
     def labels(self, robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
         """robot -> label slot (index into the robot's own action list). ``self.last_targets`` then
-        holds each robot's target viewpoint (lattice node; absent when it has none)."""
+        holds each robot's target (lattice node; absent when it has none): here its first mTSP
+        viewpoint, for a ``PolicyTeacher`` the node the teacher moves it to."""
         self.visited[list(robot_nodes.values())] = True
         anchor = min(robot_nodes)
         obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes, visited=self.visited)
-        plan = plan_team(obs_u, self.union.grid, self.graph, robot_nodes, self.max_viewpoints)
         index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
-        out: dict[int, int] = {}
+        targets = self._targets(obs_u, index, robot_nodes)
+        return self._slots_towards(obs_u, index, targets, robot_nodes, student_obs)
+
+    def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
+        """robot -> compact index (in ``obs_u``, the union graph seen from the lowest robot) of the
+        node it should head for: the map-sharing mTSP plan's first viewpoint."""
+        plan = plan_team(obs_u, self.union.grid, self.graph, robot_nodes, self.max_viewpoints)
         targets = {r: index[t] for r, t in plan.first.items() if t in index}
         # a robot the min-max routes leave idle (more robots than viewpoints) still heads for the
         # nearest viewpoint: "stay" would teach the student to stop while work remains
@@ -58,6 +65,13 @@ class TeamExpert:
                 best = min(vps, key=lambda v: (d_all[k][v], v))
                 if np.isfinite(d_all[k][best]):
                     targets[r] = best
+        return targets
+
+    def _slots_towards(self, obs_u: Observation, index: dict[int, int], targets: dict[int, int],
+                       robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
+        """Each robot's label: the slot of its own graph that best follows the union graph towards
+        its target (edge length + union distance, ties towards more progress; no target: stay)."""
+        out: dict[int, int] = {}
         if targets:
             robots = sorted(targets)
             dist = obs_u.distances_from([targets[r] for r in robots])
@@ -81,3 +95,37 @@ class TeamExpert:
                     best, key = slot, k
             out[r] = best
         return out
+
+
+class PolicyTeacher(TeamExpert):
+    """A privileged policy as the expert: a policy checkpoint run as ``learned-global`` on the
+    team's union belief (every robot's observation built on the union graph, each hearing the
+    others' vectors of this step with their offsets). Each robot's label is the slot of its own
+    graph that best follows the union graph to the node the teacher moves it to.
+
+    Why: the mTSP expert is a planner of another kind (its choice jumps between near-equal tours),
+    and the shipped weights run on union maps were shorter than mTSP (178.8 / 144.5 m against
+    191.9 / 165.3 on the 100 test maps): a teacher the student's own architecture can follow, whose
+    choices differ from the student's by exactly what the team mates' maps add.
+    """
+
+    def __init__(self, lattice: Lattice, utility_radius_m: float, policy):
+        super().__init__(lattice, utility_radius_m)
+        self.policy = policy  # a NumpyPolicy (agent.inference)
+        self.node_xy = lattice.node_xy()
+
+    def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
+        robots = sorted(robot_nodes)
+        obs = [self.graph.observe(r, 0, robot_nodes[r], robot_nodes, visited=self.visited) for r in robots]
+        enc = self.policy.encode([(o.features, o.neighbours, o.current) for o in obs])
+        mus = np.stack([mu for _, mu in enc])
+        xy = self.node_xy[[robot_nodes[r] for r in robots]].astype(np.float32)
+        targets: dict[int, int] = {}
+        for k, (r, o) in enumerate(zip(robots, obs)):
+            mates = [j for j in range(len(robots)) if j != k]
+            rel = (xy[mates] - xy[k]) / np.float32(POS_SCALE_M)
+            logp = self.policy.decide(enc[k][0], enc[k][1], action_slots(o), mus[mates], rel)
+            node = int(o.node_ids[o.action_nodes()[int(np.argmax(logp))]])
+            if node in index:
+                targets[r] = index[node]
+        return targets

@@ -739,6 +739,9 @@ def train(
     mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert) or sac (fine-tune with the privileged critic)."),
     init: Optional[Path] = typer.Option(None, "--init", help="Policy checkpoint to start from (e.g. agent/checkpoints/learned.pt); imitation then starts with DAgger."),
     updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
+    teacher: Optional[Path] = typer.Option(None, "--teacher", help="imitation: label with this policy checkpoint run as learned-global on the team's union map instead of the mTSP expert (copied into --out: a resumed run keeps its teacher)."),
+    critic_warmup: int = typer.Option(0, "--critic-warmup", help="sac: the first this many updates train the critics only (the actor and temperature wait)."),
+    critic_lr: Optional[float] = typer.Option(None, "--critic-lr", help="sac: the critics' Adam learning rate (default: --lr)."),
     prior_data: str = typer.Option("", "--prior-data", help="imitation: earlier run folders (comma separated) whose data/ shards join the aggregate, read only."),
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
     message_positions: bool = typer.Option(False, "--message-positions", help="imitation: a received message's key also holds its sender's position relative to the receiver (from the header; added to a policy given with --init at zero, so it starts deciding as that one)."),
@@ -784,6 +787,16 @@ def train(
             raise UsageError(f"--prior-data {run}: that is --out itself (its own shards load anyway)")
     if not 0 <= ema < 1:
         raise UsageError(f"--ema must be in [0, 1), got {ema}")
+    if teacher is not None:
+        from agent.planners import CheckpointError
+        from agent.planners.learned import load_policy
+
+        try:
+            load_policy(teacher)
+        except CheckpointError as exc:
+            raise UsageError(f"--teacher {exc}") from None
+    if critic_warmup < 0 or (critic_lr is not None and critic_lr <= 0):
+        raise UsageError(f"--critic-warmup must be >= 0 and --critic-lr > 0, got {critic_warmup}, {critic_lr}")
     if mode == "sac":
         from agent.training.sac import SACConfig, train_sac
 
@@ -792,7 +805,7 @@ def train(
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,
-                            net=NetConfig(layers=layers).to_dict()))
+                            critic_warmup=critic_warmup, critic_lr=critic_lr, net=NetConfig(layers=layers).to_dict()))
         return
     if mode != "imitation":
         raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
@@ -814,6 +827,7 @@ def train(
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
                           init=str(init) if init else None, device=device, message_format=message_format,
                           prior_data=priors, ema=ema, coverage_weight=coverage_weight,
+                          teacher=str(teacher) if teacher else None,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0, coverage_head=coverage_weight > 0,
                                         message_positions=message_positions).to_dict())
     ImitationTrainer(cfg).run()

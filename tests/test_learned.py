@@ -1,6 +1,6 @@
 """The learned planner's networks, messages, imitation data, SAC updates, checkpoints, Ray rollouts."""
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -134,6 +134,34 @@ def test_imitation_labels_follow_the_expert_and_train(dungeon):
     assert loss.item() < 0.5 * first
 
 
+def test_policy_teacher_labels_the_slot_of_the_node_it_moves_each_robot_to(dungeon):
+    """The learned-global teacher (the shipped weights on the union belief) moves each robot one
+    graph step; the label is that node's slot whenever the robot's own graph has it."""
+    from agent.expert import PolicyTeacher
+    from agent.planners import DEFAULT_CHECKPOINT
+    from agent.planners.greedy import GreedyPlanner
+
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=30)))
+    teacher = PolicyTeacher(ep.world.lattice, ep.world.config.utility_radius_m, load_policy(DEFAULT_CHECKPOINT))
+    checked = 0
+    for _ in range(8):
+        ep.step()
+        nodes = {i: ep.world.nodes[i] for i in range(3)}
+        obs = {i: r.observe() for i, r in enumerate(ep.robots)}
+        teacher.absorb([r.belief.grid for r in ep.robots])
+        labels = teacher.labels(nodes, obs)
+        for i, o in obs.items():
+            acts = o.node_ids[o.action_nodes()]
+            assert 0 <= labels[i] < len(acts)
+            target = teacher.last_targets[i]
+            u = teacher.graph.observe(i, 0, nodes[i], nodes)
+            assert target in u.node_ids[u.action_nodes()]  # one step of the union graph
+            if target in acts:
+                assert acts[labels[i]] == target
+                checked += 1
+    assert checked >= 12
+
+
 def test_sac_updates_reduce_critic_loss():
     from agent.training.sac import SACConfig, SACLearner, SACWorker
 
@@ -146,6 +174,30 @@ def test_sac_updates_reduce_critic_loss():
     for _ in range(30):
         learner.update(trans)
     assert learner.critic_loss(trans) < 0.5 * before
+
+
+def test_sac_critic_warmup_trains_the_critics_only_and_starts_them_from_the_actor(tmp_path):
+    from agent.training.sac import SACConfig, SACLearner, SACWorker
+
+    torch.manual_seed(0)
+    init = tmp_path / "init.pt"
+    torch.save({"policy": PolicyNet(SMALL).state_dict(), "net_config": SMALL.to_dict()}, init)
+    cfg = SACConfig(robots=2, max_steps=6, lr=3e-4, net=SMALL.to_dict(), workers=0, init=str(init))
+    trans, _ = SACWorker(asdict(cfg)).collect([(0, 1)])[0]
+    learner = SACLearner(cfg)
+    actor0 = {k: v.clone() for k, v in learner.actor.state_dict().items()}
+    for q in (learner.q1, learner.q2):  # the critics' trunks are the actor's
+        for k, v in q.encoder.state_dict().items():
+            assert torch.equal(v, actor0[f"encoder.{k}"])
+    alpha0, q0 = float(learner.log_alpha), learner.q1.head[0].weight.clone()
+    stats = learner.update(trans, actor=False)
+    assert all(torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
+    assert float(learner.log_alpha) == alpha0 and not torch.equal(q0, learner.q1.head[0].weight)
+    assert np.isfinite(stats["loss_q"]) and np.isnan(stats["loss_pi"])
+    learner.update(trans)  # after the warm-up the actor moves too
+    assert any(not torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
+    scratch = SACLearner(replace(cfg, critic_from_actor=False))
+    assert not torch.equal(scratch.q1.encoder.embed.weight, learner.actor.encoder.embed.weight)
 
 
 def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
@@ -328,6 +380,28 @@ def test_imitation_resume_counts_only_finished_iterations(tmp_path):
     torch.save([{"k": 1}, {"k": 1}], tmp_path / "run" / "data" / "iter_001.pt")  # the cut-short iteration's
     again = ImitationTrainer(cfg)
     assert again.iteration == 1 and again.data == [{"k": 0}]
+
+
+def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
+    """--teacher: the run copies the teacher in and rolls out with the copy; resumed with another
+    file in its place it stops with a one-line error (a run's labels come from one teacher)."""
+    from agent.planners import CheckpointError
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+
+    torch.manual_seed(0)
+    teacher = tmp_path / "teacher.pt"
+    torch.save({"policy": PolicyNet(SMALL).state_dict(), "net_config": SMALL.to_dict()}, teacher)
+    cfg = ImitationConfig(out=str(tmp_path / "run"), robots=2, max_steps=4, workers=0, net=SMALL.to_dict(),
+                          teacher=str(teacher))
+    t = ImitationTrainer(cfg)
+    assert t.cfg.teacher == str(tmp_path / "run" / "teacher.pt")
+    assert (tmp_path / "run" / "teacher.pt").read_bytes() == teacher.read_bytes()
+    samples, _ = t.workers[0].collect([(-3, 1, 1.0, True, 2)], use_student=False)[0]
+    assert samples and all(0 <= y < (nb[c] >= 0).sum() for s in samples for nb, c, y in zip(s["neigh"], s["current"], s["label"]))
+    ImitationTrainer(cfg)  # the same file again: resumes
+    torch.save({"policy": PolicyNet(SMALL).state_dict(), "net_config": SMALL.to_dict()}, teacher)  # other weights
+    with pytest.raises(CheckpointError, match="not the teacher"):
+        ImitationTrainer(cfg)
 
 
 def _four_node_observation(step: int):

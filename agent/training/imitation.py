@@ -16,7 +16,7 @@ import csv
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,7 @@ class ImitationConfig:
     device: str = "cpu"  # the learner's device ("cuda" on a GPU machine); rollouts always run on CPUs
     init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
     prior_data: tuple[str, ...] = ()  # earlier run folders whose data/ shards join the aggregate (read only)
+    teacher: str | None = None  # a policy checkpoint run as learned-global on the union map labels the data (None: the mTSP expert)
     ema: float = 0.0  # > 0: the policy rolled out, evaluated and saved is this exponential average of the weights
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
@@ -81,9 +82,9 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     """One episode. With probability beta per step the expert's action is executed, else the
     student's (a sampled action). Returns (team-step samples, episode summary)."""
     from agent.episode import Episode, EpisodeConfig
-    from agent.expert import TeamExpert
+    from agent.expert import PolicyTeacher, TeamExpert
     from agent.planners.greedy import GreedyPlanner
-    from agent.planners.learned import LearnedPlanner
+    from agent.planners.learned import LearnedPlanner, shared_policy
     from world.world import WorldConfig
 
     gmap = _map_for(cfg, map_index)
@@ -92,7 +93,11 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     factory = (lambda i: LearnedPlanner(net, sample=label, message_format=cfg.message_format)) if net is not None else (lambda i: GreedyPlanner())
     n = n_robots or cfg.robots
     ep = Episode(gmap, factory, EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
-    expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m) if label else None
+    expert = None
+    if label and cfg.teacher:
+        expert = PolicyTeacher(ep.world.lattice, ep.world.config.utility_radius_m, shared_policy(cfg.teacher))
+    elif label:
+        expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m)
     samples: list[dict] = []
     prev: dict[int, tuple] = {}
 
@@ -277,6 +282,7 @@ class ImitationTrainer:
             if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
+        self._pin_teacher()
         self._resume()
         self.prior = self._load_prior()
         self.workers = self._start_workers()
@@ -304,6 +310,22 @@ class ImitationTrainer:
             if not shard.exists():
                 raise FileNotFoundError(f"{shard}: missing; the run folder lost the data of iteration {it}")
             self.data += torch.load(shard, weights_only=False)
+
+    def _pin_teacher(self) -> None:
+        """A teacher's labels are the run's data: the run keeps its own copy (``teacher.pt``), and a
+        resumed run given another file (say, the checkpoint the teacher was, since replaced) stops."""
+        if not self.cfg.teacher:
+            return
+        pinned = self.out / "teacher.pt"
+        given = Path(self.cfg.teacher)
+        if not pinned.exists():
+            shutil.copy(given, pinned)
+        elif given.resolve() != pinned.resolve() and given.read_bytes() != pinned.read_bytes():
+            from agent.planners import CheckpointError  # a user error: one line from the CLI
+
+            raise CheckpointError(f"--teacher {given} is not the teacher this run was labelled by ({pinned}): "
+                             f"pass --teacher {pinned} or start another --out")
+        self.cfg = replace(self.cfg, teacher=str(pinned))
 
     def _load_prior(self) -> int:
         """DAgger aggregates every labelled state it has seen: an earlier run's shards (the same

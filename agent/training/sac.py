@@ -41,6 +41,7 @@ class SACConfig:
     updates_per_round: int = 20
     batch_teams: int = 16
     lr: float = 1e-5  # the paper's
+    critic_lr: float | None = None  # None: lr; a critic started from the actor's encoder learns its values faster than 1e-5 allows
     gamma: float = 1.0  # the paper's (episodes are finite)
     tau: float = 0.005
     replay: int = 20000
@@ -48,6 +49,8 @@ class SACConfig:
     target_entropy_ratio: float = 0.3
     init_alpha: float = 0.05  # fine-tuning a cloned policy: alpha = 1 (from scratch) drowned it in entropy
     detach_messages: bool = False
+    critic_warmup: int = 0  # the first updates train the critics only (actor and alpha wait for a critic worth following)
+    critic_from_actor: bool = True  # with init: the critics' graph encoders start as the actor's (same features, same lattice)
     workers: int = 2
     ray_address: str | None = None
     max_steps: int = 128
@@ -105,7 +108,6 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
 
     def choose(ep, obs, latest) -> dict[int, int]:
         """The student decides (sampling); the step's student and critic views are recorded."""
-        nonlocal pending
         util = reward.before_move(w)  # once per step, for the critic's graph and for r_o
         tg.utility = util / TRUTH_UTILITY_DIVISOR
         s_items, t_items, actions, targets = [], [], [], {}
@@ -200,10 +202,17 @@ class SACLearner:
             blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
             self.actor.load_state_dict(blob["policy"])
         self.q1, self.q2 = QNet(c), QNet(c)
+        if cfg.init and cfg.critic_from_actor:
+            # the critic reads the ground-truth graph, the actor its belief graph: the same five node
+            # features on the same lattice, so the actor's encoder is a better start than random
+            # weights (80 updates from random critics made the v5 policy worse, runs/sac5)
+            for q in (self.q1, self.q2):
+                q.encoder.load_state_dict(self.actor.encoder.state_dict())
+                q.state_dec.load_state_dict(self.actor.state_dec.state_dict())
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.log_alpha = torch.tensor(float(np.log(cfg.init_alpha)), requires_grad=True)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.lr)
+        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.critic_lr or cfg.lr)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
 
     def _batch(self, teams: list[dict], which: str):
@@ -235,7 +244,8 @@ class SACLearner:
         return self.actor.decide(g, h, mu, rec, mask, rel)
 
     def _critic_terms(self, teams: list[dict]):
-        """Q(s, a) of both critics and the soft Bellman target y (no gradient through y)."""
+        """Q(s, a) of both critics, the soft Bellman target y (no gradient through y), min over the
+        critics of Q(s, every slot) (detached: what the actor follows), and the student batch."""
         g, gt, team, msgs = self._batch(teams, "now")
         g2, gt2, team2, msgs2 = self._batch(teams, "next")
         a = torch.tensor([x for tr in teams for x in tr["action"]])
@@ -247,22 +257,25 @@ class SACLearner:
             qt = torch.min(self.q1_t(gt2), self.q2_t(gt2))
             v2 = (logp2.exp() * (qt - alpha * torch.nan_to_num(logp2, neginf=0.0))).sum(-1)
             y = r + self.cfg.gamma * (1 - d) * v2
-        q1 = self.q1(gt).gather(1, a[:, None]).squeeze(1)
-        q2 = self.q2(gt).gather(1, a[:, None]).squeeze(1)
-        return q1, q2, y, (g, gt, team, msgs)
+        q1_all, q2_all = self.q1(gt), self.q2(gt)
+        qmin = torch.min(q1_all, q2_all).detach()  # the actor's Q: one pass over the truth graphs serves both
+        return q1_all.gather(1, a[:, None]).squeeze(1), q2_all.gather(1, a[:, None]).squeeze(1), y, qmin, (g, team, msgs)
 
-    def update(self, teams: list[dict]) -> dict:
+    def update(self, teams: list[dict], actor: bool = True) -> dict:
+        """One SAC update on a batch of team transitions; ``actor=False`` updates the critics (and
+        their targets) only, as during ``critic_warmup`` (the actor columns are then NaN)."""
         cfg = self.cfg
-        q1, q2, y, (g, gt, team, msgs) = self._critic_terms(teams)
+        q1, q2, y, qmin, (g, team, msgs) = self._critic_terms(teams)
         loss_q = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         self.opt_q.zero_grad()
         loss_q.backward()
         self.opt_q.step()
+        if not actor:
+            self._update_targets()
+            return dict(zip(UPDATE_STATS, (loss_q.item(), float("nan"), float(self.log_alpha.exp()), float("nan"))))
         alpha = self.log_alpha.exp().detach()
         logp = self._policy(g, team, cfg.detach_messages, msgs)
         p = logp.exp()
-        with torch.no_grad():
-            qmin = torch.min(self.q1(gt), self.q2(gt))
         lp0 = torch.nan_to_num(logp, neginf=0.0)  # masked slots have p = 0
         loss_pi = (p * (alpha * lp0 - qmin)).sum(-1).mean()
         self.opt_actor.zero_grad()
@@ -274,16 +287,19 @@ class SACLearner:
         self.opt_alpha.zero_grad()
         loss_alpha.backward()
         self.opt_alpha.step()
-        with torch.no_grad():
-            for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t)):
-                for p_, pt in zip(net.parameters(), tgt.parameters()):
-                    pt.mul_(1 - cfg.tau).add_(cfg.tau * p_)
+        self._update_targets()
         return dict(zip(UPDATE_STATS, (loss_q.item(), loss_pi.item(), float(alpha), float(entropy.mean()))))
+
+    @torch.no_grad()
+    def _update_targets(self) -> None:
+        for net, tgt in ((self.q1, self.q1_t), (self.q2, self.q2_t)):
+            for p_, pt in zip(net.parameters(), tgt.parameters()):
+                pt.mul_(1 - self.cfg.tau).add_(self.cfg.tau * p_)
 
     def critic_loss(self, teams: list[dict]) -> float:
         """Critic loss on a batch without updating (for tests and logging)."""
         with torch.no_grad():
-            q1, q2, y, _ = self._critic_terms(teams)
+            q1, q2, y, _, _ = self._critic_terms(teams)
             return float(F.mse_loss(q1, y) + F.mse_loss(q2, y))
 
     def state(self) -> dict:
@@ -355,7 +371,7 @@ def train_sac(cfg: SACConfig) -> None:
         if len(replay) >= cfg.start_after:
             for _ in range(cfg.updates_per_round):
                 idx = rng.choice(len(replay), cfg.batch_teams, replace=False)
-                stats.append(learner.update([replay[i] for i in idx]))
+                stats.append(learner.update([replay[i] for i in idx], actor=done_updates >= cfg.critic_warmup))
                 done_updates += 1
                 bar.update()
         t_upd = time.time() - t1
@@ -365,7 +381,8 @@ def train_sac(cfg: SACConfig) -> None:
                "rollout_D": float(np.mean([e["D"] for _, e in res])),
                "rollout_return": float(np.mean([e["return"] for _, e in res]))}
         # every row has every column (blank before updates start): a new file's header is the first row's keys
-        row |= {k: float(np.mean([s[k] for s in stats])) if stats else "" for k in UPDATE_STATS}
+        row |= {k: float(np.nanmean([s[k] for s in stats])) if stats and not np.isnan([s[k] for s in stats]).all() else ""
+                for k in UPDATE_STATS}
         append_metrics_row(out / "metrics.csv", row)
         tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
         shards.append(new_trans)  # only this round's transitions are written (the buffer is never rewritten)
