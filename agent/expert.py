@@ -1,9 +1,10 @@
-"""The imitation expert: the map-sharing mTSP planner, run on the team's union belief.
+"""The imitation experts: the map-sharing mTSP planner, or a teacher policy, run on the team's union belief.
 
-It sees what full map sharing would give (the union of every robot's belief) and labels, for each
-robot, the action slot of that robot's *own* graph that best follows the expert's route: the slot
-minimising (edge length + union-graph distance to the robot's first mTSP viewpoint), ties broken
-towards more progress. The student, which sees only its own belief and messages, learns that.
+Both see what full map sharing would give (the union of every robot's belief) and label, for each
+robot, the action slot of that robot's *own* graph that best follows the expert towards its target:
+the slot minimising (edge length + union-graph distance to the target), ties broken towards more
+progress. The target is the robot's first mTSP viewpoint (``TeamExpert``) or the node the teacher
+moves it to (``PolicyTeacher``). The student, which sees only its own belief and messages, learns that.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 
 from agent.belief import Belief
 from agent.graph import POS_SCALE_M, InformativeGraph, Observation
-from agent.planners.learned import _slots as action_slots
+from agent.planners.learned import action_slots
 from agent.planners.mtsp import plan_team
 from world.lattice import Lattice
 
@@ -24,6 +25,7 @@ class TeamExpert:
         self.graph = InformativeGraph(lattice, utility_radius_m)
         self.visited = np.zeros(lattice.n_nodes, bool)
         self.max_viewpoints = max_viewpoints
+        self.node_xy = lattice.node_xy()
 
     def absorb(self, beliefs: list[np.ndarray]) -> None:
         new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
@@ -77,7 +79,7 @@ class TeamExpert:
             dist = obs_u.distances_from([targets[r] for r in robots])
             dist_to = {r: dist[k] for k, r in enumerate(robots)}
         self.last_targets = {r: int(obs_u.node_ids[j]) for r, j in targets.items()}
-        xy = self.lattice.node_xy()
+        xy = self.node_xy
         for r, obs in student_obs.items():
             acts = obs.action_nodes()
             if r not in targets:
@@ -104,15 +106,18 @@ class PolicyTeacher(TeamExpert):
     graph that best follows the union graph to the node the teacher moves it to.
 
     Why: the mTSP expert is a planner of another kind (its choice jumps between near-equal tours),
-    and the shipped weights run on union maps were shorter than mTSP (178.8 / 144.5 m against
+    and the v5 weights deployed as ``learned-global`` were shorter than mTSP (178.8 / 144.5 m against
     191.9 / 165.3 on the 100 test maps): a teacher the student's own architecture can follow, whose
-    choices differ from the student's by exactly what the team mates' maps add.
+    choices differ from the student's by what the team mates' maps add.
+
+    It is not exactly the deployed ``learned-global``: it hears this step's vectors of every robot
+    (deployed: each sender's last decision's, lost or late ones missing) and applies no loop rules
+    (``LearnedPlanner._leave_loops``; those act on the student at deployment anyway).
     """
 
     def __init__(self, lattice: Lattice, utility_radius_m: float, policy):
         super().__init__(lattice, utility_radius_m)
         self.policy = policy  # a NumpyPolicy (agent.inference)
-        self.node_xy = lattice.node_xy()
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
         robots = sorted(robot_nodes)

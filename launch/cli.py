@@ -736,7 +736,7 @@ def train(
     seed: int = O.SeedOpt,
     ship: Optional[Path] = typer.Option(None, "--ship", help="Copy the best policy to this file (e.g. agent/checkpoints/learned.pt)."),
     layers: int = typer.Option(6, "--layers", help="Encoder layers (paper: 6)."),
-    mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert) or sac (fine-tune with the privileged critic)."),
+    mode: str = typer.Option("imitation", "--mode", help="imitation (BC + DAgger from the mTSP expert, or from --teacher) or sac (fine-tune with the privileged critic)."),
     init: Optional[Path] = typer.Option(None, "--init", help="Policy checkpoint to start from (e.g. agent/checkpoints/learned.pt); imitation then starts with DAgger."),
     updates: int = typer.Option(200, "--updates", help="sac: gradient updates in all."),
     teacher: Optional[Path] = typer.Option(None, "--teacher", help="imitation: label with this policy checkpoint run as learned-global on the team's union map instead of the mTSP expert (copied into --out: a resumed run keeps its teacher)."),
@@ -746,7 +746,7 @@ def train(
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
     message_positions: bool = typer.Option(False, "--message-positions", help="imitation: a received message's key also holds its sender's position relative to the receiver (from the header; added to a policy given with --init at zero, so it starts deciding as that one)."),
 ) -> None:
-    """Train the learned planner: imitation of the map-sharing mTSP expert (BC, then DAgger), then
+    """Train the learned planner: imitation of the map-sharing mTSP expert or a --teacher policy (BC, then DAgger), then
     optionally SAC with a privileged critic. Resumable: rerun the same command to continue."""
     from agent.networks import NetConfig
     from agent.training.imitation import ImitationConfig, ImitationTrainer
@@ -802,6 +802,8 @@ def train(
 
         if init is not None and (layers != 6 or message_positions):
             console.print("note: sac takes the network's architecture from --init; --layers and --message-positions are ignored")
+        if teacher is not None:
+            console.print("note: --teacher labels imitation data; sac ignores it")
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,
@@ -809,6 +811,8 @@ def train(
         return
     if mode != "imitation":
         raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
+    if critic_warmup or critic_lr is not None:
+        console.print("note: --critic-warmup and --critic-lr are for --mode sac; imitation ignores them")
     if init is not None:  # the network to fine-tune must hold the policy (checked now, not after loading data)
         import torch
 

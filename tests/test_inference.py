@@ -7,7 +7,7 @@ import torch
 from agent.inference import NumpyPolicy, export_npz, load_weights, sidecar_path
 from agent.networks import NetConfig, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT
-from agent.planners.learned import LearnedPlanner, _numpy_of, _slots, load_policy
+from agent.planners.learned import LearnedPlanner, _numpy_of, action_slots, load_policy
 from tests.conftest import greedy_team_steps
 
 
@@ -48,17 +48,17 @@ def test_numpy_policy_equals_torch(team_steps, seed, positions):
             assert np.allclose(hn, h[j, :n], atol=1e-4) and np.allclose(mun, mu[j], atol=1e-4)
             alone_h, alone_mu = pol.encode([obs_item(o)])[0]  # packing does not change a robot's result
             assert np.allclose(alone_h, hn, atol=1e-5) and np.allclose(alone_mu, mun, atol=1e-5)
-            lp = pol.decide(hn, mun, _slots(o), received, rel)
+            lp = pol.decide(hn, mun, action_slots(o), received, rel)
             fin = np.isfinite(logp[j])
             assert np.array_equal(np.isfinite(lp), fin)  # masked slots stay masked
             assert np.allclose(lp[fin], logp[j][fin], atol=1e-4)
             assert lp.argmax() == logp[j].argmax()
         none = np.zeros((0, 64), np.float32)  # no messages heard: only the learned null key
-        alone = pol.decide(packed[0][0], packed[0][1], _slots(obs[0]), none, None if rel is None else rel[:0])
+        alone = pol.decide(packed[0][0], packed[0][1], action_slots(obs[0]), none, None if rel is None else rel[:0])
         ref = _torch_team(net, obs[:1], none, None if rel is None else rel[:0])[2][0]
         assert np.allclose(alone[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
     if positions:  # the offsets change the decision: where a message comes from is read
-        moved = pol.decide(hn, mun, _slots(o), received, rel + 1.0)
+        moved = pol.decide(hn, mun, action_slots(o), received, rel + 1.0)
         assert not np.allclose(moved[fin], lp[fin], atol=1e-3)
 
 

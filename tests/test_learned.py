@@ -135,27 +135,39 @@ def test_imitation_labels_follow_the_expert_and_train(dungeon):
 
 
 def test_policy_teacher_labels_the_slot_of_the_node_it_moves_each_robot_to(dungeon):
-    """The learned-global teacher (the shipped weights on the union belief) moves each robot one
-    graph step; the label is that node's slot whenever the robot's own graph has it."""
+    """The learned-global teacher (the shipped weights on the union belief, every robot hearing the
+    others' vectors from where they stand) moves each robot one graph step: the same choice as the
+    torch network's on the union observations, messages routed by ``team_messages``; the label is
+    that node's slot whenever the robot's own graph has it."""
     from agent.expert import PolicyTeacher
+    from agent.graph import POS_SCALE_M
     from agent.planners import DEFAULT_CHECKPOINT
     from agent.planners.greedy import GreedyPlanner
 
-    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=30)))
+    blob = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=False)
+    net = PolicyNet(NetConfig(**blob["net_config"])).eval()
+    net.load_state_dict(blob["policy"])
+    ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=4, seed=2, world=WorldConfig(max_steps=30)))
     teacher = PolicyTeacher(ep.world.lattice, ep.world.config.utility_radius_m, load_policy(DEFAULT_CHECKPOINT))
     checked = 0
-    for _ in range(8):
+    for _ in range(10):  # steps where the offsets' sign changes 4 of the 40 choices (a flipped sign fails)
         ep.step()
-        nodes = {i: ep.world.nodes[i] for i in range(3)}
+        nodes = {i: ep.world.nodes[i] for i in range(4)}
         obs = {i: r.observe() for i, r in enumerate(ep.robots)}
         teacher.absorb([r.belief.grid for r in ep.robots])
         labels = teacher.labels(nodes, obs)
+        union = [teacher.graph.observe(i, 0, nodes[i], nodes, visited=teacher.visited) for i in range(4)]
+        with torch.no_grad():
+            g = collate([obs_item(u) for u in union])
+            h, mu = net.encode(g)
+            pos = torch.from_numpy(ep.world.node_xy[[nodes[i] for i in range(4)]].astype(np.float32) / POS_SCALE_M)
+            rec, mask, rel = team_messages(mu, torch.zeros(4, dtype=torch.long), None, pos)
+            choice = net.decide(g, h, mu, rec, mask, rel).argmax(-1)
         for i, o in obs.items():
             acts = o.node_ids[o.action_nodes()]
             assert 0 <= labels[i] < len(acts)
             target = teacher.last_targets[i]
-            u = teacher.graph.observe(i, 0, nodes[i], nodes)
-            assert target in u.node_ids[u.action_nodes()]  # one step of the union graph
+            assert target == union[i].node_ids[union[i].action_nodes()[int(choice[i])]]
             if target in acts:
                 assert acts[labels[i]] == target
                 checked += 1
@@ -189,15 +201,18 @@ def test_sac_critic_warmup_trains_the_critics_only_and_starts_them_from_the_acto
     for q in (learner.q1, learner.q2):  # the critics' trunks are the actor's
         for k, v in q.encoder.state_dict().items():
             assert torch.equal(v, actor0[f"encoder.{k}"])
-    alpha0, q0 = float(learner.log_alpha), learner.q1.head[0].weight.clone()
+        for k, v in q.state_dec.state_dict().items():
+            assert torch.equal(v, actor0[f"state_dec.{k}"])
+    scratch = SACLearner(replace(cfg, critic_from_actor=False))
+    assert not torch.equal(scratch.q1.encoder.embed.weight, actor0["encoder.embed.weight"])
+    alpha0, q0, qt0 = float(learner.log_alpha), learner.q1.head[0].weight.clone(), learner.q1_t.head[0].weight.clone()
     stats = learner.update(trans, actor=False)
     assert all(torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
     assert float(learner.log_alpha) == alpha0 and not torch.equal(q0, learner.q1.head[0].weight)
-    assert np.isfinite(stats["loss_q"]) and np.isnan(stats["loss_pi"])
+    assert not torch.equal(qt0, learner.q1_t.head[0].weight)  # the targets follow the critics
+    assert np.isfinite(stats["loss_q"]) and "loss_pi" not in stats
     learner.update(trans)  # after the warm-up the actor moves too
     assert any(not torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
-    scratch = SACLearner(replace(cfg, critic_from_actor=False))
-    assert not torch.equal(scratch.q1.encoder.embed.weight, learner.actor.encoder.embed.weight)
 
 
 def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
@@ -394,7 +409,8 @@ def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
     cfg = ImitationConfig(out=str(tmp_path / "run"), robots=2, max_steps=4, workers=0, net=SMALL.to_dict(),
                           teacher=str(teacher))
     t = ImitationTrainer(cfg)
-    assert t.cfg.teacher == str(tmp_path / "run" / "teacher.pt")
+    pinned = str((tmp_path / "run" / "teacher.pt").resolve())
+    assert t.cfg.teacher == pinned and t.workers[0].cfg.teacher == pinned
     assert (tmp_path / "run" / "teacher.pt").read_bytes() == teacher.read_bytes()
     samples, _ = t.workers[0].collect([(-3, 1, 1.0, True, 2)], use_student=False)[0]
     assert samples and all(0 <= y < (nb[c] >= 0).sum() for s in samples for nb, c, y in zip(s["neigh"], s["current"], s["label"]))
@@ -402,6 +418,16 @@ def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
     torch.save({"policy": PolicyNet(SMALL).state_dict(), "net_config": SMALL.to_dict()}, teacher)  # other weights
     with pytest.raises(CheckpointError, match="not the teacher"):
         ImitationTrainer(cfg)
+    with pytest.raises(CheckpointError, match="labelled by the teacher"):  # resumed without it
+        ImitationTrainer(replace(cfg, teacher=None))
+    mtsp = ImitationConfig(out=str(tmp_path / "mtsp"), robots=2, max_steps=4, workers=0, net=SMALL.to_dict())
+    ImitationTrainer(mtsp)._save()
+    with pytest.raises(CheckpointError, match="labelled by the mTSP expert"):  # a teacher for an mTSP run
+        ImitationTrainer(replace(mtsp, teacher=str(teacher)))
+    (tmp_path / "mtsp" / "data" / "iter_000.pt").write_bytes(b"")
+    with pytest.raises(CheckpointError, match="another expert"):  # nor its shards as prior data
+        ImitationTrainer(replace(cfg, out=str(tmp_path / "run2"), teacher=str(tmp_path / "run" / "teacher.pt"),
+                                 prior_data=(str(tmp_path / "mtsp"),)))
 
 
 def _four_node_observation(step: int):

@@ -49,7 +49,8 @@ def main() -> None:
     if a.table and Path(a.table).exists():
         lines += ["", "## Benchmark", "", Path(a.table).read_text()]
     lines += ["", "## Limits", "",
-              "This is an imitation-trained policy (behaviour cloning + DAgger of the map-sharing mTSP expert), "
+              "This is an imitation-trained policy (behaviour cloning + DAgger of the map-sharing mTSP expert or of a "
+              "teacher policy on the union map, see its checkpoint's trained.method), "
               "not the paper's 20000-episode SAC run (108 GPU hours); `bwexplore train --mode sac --init` continues "
               "from it with the privileged critic."]
     Path(a.out).write_text("\n".join(lines) + "\n")

@@ -153,7 +153,7 @@ class LearnedPlanner:
         # its (x, y) only for a node outside the lattice (compact formats carry x, y as float16)
         rel = (np.array([_header_xy(m, view) for m in heard], np.float32).reshape(-1, 2)
                - obs.xy[obs.current].astype(np.float32)) / np.float32(POS_SCALE_M)
-        logp = self.net.decide(h, mu, _slots(obs), self._ablate(vecs), rel)
+        logp = self.net.decide(h, mu, action_slots(obs), self._ablate(vecs), rel)
         if self.sample:
             p = np.exp(logp - logp.max())
             p /= p.sum()
@@ -262,7 +262,7 @@ def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:
     return obs.features, obs.neighbours, obs.current
 
 
-def _slots(obs) -> np.ndarray:
+def action_slots(obs) -> np.ndarray:
     """The action slots as networks.collate numbers them: the current node's valid neighbours in
     order, -1 after them."""
     row = obs.neighbours[obs.current]

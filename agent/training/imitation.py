@@ -1,4 +1,5 @@
-"""Imitation warm start: behaviour cloning of the map-sharing mTSP expert, then DAgger.
+"""Imitation warm start: behaviour cloning of the map-sharing mTSP expert (or of a teacher policy
+run as learned-global on the union map, ``teacher``), then DAgger.
 
 Read top to bottom: (1) rollouts on Ray actors produce team-step samples (every robot's own-belief
 observation and the expert's label); iteration 0 is driven by the expert (pure BC data), later
@@ -13,6 +14,7 @@ the best policy is saved. Everything is checkpointed and resumes.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import shutil
 import time
@@ -58,7 +60,8 @@ class ImitationConfig:
     device: str = "cpu"  # the learner's device ("cuda" on a GPU machine); rollouts always run on CPUs
     init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
     prior_data: tuple[str, ...] = ()  # earlier run folders whose data/ shards join the aggregate (read only)
-    teacher: str | None = None  # a policy checkpoint run as learned-global on the union map labels the data (None: the mTSP expert)
+    teacher: str | None = None  # a policy checkpoint run as learned-global on the union map labels the data (None: the mTSP expert);
+    # with a teacher the intent target is the node the teacher moves the robot to (one step), not an mTSP viewpoint
     ema: float = 0.0  # > 0: the policy rolled out, evaluated and saved is this exponential average of the weights
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
@@ -312,26 +315,47 @@ class ImitationTrainer:
             self.data += torch.load(shard, weights_only=False)
 
     def _pin_teacher(self) -> None:
-        """A teacher's labels are the run's data: the run keeps its own copy (``teacher.pt``), and a
-        resumed run given another file (say, the checkpoint the teacher was, since replaced) stops."""
-        if not self.cfg.teacher:
-            return
+        """A run's labels come from one expert: the mTSP planner, or a teacher policy the run keeps
+        its own copy of (``teacher.pt``, so replacing the file it was given changes nothing). A
+        resumed run must name the same expert: another teacher file, a teacher for a run labelled
+        by mTSP, or none for a run labelled by a teacher stops with one line (``CheckpointError``)."""
+        from agent.planners import CheckpointError  # a user error: one line from the CLI
+
         pinned = self.out / "teacher.pt"
+        started = (self.out / "ckpt.pt").exists() or any((self.out / "data").glob("iter_*.pt"))
+        if not self.cfg.teacher:
+            if pinned.exists():
+                raise CheckpointError(f"{self.out} was labelled by the teacher {pinned}: pass --teacher {pinned}")
+            return
         given = Path(self.cfg.teacher)
         if not pinned.exists():
-            shutil.copy(given, pinned)
+            if started:
+                raise CheckpointError(f"{self.out} was labelled by the mTSP expert: start another --out for --teacher")
+            tmp = pinned.with_suffix(".tmp")
+            shutil.copy(given, tmp)  # whole or not at all
+            tmp.replace(pinned)
         elif given.resolve() != pinned.resolve() and given.read_bytes() != pinned.read_bytes():
-            from agent.planners import CheckpointError  # a user error: one line from the CLI
-
             raise CheckpointError(f"--teacher {given} is not the teacher this run was labelled by ({pinned}): "
-                             f"pass --teacher {pinned} or start another --out")
-        self.cfg = replace(self.cfg, teacher=str(pinned))
+                                  f"pass --teacher {pinned} or start another --out")
+        self.cfg = replace(self.cfg, teacher=str(pinned.resolve()))
+
+    def expert_name(self) -> str:
+        """What labelled this run's data (written into the policies it saves)."""
+        if not self.cfg.teacher:
+            return "mTSP expert"
+        return f"teacher policy sha256 {hashlib.sha256(Path(self.cfg.teacher).read_bytes()).hexdigest()[:16]}"
 
     def _load_prior(self) -> int:
         """DAgger aggregates every labelled state it has seen: an earlier run's shards (the same
         observation and label format) join this run's data. Returns the team steps added."""
         before = len(self.data)
+        mine = Path(self.cfg.teacher).read_bytes() if self.cfg.teacher else None
         for run in self.cfg.prior_data:
+            theirs = Path(run) / "teacher.pt"
+            if (theirs.read_bytes() if theirs.exists() else None) != mine:
+                from agent.planners import CheckpointError
+
+                raise CheckpointError(f"--prior-data {run}: its labels come from another expert than this run's")
             shards = sorted((Path(run) / "data").glob("iter_*.pt"))
             if not shards:
                 raise FileNotFoundError(f"{run}: no data/iter_*.pt shards to aggregate")
@@ -484,7 +508,7 @@ class ImitationTrainer:
             if improved:
                 self.best = score
                 torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
-                            "trained": {"method": "BC+DAgger from the mTSP expert", "iteration": it,
+                            "trained": {"method": f"BC+DAgger from the {self.expert_name()}", "iteration": it,
                                         "team_steps": len(self.data), "wall_s": row["wall_s"],
                                         "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}}},
                            self.out / "best.pt")

@@ -50,7 +50,7 @@ class SACConfig:
     init_alpha: float = 0.05  # fine-tuning a cloned policy: alpha = 1 (from scratch) drowned it in entropy
     detach_messages: bool = False
     critic_warmup: int = 0  # the first updates train the critics only (actor and alpha wait for a critic worth following)
-    critic_from_actor: bool = True  # with init: the critics' graph encoders start as the actor's (same features, same lattice)
+    critic_from_actor: bool = True  # with init: the critics' graph encoders and state decoders start as the actor's (same features, same lattice)
     workers: int = 2
     ray_address: str | None = None
     max_steps: int = 128
@@ -212,7 +212,7 @@ class SACLearner:
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.log_alpha = torch.tensor(float(np.log(cfg.init_alpha)), requires_grad=True)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.critic_lr or cfg.lr)
+        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.lr if cfg.critic_lr is None else cfg.critic_lr)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
 
     def _batch(self, teams: list[dict], which: str):
@@ -263,16 +263,16 @@ class SACLearner:
 
     def update(self, teams: list[dict], actor: bool = True) -> dict:
         """One SAC update on a batch of team transitions; ``actor=False`` updates the critics (and
-        their targets) only, as during ``critic_warmup`` (the actor columns are then NaN)."""
+        their targets) only, as during ``critic_warmup`` (the actor's statistics are then absent)."""
         cfg = self.cfg
         q1, q2, y, qmin, (g, team, msgs) = self._critic_terms(teams)
         loss_q = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         self.opt_q.zero_grad()
         loss_q.backward()
         self.opt_q.step()
-        if not actor:
+        if not actor:  # the actor's columns are left out (blank in metrics.csv), not NaN: a NaN is a real divergence
             self._update_targets()
-            return dict(zip(UPDATE_STATS, (loss_q.item(), float("nan"), float(self.log_alpha.exp()), float("nan"))))
+            return {"loss_q": loss_q.item(), "alpha": self.log_alpha.detach().exp().item()}
         alpha = self.log_alpha.exp().detach()
         logp = self._policy(g, team, cfg.detach_messages, msgs)
         p = logp.exp()
@@ -381,8 +381,7 @@ def train_sac(cfg: SACConfig) -> None:
                "rollout_D": float(np.mean([e["D"] for _, e in res])),
                "rollout_return": float(np.mean([e["return"] for _, e in res]))}
         # every row has every column (blank before updates start): a new file's header is the first row's keys
-        row |= {k: float(np.nanmean([s[k] for s in stats])) if stats and not np.isnan([s[k] for s in stats]).all() else ""
-                for k in UPDATE_STATS}
+        row |= {k: float(np.mean(v)) if (v := [s[k] for s in stats if k in s]) else "" for k in UPDATE_STATS}
         append_metrics_row(out / "metrics.csv", row)
         tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
         shards.append(new_trans)  # only this round's transitions are written (the buffer is never rewritten)
