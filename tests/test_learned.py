@@ -205,10 +205,10 @@ def test_sac_critic_warmup_trains_the_critics_only_and_starts_them_from_the_acto
             assert torch.equal(v, actor0[f"state_dec.{k}"])
     scratch = SACLearner(replace(cfg, critic_from_actor=False))
     assert not torch.equal(scratch.q1.encoder.embed.weight, actor0["encoder.embed.weight"])
-    alpha0, q0, qt0 = float(learner.log_alpha), learner.q1.head[0].weight.clone(), learner.q1_t.head[0].weight.clone()
+    alpha0, q0, qt0 = learner.log_alpha.item(), learner.q1.head[0].weight.clone(), learner.q1_t.head[0].weight.clone()
     stats = learner.update(trans, actor=False)
     assert all(torch.equal(v, actor0[k]) for k, v in learner.actor.state_dict().items())
-    assert float(learner.log_alpha) == alpha0 and not torch.equal(q0, learner.q1.head[0].weight)
+    assert learner.log_alpha.item() == alpha0 and not torch.equal(q0, learner.q1.head[0].weight)
     assert not torch.equal(qt0, learner.q1_t.head[0].weight)  # the targets follow the critics
     assert np.isfinite(stats["loss_q"]) and "loss_pi" not in stats
     learner.update(trans)  # after the warm-up the actor moves too
