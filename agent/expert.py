@@ -120,8 +120,8 @@ class PolicyTeacher(TeamExpert):
         self.policy = policy  # a NumpyPolicy (agent.inference)
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
-        robots = sorted(robot_nodes)
-        obs = [self.graph.observe(r, 0, robot_nodes[r], robot_nodes, visited=self.visited) for r in robots]
+        robots = sorted(robot_nodes)  # the first is the anchor: ``obs_u`` is its observation already
+        obs = [obs_u] + [self.graph.observe(r, 0, robot_nodes[r], robot_nodes, visited=self.visited) for r in robots[1:]]
         enc = self.policy.encode([(o.features, o.neighbours, o.current) for o in obs])
         mus = np.stack([mu for _, mu in enc])
         xy = self.node_xy[[robot_nodes[r] for r in robots]].astype(np.float32)

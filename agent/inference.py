@@ -42,7 +42,8 @@ def single_thread_blas() -> None:
     threadpool_limits(1, user_api="blas")
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """A file's content hash (hex): what identifies a checkpoint, wherever it was copied."""
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
@@ -61,7 +62,7 @@ def export_npz(checkpoint: Path, out: Path | None = None) -> Path:
     checkpoint = Path(checkpoint)
     blob = torch.load(checkpoint, map_location="cpu", weights_only=False)
     arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in blob["policy"].items()}
-    meta = {"net_config": blob["net_config"], "source_sha256": _sha256(checkpoint)}
+    meta = {"net_config": blob["net_config"], "source_sha256": file_sha256(checkpoint)}
     out = Path(out) if out is not None else sidecar_path(checkpoint)
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.stem + ".", suffix=".tmp.npz")  # per writer:
@@ -89,7 +90,7 @@ def _read_npz(path: Path, sha: str) -> tuple[dict, dict] | None:
 def load_weights(checkpoint: Path) -> tuple[dict, dict]:
     """(state dict as float32 arrays, net config) of a checkpoint, from a matching sidecar if any."""
     checkpoint = Path(checkpoint)
-    sha = _sha256(checkpoint)
+    sha = file_sha256(checkpoint)
     for cand in (sidecar_path(checkpoint), _cache_dir() / f"{sha}.npz"):
         if cand.exists() and (got := _read_npz(cand, sha)) is not None:
             return got

@@ -125,9 +125,10 @@ class RobotAgent:
         return [latest[s] for s in sorted(latest)]
 
     def _presume(self, inbox: list[RobotMessage]) -> None:
-        """(``inbox``: team mates' messages.) Team mates presumably saw what lies around every node they were heard on: every position
-        in the inbox, not only each sender's newest (a delayed message still tells where its sender
-        stood). Nodes this robot sensed from itself or presumed from before are skipped."""
+        """Team mates presumably saw what lies around every node they were heard on: every position
+        in ``inbox`` (team mates' messages only), not only each sender's newest (a delayed message
+        still tells where its sender stood). Nodes this robot sensed from itself or presumed from
+        before are skipped."""
         fresh = []
         for m in inbox:
             if 0 <= m.node < self.lattice.n_nodes and not self.presumed_from[m.node]:

@@ -70,9 +70,10 @@ class BenchSpec:
 
 def checkpoint_hash(path: str | None) -> str:
     """Content hash of a policy checkpoint (the shipped one when None): a retrained file is a new setting."""
+    from agent.inference import file_sha256
     from agent.planners import DEFAULT_CHECKPOINT
 
-    return hashlib.sha256(Path(path or DEFAULT_CHECKPOINT).read_bytes()).hexdigest()[:16]
+    return file_sha256(Path(path or DEFAULT_CHECKPOINT))[:16]
 
 
 def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: int, ck_hash: str | None) -> dict:

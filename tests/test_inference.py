@@ -98,9 +98,9 @@ def test_shipped_sidecar_matches_and_deploys_without_torch(dungeon):
 
     assert sidecar_path(DEFAULT_CHECKPOINT).exists()
     sd, cfg = load_weights(DEFAULT_CHECKPOINT)
-    from agent.inference import _read_npz, _sha256
+    from agent.inference import _read_npz, file_sha256
 
-    assert _read_npz(sidecar_path(DEFAULT_CHECKPOINT), _sha256(DEFAULT_CHECKPOINT)) is not None, \
+    assert _read_npz(sidecar_path(DEFAULT_CHECKPOINT), file_sha256(DEFAULT_CHECKPOINT)) is not None, \
         "agent/checkpoints/learned.npz is stale: python -c 'from agent.inference import export_npz; ...'"
     code = ("import sys; from world.maps import generate_dungeon; from agent.episode import Episode, EpisodeConfig;"
             "from agent.planners import make_planner; from world.world import WorldConfig;"

@@ -14,7 +14,6 @@ the best policy is saved. Everything is checkpointed and resumes.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import shutil
 import time
@@ -27,7 +26,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M, team_positions
-from agent.inference import export_npz
+from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
@@ -318,11 +317,13 @@ class ImitationTrainer:
         """A run's labels come from one expert: the mTSP planner, or a teacher policy the run keeps
         its own copy of (``teacher.pt``, so replacing the file it was given changes nothing). A
         resumed run must name the same expert: another teacher file, a teacher for a run labelled
-        by mTSP, or none for a run labelled by a teacher stops with one line (``CheckpointError``)."""
+        by mTSP, or none for a run labelled by a teacher stops with one line (``CheckpointError``).
+        Sets ``teacher_sha`` (None: the mTSP expert), what names the expert from then on."""
         from agent.planners import CheckpointError  # a user error: one line from the CLI
 
         pinned = self.out / "teacher.pt"
         started = (self.out / "ckpt.pt").exists() or any((self.out / "data").glob("iter_*.pt"))
+        self.teacher_sha = None
         if not self.cfg.teacher:
             if pinned.exists():
                 raise CheckpointError(f"{self.out} was labelled by the teacher {pinned}: pass --teacher {pinned}")
@@ -334,25 +335,23 @@ class ImitationTrainer:
             tmp = pinned.with_suffix(".tmp")
             shutil.copy(given, tmp)  # whole or not at all
             tmp.replace(pinned)
-        elif given.resolve() != pinned.resolve() and given.read_bytes() != pinned.read_bytes():
+        self.teacher_sha = file_sha256(pinned)
+        if file_sha256(given) != self.teacher_sha:
             raise CheckpointError(f"--teacher {given} is not the teacher this run was labelled by ({pinned}): "
                                   f"pass --teacher {pinned} or start another --out")
         self.cfg = replace(self.cfg, teacher=str(pinned.resolve()))
 
     def expert_name(self) -> str:
         """What labelled this run's data (written into the policies it saves)."""
-        if not self.cfg.teacher:
-            return "mTSP expert"
-        return f"teacher policy sha256 {hashlib.sha256(Path(self.cfg.teacher).read_bytes()).hexdigest()[:16]}"
+        return f"teacher policy sha256 {self.teacher_sha[:16]}" if self.teacher_sha else "mTSP expert"
 
     def _load_prior(self) -> int:
         """DAgger aggregates every labelled state it has seen: an earlier run's shards (the same
         observation and label format) join this run's data. Returns the team steps added."""
         before = len(self.data)
-        mine = Path(self.cfg.teacher).read_bytes() if self.cfg.teacher else None
         for run in self.cfg.prior_data:
             theirs = Path(run) / "teacher.pt"
-            if (theirs.read_bytes() if theirs.exists() else None) != mine:
+            if (file_sha256(theirs) if theirs.exists() else None) != self.teacher_sha:
                 from agent.planners import CheckpointError
 
                 raise CheckpointError(f"--prior-data {run}: its labels come from another expert than this run's")
