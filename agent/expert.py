@@ -79,24 +79,25 @@ class TeamExpert:
             dist = obs_u.distances_from([targets[r] for r in robots])
             dist_to = {r: dist[k] for k, r in enumerate(robots)}
         self.last_targets = {r: int(obs_u.node_ids[j]) for r, j in targets.items()}
-        xy = self.node_xy
         for r, obs in student_obs.items():
-            acts = obs.action_nodes()
-            if r not in targets:
-                out[r] = 0  # nothing left to explore for it: stay
-                continue
-            here = xy[robot_nodes[r]]
-            best, key = 0, None
-            for slot, j in enumerate(acts):
-                node = int(obs.node_ids[j])
-                if node < 0 or node not in index:
-                    continue
-                d = dist_to[r][index[node]]
-                k = (round(float(np.linalg.norm(xy[node] - here) + d), 6), float(d))
-                if key is None or k < key:
-                    best, key = slot, k
-            out[r] = best
+            out[r] = self._best_slot(obs, index, dist_to[r], robot_nodes[r]) if r in targets else 0  # no target: stay
         return out
+
+    def _best_slot(self, obs: Observation, index: dict[int, int], dist_row: np.ndarray, here_node: int) -> int:
+        """The slot of ``obs`` (a robot's own graph) minimising edge length + union-graph distance
+        ``dist_row`` (from the target to every union node), ties towards more progress."""
+        xy = self.node_xy
+        here = xy[here_node]
+        best, key = 0, None
+        for slot, j in enumerate(obs.action_nodes()):
+            node = int(obs.node_ids[j])
+            if node < 0 or node not in index:
+                continue
+            d = dist_row[index[node]]
+            k = (round(float(np.linalg.norm(xy[node] - here) + d), 6), float(d))
+            if key is None or k < key:
+                best, key = slot, k
+        return best
 
 
 class PolicyTeacher(TeamExpert):
@@ -115,9 +116,12 @@ class PolicyTeacher(TeamExpert):
     (``LearnedPlanner._leave_loops``; those act on the student at deployment anyway).
     """
 
-    def __init__(self, lattice: Lattice, utility_radius_m: float, policy):
+    def __init__(self, lattice: Lattice, utility_radius_m: float, policy, min_prob: float = 1e-3):
         super().__init__(lattice, utility_radius_m)
         self.policy = policy  # a NumpyPolicy (agent.inference)
+        self.min_prob = min_prob  # teacher choices below this probability are left out of the soft labels
+        self._choices: dict[int, list[tuple[int, float]]] = {}  # robot -> (union compact node, probability)
+        self.last_soft: dict[int, np.ndarray] = {}
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
         robots = sorted(robot_nodes)  # the first is the anchor: ``obs_u`` is its observation already
@@ -126,11 +130,38 @@ class PolicyTeacher(TeamExpert):
         mus = np.stack([mu for _, mu in enc])
         xy = self.node_xy[[robot_nodes[r] for r in robots]].astype(np.float32)
         targets: dict[int, int] = {}
+        self._choices = {}
         for k, (r, o) in enumerate(zip(robots, obs)):
             mates = [j for j in range(len(robots)) if j != k]
             rel = (xy[mates] - xy[k]) / np.float32(POS_SCALE_M)
             logp = self.policy.decide(enc[k][0], enc[k][1], action_slots(o), mus[mates], rel)
-            node = int(o.node_ids[o.action_nodes()[int(np.argmax(logp))]])
+            acts = o.action_nodes()
+            node = int(o.node_ids[acts[int(np.argmax(logp))]])
             if node in index:
                 targets[r] = index[node]
+            p = np.exp(logp[:len(acts)])
+            keep = p >= self.min_prob
+            self._choices[r] = [(index[int(n)], float(q)) for n, q in zip(o.node_ids[acts[keep]], p[keep]) if int(n) in index]
         return targets
+
+    def _slots_towards(self, obs_u: Observation, index: dict[int, int], targets: dict[int, int],
+                       robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
+        """The hard labels (towards the teacher's most likely node), and in ``self.last_soft`` each
+        robot's soft label: the teacher's probability of every node it could move to, carried to the
+        student's slot that best follows the union graph there (the hard rule, per node), renormalised.
+        Why: the teacher's distribution also says how sure it is and what it would do otherwise
+        (distillation's dark knowledge), where the hard label is one sample of near-equal choices."""
+        out = super()._slots_towards(obs_u, index, targets, robot_nodes, student_obs)
+        self.last_soft = {}
+        sources = sorted({u for r in student_obs for u, _ in self._choices.get(r, ())})
+        if not sources:
+            return out
+        dist = dict(zip(sources, obs_u.distances_from(sources)))
+        for r, obs in student_obs.items():
+            if not self._choices.get(r):
+                continue
+            soft = np.zeros(len(obs.action_nodes()), np.float32)
+            for u, q in self._choices[r]:
+                soft[self._best_slot(obs, index, dist[u], robot_nodes[r])] += q
+            self.last_soft[r] = soft / soft.sum()
+        return out

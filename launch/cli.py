@@ -744,6 +744,7 @@ def train(
     critic_lr: Optional[float] = typer.Option(None, "--critic-lr", help="sac: the critics' Adam learning rate (default: --lr)."),
     prior_data: str = typer.Option("", "--prior-data", help="imitation: earlier run folders (comma separated) whose data/ shards join the aggregate, read only."),
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
+    soft_weight: float = typer.Option(0.0, "--soft-weight", help="imitation with --teacher: weight of a cross-entropy on the teacher's whole distribution over the robot's slots, beside its most likely choice (0 = hard labels only)."),
     message_positions: bool = typer.Option(False, "--message-positions", help="imitation: a received message's key also holds its sender's position relative to the receiver (from the header; added to a policy given with --init at zero, so it starts deciding as that one)."),
 ) -> None:
     """Train the learned planner: imitation of the map-sharing mTSP expert or a --teacher policy (BC, then DAgger), then
@@ -795,6 +796,8 @@ def train(
             load_policy(teacher)
         except CheckpointError as exc:
             raise UsageError(f"--teacher {exc}") from None
+    if soft_weight < 0 or (soft_weight > 0 and teacher is None):
+        raise UsageError(f"--soft-weight must be >= 0 and needs --teacher (the mTSP expert has no distribution), got {soft_weight}")
     if critic_warmup < 0 or (critic_lr is not None and critic_lr <= 0):
         raise UsageError(f"--critic-warmup must be >= 0 and --critic-lr > 0, got {critic_warmup}, {critic_lr}")
     if mode == "sac":
@@ -831,7 +834,7 @@ def train(
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
                           init=str(init) if init else None, device=device, message_format=message_format,
                           prior_data=priors, ema=ema, coverage_weight=coverage_weight,
-                          teacher=str(teacher) if teacher else None,
+                          teacher=str(teacher) if teacher else None, soft_weight=soft_weight,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0, coverage_head=coverage_weight > 0,
                                         message_positions=message_positions).to_dict())
     ImitationTrainer(cfg).run()

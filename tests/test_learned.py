@@ -149,7 +149,7 @@ def test_policy_teacher_labels_the_slot_of_the_node_it_moves_each_robot_to(dunge
     net.load_state_dict(blob["policy"])
     ep = Episode(dungeon, lambda i: GreedyPlanner(), EpisodeConfig(n_robots=4, seed=2, world=WorldConfig(max_steps=30)))
     teacher = PolicyTeacher(ep.world.lattice, ep.world.config.utility_radius_m, load_policy(DEFAULT_CHECKPOINT))
-    checked = 0
+    checked = soft_checked = 0
     for _ in range(10):  # steps where the offsets' sign changes 4 of the 40 choices (a flipped sign fails)
         ep.step()
         nodes = {i: ep.world.nodes[i] for i in range(4)}
@@ -162,7 +162,8 @@ def test_policy_teacher_labels_the_slot_of_the_node_it_moves_each_robot_to(dunge
             h, mu = net.encode(g)
             pos = torch.from_numpy(ep.world.node_xy[[nodes[i] for i in range(4)]].astype(np.float32) / POS_SCALE_M)
             rec, mask, rel = team_messages(mu, torch.zeros(4, dtype=torch.long), None, pos)
-            choice = net.decide(g, h, mu, rec, mask, rel).argmax(-1)
+            logp = net.decide(g, h, mu, rec, mask, rel)
+            choice = logp.argmax(-1)
         for i, o in obs.items():
             acts = o.node_ids[o.action_nodes()]
             assert 0 <= labels[i] < len(acts)
@@ -171,7 +172,41 @@ def test_policy_teacher_labels_the_slot_of_the_node_it_moves_each_robot_to(dunge
             if target in acts:
                 assert acts[labels[i]] == target
                 checked += 1
-    assert checked >= 12
+            # the soft label: the teacher's distribution, each node's probability on the slot of that node
+            soft = teacher.last_soft[i]
+            assert soft.shape == (len(acts),) and abs(soft.sum() - 1) < 1e-5
+            u_acts = union[i].node_ids[union[i].action_nodes()]
+            p = logp[i, :len(u_acts)].exp().numpy()
+            if all(n in acts for n, q in zip(u_acts, p) if q >= teacher.min_prob):
+                ref = np.zeros(len(acts))
+                for n, q in zip(u_acts, p):
+                    if q >= teacher.min_prob:
+                        ref[list(acts).index(n)] += q
+                assert np.allclose(soft, ref / ref.sum(), atol=1e-4)
+                soft_checked += 1
+    assert checked >= 12 and soft_checked >= 12
+
+
+def test_teacher_rollouts_store_soft_labels_and_the_loss_reads_each_robot_s_own(dungeon):
+    """A teacher-labelled sample holds each robot's soft label (over its own valid slots, summing to
+    1, its hard label among the likely ones), and the soft loss is the cross-entropy of each robot's
+    own row: recomputed here from the network's log-probabilities."""
+    from agent.planners import DEFAULT_CHECKPOINT
+    from agent.training.imitation import ImitationConfig, batch_loss, rollout, team_logp
+
+    cfg = ImitationConfig(robots=3, max_steps=6, teacher=str(DEFAULT_CHECKPOINT), net=SMALL.to_dict())
+    samples, _ = rollout(None, cfg, 3, 1, 1.0)
+    for s in samples:
+        for nb, c, y, q in zip(s["neigh"], s["current"], s["label"], s["soft"]):
+            assert q.shape == ((nb[c] >= 0).sum(),) and abs(q.sum() - 1) < 1e-5 and q[y] > 0
+    torch.manual_seed(0)
+    net = PolicyNet(SMALL)
+    stats: dict = {}
+    batch_loss(net, samples[:4], False, 0.0, np.random.default_rng(0), stats=stats, soft_weight=1.0)
+    logp, _ = team_logp(net, samples[:4], False, None, None)
+    qs = [q for s in samples[:4] for q in s["soft"]]
+    ref = -np.mean([float((torch.from_numpy(q) * logp[r, :len(q)]).sum()) for r, q in enumerate(qs)])
+    assert abs(stats["soft_ce"] - ref) < 1e-4
 
 
 def test_sac_updates_reduce_critic_loss():

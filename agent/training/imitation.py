@@ -61,6 +61,7 @@ class ImitationConfig:
     prior_data: tuple[str, ...] = ()  # earlier run folders whose data/ shards join the aggregate (read only)
     teacher: str | None = None  # a policy checkpoint run as learned-global on the union map labels the data (None: the mTSP expert);
     # with a teacher the intent target is the node the teacher moves the robot to (one step), not an mTSP viewpoint
+    soft_weight: float = 0.0  # > 0 (with a teacher): also cross-entropy on the teacher's whole distribution, carried to the student's slots
     ema: float = 0.0  # > 0: the policy rolled out, evaluated and saved is this exponential average of the weights
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
@@ -120,6 +121,8 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                         "intent": intent,
                         # privileged: which of the robot's nodes still hold utility for the team
                         "team_util": [expert.team_has_utility(obs[i].node_ids) for i in alive],
+                        # a teacher's probabilities over the robot's slots (None: the mTSP expert, or no choice)
+                        "soft": [getattr(expert, "last_soft", {}).get(i) for i in alive],
                         # what each robot's message this step was computed from: its last decision's
                         # observation (None before its first decision: it sent no vector)
                         "msg": [prev.get(i) for i in alive]})
@@ -241,14 +244,43 @@ def coverage_loss(net: PolicyNet, teams: list[dict], h: torch.Tensor, f_co: torc
     return F.binary_cross_entropy_with_logits(logits, y)
 
 
+def soft_targets(teams: list[dict], width: int) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The teacher's soft labels of a batch: (robot rows in the batch, (rows, width) probabilities,
+    zero on padded slots); None when no robot of the batch has one (mTSP or older data)."""
+    rows, out = [], []
+    r = 0
+    for t in teams:
+        for q in t.get("soft") or [None] * len(t["label"]):
+            if q is not None:
+                row = np.zeros(width, np.float32)
+                row[:len(q)] = q
+                rows.append(r)
+                out.append(row)
+            r += 1
+    if not rows:
+        return None
+    return torch.tensor(rows), torch.from_numpy(np.stack(out))
+
+
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
                intent_weight: float = 0.0, message_format: str = "f32",
-               coverage_weight: float = 0.0, stats: dict | None = None) -> tuple[torch.Tensor, float]:
+               coverage_weight: float = 0.0, stats: dict | None = None,
+               soft_weight: float = 0.0) -> tuple[torch.Tensor, float]:
     """The imitation loss of a batch of team steps (cross-entropy on the expert's labels, plus the
-    weighted auxiliary losses) and the expert agreement; ``stats`` receives the auxiliary losses."""
+    weighted soft-label and auxiliary losses) and the expert agreement; ``stats`` receives the
+    soft-label and auxiliary losses."""
     logp, y, mu, h, f_co = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
                                      with_context=True)
     loss = F.nll_loss(logp, y)
+    if soft_weight > 0:
+        soft = soft_targets(teams, logp.shape[1])
+        if soft is not None:
+            rows, q = soft
+            q = q.to(logp.device)
+            ce = -torch.where(q > 0, q * logp[rows], torch.zeros_like(q)).sum(-1).mean()
+            loss = loss + soft_weight * ce
+            if stats is not None:
+                stats["soft_ce"] = ce.item()
     if coverage_weight > 0 and net.coverage is not None:
         cov = coverage_loss(net, teams, h, f_co)
         if cov is not None:
@@ -445,7 +477,7 @@ class ImitationTrainer:
 
     def train_epochs(self) -> dict:
         self.net.train()
-        losses, accs, covs, t0, n = [], [], [], time.time(), 0
+        losses, accs, covs, softs, t0, n = [], [], [], [], time.time(), 0
         bt = self.cfg.batch_teams
         per_epoch = len(self.data) // bt
         total = per_epoch * self.cfg.epochs_per_iter
@@ -458,9 +490,12 @@ class ImitationTrainer:
                 stats: dict = {}
                 loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
-                                       self.cfg.message_format, self.cfg.coverage_weight, stats)
+                                       self.cfg.message_format, self.cfg.coverage_weight, stats,
+                                       soft_weight=self.cfg.soft_weight)
                 if "coverage_bce" in stats:
                     covs.append(stats["coverage_bce"])
+                if "soft_ce" in stats:
+                    softs.append(stats["soft_ce"])
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
@@ -477,6 +512,7 @@ class ImitationTrainer:
                 "accuracy": float(np.mean(accs[-200:])) if accs else float("nan"),
                 **({"coverage_bce": float(np.mean(covs[-200:])) if covs else float("nan")}
                    if self.cfg.coverage_weight > 0 else {}),
+                **({"soft_ce": float(np.mean(softs[-200:])) if softs else float("nan")} if self.cfg.soft_weight > 0 else {}),
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:
