@@ -459,6 +459,8 @@ def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
     ImitationTrainer(mtsp)._save()
     with pytest.raises(CheckpointError, match="labelled by the mTSP expert"):  # a teacher for an mTSP run
         ImitationTrainer(replace(mtsp, teacher=str(teacher)))
+    with pytest.raises(ValueError, match="needs a teacher"):  # soft labels need a teacher's distribution
+        ImitationTrainer(replace(mtsp, out=str(tmp_path / "soft"), soft_weight=1.0))
     (tmp_path / "mtsp" / "data" / "iter_000.pt").write_bytes(b"")
     with pytest.raises(CheckpointError, match="another expert"):  # nor its shards as prior data
         ImitationTrainer(replace(cfg, out=str(tmp_path / "run2"), teacher=str(tmp_path / "run" / "teacher.pt"),

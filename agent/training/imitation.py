@@ -316,6 +316,8 @@ class ImitationTrainer:
             if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
+        if cfg.soft_weight > 0 and not cfg.teacher:
+            raise ValueError("soft_weight > 0 needs a teacher: the mTSP expert has no distribution to imitate")
         self._pin_teacher()
         self._resume()
         self.prior = self._load_prior()
@@ -543,7 +545,8 @@ class ImitationTrainer:
             if improved:
                 self.best = score
                 torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
-                            "trained": {"method": f"BC+DAgger from the {self.expert_name()}", "iteration": it,
+                            "trained": {"method": f"BC+DAgger from the {self.expert_name()}"
+                                                  + (f", soft labels W={self.cfg.soft_weight}" if self.cfg.soft_weight > 0 else ""), "iteration": it,
                                         "team_steps": len(self.data), "wall_s": row["wall_s"],
                                         "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}}},
                            self.out / "best.pt")
