@@ -203,7 +203,7 @@ def test_teacher_rollouts_store_soft_labels_and_the_loss_reads_each_robot_s_own(
     net = PolicyNet(SMALL)
     stats: dict = {}
     batch_loss(net, samples[:4], False, 0.0, np.random.default_rng(0), stats=stats, soft_weight=1.0)
-    logp, _ = team_logp(net, samples[:4], False, None, None)
+    logp = team_logp(net, samples[:4], False, None, None)[0].detach()
     qs = [q for s in samples[:4] for q in s["soft"]]
     ref = -np.mean([float((torch.from_numpy(q) * logp[r, :len(q)]).sum()) for r, q in enumerate(qs)])
     assert abs(stats["soft_ce"] - ref) < 1e-4
