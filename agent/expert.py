@@ -26,6 +26,7 @@ class TeamExpert:
         self.visited = np.zeros(lattice.n_nodes, bool)
         self.max_viewpoints = max_viewpoints
         self.node_xy = lattice.node_xy()
+        self.last_soft: dict[int, np.ndarray] = {}  # robot -> soft label (only a teacher has a distribution)
 
     def absorb(self, beliefs: list[np.ndarray]) -> None:
         new = np.maximum.reduce([self.union.grid] + list(beliefs))  # -1 < 0 < 1; truth never conflicts
@@ -50,7 +51,13 @@ class TeamExpert:
         obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes, visited=self.visited)
         index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
         targets = self._targets(obs_u, index, robot_nodes)
-        return self._slots_towards(obs_u, index, targets, robot_nodes, student_obs)
+        return self._slots_towards(obs_u, index, targets, robot_nodes, student_obs, self._distances(obs_u, targets))
+
+    def _distances(self, obs_u: Observation, targets: dict[int, int]) -> dict[int, np.ndarray]:
+        """Union-graph distances from each node labels are made towards (compact index -> row): here
+        the targets, each once however many robots share it."""
+        sources = sorted(set(targets.values()))
+        return dict(zip(sources, obs_u.distances_from(sources))) if sources else {}
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
         """robot -> compact index (in ``obs_u``, the union graph seen from the lowest robot) of the
@@ -70,18 +77,14 @@ class TeamExpert:
         return targets
 
     def _slots_towards(self, obs_u: Observation, index: dict[int, int], targets: dict[int, int],
-                       robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
+                       robot_nodes: dict[int, int], student_obs: dict[int, Observation],
+                       dist: dict[int, np.ndarray]) -> dict[int, int]:
         """Each robot's label: the slot of its own graph that best follows the union graph towards
-        its target (edge length + union distance, ties towards more progress; no target: stay)."""
-        out: dict[int, int] = {}
-        if targets:
-            robots = sorted(targets)
-            dist = obs_u.distances_from([targets[r] for r in robots])
-            dist_to = {r: dist[k] for k, r in enumerate(robots)}
+        its target (edge length + union distance ``dist[target]``, ties towards more progress; no
+        target: stay)."""
         self.last_targets = {r: int(obs_u.node_ids[j]) for r, j in targets.items()}
-        for r, obs in student_obs.items():
-            out[r] = self._best_slot(obs, index, dist_to[r], robot_nodes[r]) if r in targets else 0  # no target: stay
-        return out
+        return {r: self._best_slot(obs, index, dist[targets[r]], robot_nodes[r]) if r in targets else 0
+                for r, obs in student_obs.items()}
 
     def _best_slot(self, obs: Observation, index: dict[int, int], dist_row: np.ndarray, here_node: int) -> int:
         """The slot of ``obs`` (a robot's own graph) minimising edge length + union-graph distance
@@ -121,7 +124,6 @@ class PolicyTeacher(TeamExpert):
         self.policy = policy  # a NumpyPolicy (agent.inference)
         self.min_prob = min_prob  # teacher choices below this probability are left out of the soft labels
         self._choices: dict[int, list[tuple[int, float]]] = {}  # robot -> (union compact node, probability)
-        self.last_soft: dict[int, np.ndarray] = {}
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
         robots = sorted(robot_nodes)  # the first is the anchor: ``obs_u`` is its observation already
@@ -144,19 +146,22 @@ class PolicyTeacher(TeamExpert):
             self._choices[r] = [(index[int(n)], float(q)) for n, q in zip(o.node_ids[acts[keep]], p[keep]) if int(n) in index]
         return targets
 
+    def _distances(self, obs_u: Observation, targets: dict[int, int]) -> dict[int, np.ndarray]:
+        """From every node the teacher might move a robot to (its most likely ones, the targets,
+        among them): one pass serves the hard and the soft labels."""
+        sources = sorted(set(targets.values()) | {u for ch in self._choices.values() for u, _ in ch})
+        return dict(zip(sources, obs_u.distances_from(sources))) if sources else {}
+
     def _slots_towards(self, obs_u: Observation, index: dict[int, int], targets: dict[int, int],
-                       robot_nodes: dict[int, int], student_obs: dict[int, Observation]) -> dict[int, int]:
+                       robot_nodes: dict[int, int], student_obs: dict[int, Observation],
+                       dist: dict[int, np.ndarray]) -> dict[int, int]:
         """The hard labels (towards the teacher's most likely node), and in ``self.last_soft`` each
         robot's soft label: the teacher's probability of every node it could move to, carried to the
         student's slot that best follows the union graph there (the hard rule, per node), renormalised.
         Why: the teacher's distribution also says how sure it is and what it would do otherwise
         (distillation's dark knowledge), where the hard label is one sample of near-equal choices."""
-        out = super()._slots_towards(obs_u, index, targets, robot_nodes, student_obs)
+        out = super()._slots_towards(obs_u, index, targets, robot_nodes, student_obs, dist)
         self.last_soft = {}
-        sources = sorted({u for r in student_obs for u, _ in self._choices.get(r, ())})
-        if not sources:
-            return out
-        dist = dict(zip(sources, obs_u.distances_from(sources)))
         for r, obs in student_obs.items():
             if not self._choices.get(r):
                 continue

@@ -122,7 +122,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                         # privileged: which of the robot's nodes still hold utility for the team
                         "team_util": [expert.team_has_utility(obs[i].node_ids) for i in alive],
                         # a teacher's probabilities over the robot's slots (None: the mTSP expert, or no choice)
-                        "soft": [getattr(expert, "last_soft", {}).get(i) for i in alive],
+                        "soft": [expert.last_soft.get(i) for i in alive],
                         # what each robot's message this step was computed from: its last decision's
                         # observation (None before its first decision: it sent no vector)
                         "msg": [prev.get(i) for i in alive]})
