@@ -432,6 +432,22 @@ def test_imitation_resume_counts_only_finished_iterations(tmp_path):
     assert again.iteration == 1 and again.data == [{"k": 0}]
 
 
+def test_a_resumed_run_keeps_the_settings_that_define_it(tmp_path):
+    """Resumed with another loss weight, team size or network it stops with one line naming what
+    differs (a run would otherwise mix two trainings under one name); the schedule may change."""
+    from agent.planners import CheckpointError
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+
+    cfg = ImitationConfig(out=str(tmp_path / "run"), robots=3, max_steps=10, workers=0, net=SMALL.to_dict(),
+                          intent_weight=0.5)
+    ImitationTrainer(cfg)._save()
+    ImitationTrainer(replace(cfg, lr=1e-4, iterations=9, batches_per_iter=3))  # the schedule: resumes
+    for changed, name in ((dict(intent_weight=0.0), "intent_weight"), (dict(robots_max=8), "robots_max"),
+                          (dict(link_drop=0.0), "link_drop"), (dict(net={**SMALL.to_dict(), "message_positions": True}), "net")):
+        with pytest.raises(CheckpointError, match=f"trained with {name} "):
+            ImitationTrainer(replace(cfg, **changed))
+
+
 def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
     """--teacher: the run copies the teacher in and rolls out with the copy; resumed with another
     file in its place it stops with a one-line error (a run's labels come from one teacher)."""
