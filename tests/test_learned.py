@@ -252,7 +252,8 @@ def test_sac_critic_warmup_trains_the_critics_only_and_starts_them_from_the_acto
 
 def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
     """Rounds before the updates start have no losses: their row still has the columns (blank),
-    else the header (written from the first row) would not name the later rows' values."""
+    else the header (written from the first row) would not name the later rows' values. Resumed
+    with another discount, the run stops (checked to fail with the check off)."""
     import csv
 
     from agent.training.sac import UPDATE_STATS, SACConfig, train_sac
@@ -267,6 +268,10 @@ def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
     assert all(len(r) == len(header) for r in rows)
     loss = [r[header.index("loss_q")] for r in rows]
     assert loss[0] == "" and loss[-1] != ""
+    from agent.planners import CheckpointError
+
+    with pytest.raises(CheckpointError, match="trained with gamma 1.0 "):  # resumed as another run: refused
+        train_sac(replace(cfg, gamma=0.9))
 
 
 def test_tiny_ray_rollout():

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
+from agent.training.resume import check_same_run
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
 
@@ -66,17 +67,12 @@ class ImitationConfig:
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
 
-# settings a resumed run must share with the run it resumes: they decide what its data holds (team
-# sizes, episode length, seeds) and what its loss is (auxiliary and soft-label weights, training-time
-# message loss and format, averaging, batch size, the network); the expert is pinned apart
-# (``ImitationTrainer._pin_teacher``)
+# settings a resumed run must share with the run it resumes (``agent.training.resume``): they decide
+# what its data holds (team sizes, episode length, seeds) and what its loss is (auxiliary and
+# soft-label weights, training-time message loss and format, averaging, batch size, the network);
+# the expert is pinned apart (``ImitationTrainer._pin_teacher``)
 FIXED_ON_RESUME = ("robots", "robots_max", "max_steps", "seed", "intent_weight", "coverage_weight", "soft_weight",
                    "link_drop", "message_format", "detach_messages", "ema", "batch_teams", "net")
-
-
-def _normalised(value):
-    """A setting as compared on resume: tuples and lists alike (a checkpoint may hold either)."""
-    return list(value) if isinstance(value, tuple) else value
 
 
 # ------------------------------------------------------------------------------ rollouts
@@ -337,28 +333,11 @@ class ImitationTrainer:
         self.workers = self._start_workers()
 
     # ---------------------------------------------------------------- state
-    def _check_same_run(self, saved: dict) -> None:
-        """A resumed run must be the run it resumes: the settings that define its data and its loss
-        (``FIXED_ON_RESUME``) match the saved ones, or it stops with one line naming each that
-        differs (``CheckpointError``); otherwise a run resumed with, say, another intent weight would
-        mix two trainings under one name. The schedule (iterations, episodes, betas, epochs, updates,
-        learning rate), workers and device may change. A setting an older checkpoint lacks counts
-        as its default."""
-        from agent.planners import CheckpointError  # a user error: one line from the CLI
-
-        defaults = ImitationConfig()
-        given = asdict(self.cfg)
-        differ = [f"{k} {saved.get(k, getattr(defaults, k))!r} (given {given[k]!r})" for k in FIXED_ON_RESUME
-                  if _normalised(saved.get(k, getattr(defaults, k))) != _normalised(given[k])]
-        if differ:
-            raise CheckpointError(f"{self.out} was trained with {'; '.join(differ)}: resume with the same "
-                                  f"settings or start another --out")
-
     def _resume(self) -> None:
         ck = self.out / "ckpt.pt"
         if ck.exists():
             blob = torch.load(ck, map_location="cpu", weights_only=False)
-            self._check_same_run(blob.get("config", {}))
+            check_same_run(self.out, blob.get("config", {}), self.cfg, FIXED_ON_RESUME)
             self.net.load_state_dict(blob["policy"])
             self.opt.load_state_dict(blob["optimizer"])
             self.iteration = blob["iteration"]

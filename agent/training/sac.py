@@ -24,6 +24,7 @@ from tqdm import tqdm
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 from agent.training.metrics import append_metrics_row
+from agent.training.resume import check_same_run
 
 UPDATE_STATS = ("loss_q", "loss_pi", "alpha", "entropy")  # what SACLearner.update returns: metrics.csv columns
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
@@ -55,6 +56,14 @@ class SACConfig:
     ray_address: str | None = None
     max_steps: int = 128
     net: dict = field(default_factory=lambda: NetConfig().to_dict())
+
+
+# settings a resumed run must share with the run it resumes (``agent.training.resume``): what its
+# episodes are (team size, length, seed) and what its updates optimise (discount, target averaging,
+# replay size, entropy target, batch size, message gradients, the network); learning rates, the
+# critic warm-up and the number of updates are schedule and may change
+FIXED_ON_RESUME = ("robots", "seed", "max_steps", "gamma", "tau", "replay", "target_entropy_ratio", "batch_teams",
+                   "detach_messages", "critic_from_actor", "net")
 
 
 # ------------------------------------------------------------------------------ data
@@ -333,6 +342,7 @@ def train_sac(cfg: SACConfig) -> None:
     ck = out / "ckpt.pt"
     if ck.exists():
         blob = torch.load(ck, map_location="cpu", weights_only=False)
+        check_same_run(out, blob.get("config", {}), cfg, FIXED_ON_RESUME)
         learner.load(blob)
         done_updates = blob["updates"]
         print(f"resumed after {done_updates} updates")
