@@ -721,6 +721,7 @@ def train(
     device: str = typer.Option("cpu", "--device", help="The learner's torch device: cpu or cuda (rollouts always run on CPU cores)."),
     message_format: str = typer.Option("f32", "--message-format", help="Quantisation-aware training (imitation): receivers hear the team's vectors as f16, q8 or q4 decodes them (straight-through gradients), as deployed with the same --message-format."),
     intent_weight: float = typer.Option(0.0, "--intent-weight", help="Auxiliary loss weight (> 0 adds a head): each message must predict its sender's target direction."),
+    intent_ahead: int = typer.Option(0, "--intent-ahead", help="imitation: with --intent-weight, the target of the intent loss is where the sender stands this many steps later (hindsight, from the rollout; in units of steps), not the expert's target (mTSP viewpoint, or the teacher's next node: what the sender's position one step on already shows). 0: the expert's."),
     coverage_weight: float = typer.Option(0.0, "--coverage-weight", help="Auxiliary loss weight (> 0 adds a head): from the messages a robot received, predict at which of the nodes where it still sees utility some remains for the team (privileged: the union map)."),
     iterations: int = typer.Option(6, "--iterations", help="DAgger iterations (iteration 0 = behaviour cloning on expert rollouts)."),
     episodes: str = typer.Option("120,60", "--episodes", help="Episodes collected per iteration, comma separated (the last repeats)."),
@@ -767,6 +768,8 @@ def train(
         raise UsageError(f"--robots-max must be >= --robots ({robots}), got {robots_max}")
     if intent_weight < 0 or coverage_weight < 0:
         raise UsageError(f"--intent-weight and --coverage-weight must be >= 0, got {intent_weight}, {coverage_weight}")
+    if intent_ahead < 0 or (intent_ahead > 0 and intent_weight <= 0):
+        raise UsageError(f"--intent-ahead must be >= 0 and needs --intent-weight > 0, got {intent_ahead}")
     if message_format not in ("f32", "f16", "q8", "q4"):
         raise UsageError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
     if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -832,7 +835,7 @@ def train(
                           batches_per_iter=batches_per_iter,
                           detach_messages=detach_messages, link_drop=link_drop, workers=workers, ray_address=address,
                           ship_to=str(ship) if ship else None, robots_max=robots_max, intent_weight=intent_weight,
-                          init=str(init) if init else None, device=device, message_format=message_format,
+                          intent_ahead=intent_ahead, init=str(init) if init else None, device=device, message_format=message_format,
                           prior_data=priors, ema=ema, coverage_weight=coverage_weight,
                           teacher=str(teacher) if teacher else None, soft_weight=soft_weight,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0, coverage_head=coverage_weight > 0,

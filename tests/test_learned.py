@@ -437,6 +437,51 @@ def test_imitation_resume_counts_only_finished_iterations(tmp_path):
     assert again.iteration == 1 and again.data == [{"k": 0}]
 
 
+def test_hindsight_intents_are_where_the_sender_stands_k_steps_on():
+    """--intent-ahead K: each robot's target is its own offset K decisions on. One decision on, it
+    must be the robot's own node or a neighbour of it in that robot's observation (checked to fail
+    with the team's positions indexed one robot off); K on, the sum of K single moves, held at the
+    episode's end."""
+    from agent.training.imitation import ImitationConfig, offsets_ahead, rollout
+
+    torch.manual_seed(0)
+    cfg = ImitationConfig(robots=3, max_steps=12, net=SMALL.to_dict(), intent_weight=1.0, intent_ahead=1)
+    samples, _ = rollout(PolicyNet(SMALL), cfg, -3, 1, 0.5)
+    assert samples and all(len(s["intent_ahead_1"]) == len(s["label"]) for s in samples)
+    for s in samples:
+        for f, nb, c, v in zip(s["feats"], s["neigh"], s["current"], s["intent_ahead_1"]):
+            reach = [c] + [int(j) for j in nb[c] if j >= 0]
+            assert np.abs(f[reach, :2] - v).max(-1).min() < 1e-4
+    assert any(np.abs(v).max() > 0 for s in samples for v in s["intent_ahead_1"])
+    where = [np.array([[0.0, 0.0], [5.0, 5.0]]), np.array([[4.0, 0.0], [5.0, 5.0]]), np.array([[4.0, 8.0], [5.0, 1.0]])]
+    one, two = offsets_ahead(where, 1), offsets_ahead(where, 2)
+    assert len(one) == len(two) == 2
+    assert np.allclose(two[0], one[0] + one[1]) and np.allclose(two[1], one[1])  # held at the end
+
+
+def test_the_intent_loss_reads_its_own_target_and_skips_steps_without_it():
+    """The intent MSE is each sender's own message against its own hindsight target, over the team
+    steps that hold one (an older shard's have none: checked to fail reading the expert's target)."""
+    import torch.nn.functional as F
+
+    from agent.training.imitation import ImitationConfig, batch_loss, rollout
+
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=2, intent_head=True))
+    cfg = ImitationConfig(robots=3, max_steps=8, net=net.config.to_dict(), intent_weight=1.0, intent_ahead=3)
+    samples, _ = rollout(None, cfg, -3, 1, 1.0)
+    teams = samples[:4]
+    for t in teams[2:]:
+        t.pop("intent_ahead_3")  # as if from an older shard
+    stats: dict = {}
+    batch_loss(net, teams, False, 0.0, np.random.default_rng(0), 1.0, stats=stats, intent_key="intent_ahead_3")
+    with torch.no_grad():
+        mu = net.encode(collate([(f, nb, c) for t in teams[:2] for f, nb, c in zip(t["feats"], t["neigh"], t["current"])]))[1]
+        target = torch.from_numpy(np.stack([v for t in teams[:2] for v in t["intent_ahead_3"]]))
+        ref = F.mse_loss(net.intent(mu), target).item()
+    assert abs(stats["intent_mse"] - ref) < 1e-4
+
+
 def test_a_resumed_run_keeps_the_settings_that_define_it(tmp_path):
     """Resumed with another loss weight, team size or network it stops with one line naming what
     differs (a run would otherwise mix two trainings under one name); the schedule may change."""

@@ -40,6 +40,7 @@ class ImitationConfig:
     robots: int = 4  # robots per episode; with robots_max, the smallest of a range drawn per episode
     robots_max: int | None = None  # e.g. 3..8: one policy for N = 4 and 8
     intent_weight: float = 0.0  # > 0: auxiliary loss (the message predicts its sender's target direction)
+    intent_ahead: int = 0  # > 0: that target is where the sender stands this many steps later (hindsight), not the expert's
     coverage_weight: float = 0.0  # > 0: auxiliary loss (the team context predicts team mates' coverage)
     seed: int = 0
     iterations: int = 4
@@ -71,7 +72,7 @@ class ImitationConfig:
 # what its data holds (team sizes, episode length, seeds) and what its loss is (auxiliary and
 # soft-label weights, training-time message loss and format, averaging, batch size, the network);
 # the expert is pinned apart (``ImitationTrainer._pin_teacher``)
-FIXED_ON_RESUME = ("robots", "robots_max", "max_steps", "seed", "intent_weight", "coverage_weight", "soft_weight",
+FIXED_ON_RESUME = ("robots", "robots_max", "max_steps", "seed", "intent_weight", "intent_ahead", "coverage_weight", "soft_weight",
                    "link_drop", "message_format", "detach_messages", "ema", "batch_teams", "net")
 
 
@@ -87,6 +88,24 @@ def _map_for(cfg: ImitationConfig, k: int):
         files = sorted(Path(cfg.maps).glob("*.png"))
         return load_paper_png(files[k % len(files)])
     return generate_dungeon(k)
+
+
+def intent_key(cfg: ImitationConfig) -> str:
+    """The sample entry the intent loss reads: the expert's target ("intent"), or where the sender
+    stands k steps on ("intent_ahead_k"); shards without that entry add no intent loss."""
+    return f"intent_ahead_{cfg.intent_ahead}" if cfg.intent_ahead > 0 else "intent"
+
+
+def offsets_ahead(where: list[np.ndarray], k: int) -> list[np.ndarray]:
+    """Hindsight intents: ``where[t]`` (n, 2) holds the team's positions (m) at decision t, the last
+    entry where the episode ended. Returns, per decision t, each robot's offset (n, 2) from where it
+    stood then to where it stood k decisions later (or at the end), / POS_SCALE_M.
+
+    Why: a message is heard one step after it was computed, beside its sender's new position, so a
+    target one move ahead (the teacher's next node) says what the position already shows; where the
+    sender will be k steps on is what a receiver cannot see and needs to keep out of its way."""
+    last = len(where) - 1
+    return [((where[min(t + k, last)] - where[t]) / POS_SCALE_M).astype(np.float32) for t in range(last)]
 
 
 def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: int, beta: float,
@@ -112,6 +131,8 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
         expert = TeamExpert(ep.world.lattice, ep.world.config.utility_radius_m)
     samples: list[dict] = []
     prev: dict[int, tuple] = {}
+    where: list[np.ndarray] = []  # the team's positions at each recorded decision (hindsight intents)
+    alive_at: list[list[int]] = []  # the robots of each recorded decision
 
     def choose(ep, obs, latest) -> dict[int, int]:
         """Record the step (the observations the messages were computed from, the expert's labels)
@@ -119,6 +140,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
         if expert is None:
             return {}
         alive = sorted(obs)
+        alive_at.append(alive)
         expert.absorb([ep.robots[i].belief.grid for i in alive])
         labels = expert.labels({i: ep.world.nodes[i] for i in alive}, obs)
         xy = ep.world.node_xy
@@ -136,11 +158,16 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                         # observation (None before its first decision: it sent no vector)
                         "msg": [prev.get(i) for i in alive]})
         prev.update({i: (obs[i].features, obs[i].neighbours.astype(np.int16), obs[i].current) for i in alive})
+        where.append(xy[[ep.world.nodes[i] for i in range(ep.world.n_robots)]])
         if net is not None and rng.random() >= beta:
             return {}
         return {i: int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]]) for i in alive}
 
     s = ep.run(choose=choose)
+    if cfg.intent_ahead > 0 and samples:
+        where.append(ep.world.node_xy[[ep.world.nodes[i] for i in range(ep.world.n_robots)]])
+        for sample, ahead, alive in zip(samples, offsets_ahead(where, cfg.intent_ahead), alive_at):
+            sample[intent_key(cfg)] = [ahead[i] for i in alive]
     return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index,
                      "explored": s["explored_rate"], "robots": n}
 
@@ -274,10 +301,11 @@ def soft_targets(teams: list[dict], width: int) -> tuple[torch.Tensor, torch.Ten
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
                intent_weight: float = 0.0, message_format: str = "f32",
                coverage_weight: float = 0.0, stats: dict | None = None,
-               soft_weight: float = 0.0) -> tuple[torch.Tensor, float]:
+               soft_weight: float = 0.0, intent_key: str = "intent") -> tuple[torch.Tensor, float]:
     """The imitation loss of a batch of team steps (cross-entropy on the expert's labels, plus the
     weighted soft-label and auxiliary losses) and the expert agreement; ``stats`` receives the
-    soft-label and auxiliary losses."""
+    soft-label and auxiliary losses. The intent loss reads each sample's ``intent_key`` entry
+    (``intent_key(cfg)``); team steps without it add none."""
     logp, y, mu, h, f_co = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
                                      with_context=True)
     loss = F.nll_loss(logp, y)
@@ -297,11 +325,15 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
             if stats is not None:
                 stats["coverage_bce"] = float(cov)
     acc = float((logp.argmax(-1) == y).float().mean())
-    if intent_weight > 0 and net.intent is not None and all("intent" in t for t in teams):
-        target = torch.from_numpy(np.stack([v for t in teams for v in t["intent"]])).to(mu.device)
+    if intent_weight > 0 and net.intent is not None and any(intent_key in t for t in teams):
+        nan = np.full(2, np.nan, np.float32)  # a team step without the target (an older shard): no intent loss
+        target = torch.from_numpy(np.stack([v for t in teams for v in t.get(intent_key, [nan] * len(t["label"]))])).to(mu.device)
         ok = ~torch.isnan(target).any(-1)
         if ok.any():
-            loss = loss + intent_weight * F.mse_loss(net.intent(mu[ok]), target[ok])
+            mse = F.mse_loss(net.intent(mu[ok]), target[ok])
+            loss = loss + intent_weight * mse
+            if stats is not None:
+                stats["intent_mse"] = mse.item()
     return loss, acc
 
 
@@ -489,7 +521,7 @@ class ImitationTrainer:
 
     def train_epochs(self) -> dict:
         self.net.train()
-        losses, accs, covs, softs, t0, n = [], [], [], [], time.time(), 0
+        losses, accs, covs, softs, intents, t0, n = [], [], [], [], [], time.time(), 0
         bt = self.cfg.batch_teams
         per_epoch = len(self.data) // bt
         total = per_epoch * self.cfg.epochs_per_iter
@@ -503,11 +535,13 @@ class ImitationTrainer:
                 loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
                                        self.cfg.message_format, self.cfg.coverage_weight, stats,
-                                       soft_weight=self.cfg.soft_weight)
+                                       soft_weight=self.cfg.soft_weight, intent_key=intent_key(self.cfg))
                 if "coverage_bce" in stats:
                     covs.append(stats["coverage_bce"])
                 if "soft_ce" in stats:
                     softs.append(stats["soft_ce"])
+                if "intent_mse" in stats:
+                    intents.append(stats["intent_mse"])
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
@@ -525,6 +559,7 @@ class ImitationTrainer:
                 **({"coverage_bce": float(np.mean(covs[-200:])) if covs else float("nan")}
                    if self.cfg.coverage_weight > 0 else {}),
                 **({"soft_ce": float(np.mean(softs[-200:])) if softs else float("nan")} if self.cfg.soft_weight > 0 else {}),
+                **({"intent_mse": float(np.mean(intents[-200:])) if intents else float("nan")} if self.cfg.intent_weight > 0 else {}),
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:
