@@ -474,7 +474,7 @@ def test_the_intent_loss_reads_its_own_target_and_skips_steps_without_it():
     for t in teams[2:]:
         t.pop("intent_ahead_3")  # as if from an older shard
     stats: dict = {}
-    batch_loss(net, teams, False, 0.0, np.random.default_rng(0), 1.0, stats=stats, intent_key="intent_ahead_3")
+    batch_loss(net, teams, False, 0.0, np.random.default_rng(0), 1.0, stats=stats, intent_entry="intent_ahead_3")
     with torch.no_grad():
         mu = net.encode(collate([(f, nb, c) for t in teams[:2] for f, nb, c in zip(t["feats"], t["neigh"], t["current"])]))[1]
         target = torch.from_numpy(np.stack([v for t in teams[:2] for v in t["intent_ahead_3"]]))
@@ -493,9 +493,16 @@ def test_a_resumed_run_keeps_the_settings_that_define_it(tmp_path):
     ImitationTrainer(cfg)._save()
     ImitationTrainer(replace(cfg, lr=1e-4, iterations=9, batches_per_iter=3))  # the schedule: resumes
     for changed, name in ((dict(intent_weight=0.0), "intent_weight"), (dict(robots_max=8), "robots_max"),
-                          (dict(link_drop=0.0), "link_drop"), (dict(net={**SMALL.to_dict(), "message_positions": True}), "net")):
+                          (dict(link_drop=0.0), "link_drop"), (dict(maps=str(tmp_path)), "maps"),
+                          (dict(net={**SMALL.to_dict(), "message_positions": True}), "net.message_positions")):
         with pytest.raises(CheckpointError, match=f"trained with {name} "):
             ImitationTrainer(replace(cfg, **changed))
+    # a checkpoint from before a network setting existed holds that setting at its default
+    ck = tmp_path / "run" / "ckpt.pt"
+    blob = torch.load(ck, weights_only=False)
+    blob["config"]["net"] = {k: v for k, v in blob["config"]["net"].items() if k != "message_positions"}
+    torch.save(blob, ck)
+    ImitationTrainer(cfg)
 
 
 def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):

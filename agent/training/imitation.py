@@ -69,11 +69,14 @@ class ImitationConfig:
 
 
 # settings a resumed run must share with the run it resumes (``agent.training.resume``): they decide
-# what its data holds (team sizes, episode length, seeds) and what its loss is (auxiliary and
+# what its data holds (maps, team sizes, episode length, seeds) and what its loss is (auxiliary and
 # soft-label weights, training-time message loss and format, averaging, batch size, the network);
 # the expert is pinned apart (``ImitationTrainer._pin_teacher``)
-FIXED_ON_RESUME = ("robots", "robots_max", "max_steps", "seed", "intent_weight", "intent_ahead", "coverage_weight", "soft_weight",
-                   "link_drop", "message_format", "detach_messages", "ema", "batch_teams", "net")
+# (``prior_data`` may grow: earlier runs' shards join the aggregate like more DAgger data, and each
+# metrics row counts the team steps trained on)
+FIXED_ON_RESUME = ("maps", "robots", "robots_max", "max_steps", "seed", "intent_weight", "intent_ahead",
+                   "coverage_weight", "soft_weight", "link_drop", "message_format", "detach_messages", "ema",
+                   "batch_teams", "net")
 
 
 # ------------------------------------------------------------------------------ rollouts
@@ -103,7 +106,8 @@ def offsets_ahead(where: list[np.ndarray], k: int) -> list[np.ndarray]:
 
     Why: a message is heard one step after it was computed, beside its sender's new position, so a
     target one move ahead (the teacher's next node) says what the position already shows; where the
-    sender will be k steps on is what a receiver cannot see and needs to keep out of its way."""
+    sender will be k steps on is what a receiver cannot see and needs to keep out of its way. Under
+    DAgger that is the path the team actually took: mostly the student's sampled actions."""
     last = len(where) - 1
     return [((where[min(t + k, last)] - where[t]) / POS_SCALE_M).astype(np.float32) for t in range(last)]
 
@@ -166,8 +170,9 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     s = ep.run(choose=choose)
     if cfg.intent_ahead > 0 and samples:
         where.append(ep.world.node_xy[[ep.world.nodes[i] for i in range(ep.world.n_robots)]])
-        for sample, ahead, alive in zip(samples, offsets_ahead(where, cfg.intent_ahead), alive_at):
-            sample[intent_key(cfg)] = [ahead[i] for i in alive]
+        entry = intent_key(cfg)
+        for sample, ahead, alive in zip(samples, offsets_ahead(where, cfg.intent_ahead), alive_at, strict=True):
+            sample[entry] = [ahead[i] for i in alive]
     return samples, {"success": s["success"], "D": s["distance_max_m"], "steps": s["steps"], "map": map_index,
                      "explored": s["explored_rate"], "robots": n}
 
@@ -301,10 +306,10 @@ def soft_targets(teams: list[dict], width: int) -> tuple[torch.Tensor, torch.Ten
 def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float, rng: np.random.Generator,
                intent_weight: float = 0.0, message_format: str = "f32",
                coverage_weight: float = 0.0, stats: dict | None = None,
-               soft_weight: float = 0.0, intent_key: str = "intent") -> tuple[torch.Tensor, float]:
+               soft_weight: float = 0.0, intent_entry: str = "intent") -> tuple[torch.Tensor, float]:
     """The imitation loss of a batch of team steps (cross-entropy on the expert's labels, plus the
     weighted soft-label and auxiliary losses) and the expert agreement; ``stats`` receives the
-    soft-label and auxiliary losses. The intent loss reads each sample's ``intent_key`` entry
+    soft-label and auxiliary losses. The intent loss reads each sample's ``intent_entry``
     (``intent_key(cfg)``); team steps without it add none."""
     logp, y, mu, h, f_co = team_logp(net, teams, detach, 1.0 - link_drop, rng, message_format=message_format,
                                      with_context=True)
@@ -325,9 +330,9 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
             if stats is not None:
                 stats["coverage_bce"] = float(cov)
     acc = float((logp.argmax(-1) == y).float().mean())
-    if intent_weight > 0 and net.intent is not None and any(intent_key in t for t in teams):
+    if intent_weight > 0 and net.intent is not None and any(intent_entry in t for t in teams):
         nan = np.full(2, np.nan, np.float32)  # a team step without the target (an older shard): no intent loss
-        target = torch.from_numpy(np.stack([v for t in teams for v in t.get(intent_key, [nan] * len(t["label"]))])).to(mu.device)
+        target = torch.from_numpy(np.stack([v for t in teams for v in t.get(intent_entry, [nan] * len(t["label"]))])).to(mu.device)
         ok = ~torch.isnan(target).any(-1)
         if ok.any():
             mse = F.mse_loss(net.intent(mu[ok]), target[ok])
@@ -535,7 +540,7 @@ class ImitationTrainer:
                 loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
                                        self.cfg.message_format, self.cfg.coverage_weight, stats,
-                                       soft_weight=self.cfg.soft_weight, intent_key=intent_key(self.cfg))
+                                       soft_weight=self.cfg.soft_weight, intent_entry=intent_key(self.cfg))
                 if "coverage_bce" in stats:
                     covs.append(stats["coverage_bce"])
                 if "soft_ce" in stats:

@@ -1,10 +1,11 @@
 """One rule for resuming a training run: it must be the run it resumes.
 
-A run folder holds one training. Resumed with another loss weight, team size or network, it would
-mix two trainings under one name, and its checkpoint, curve and model card would say nothing of it.
-So each trainer names the settings that define its data and its loss, and a resume whose settings
-differ from the checkpoint's stops with one line naming each that differs. The schedule (how many
-iterations or updates, learning rates, workers, device) may change between pieces of a long run.
+A run folder holds one training. Resumed with another loss weight, team size, map folder or network,
+it would mix two trainings under one name, and its checkpoint, curve and model card would say
+nothing of it. So each trainer names the settings that define its data and its loss, and a resume
+whose settings differ from the checkpoint's stops with one line naming each that differs. The
+schedule (how many iterations or updates, learning rates, workers, device) may change between
+pieces of a long run.
 """
 
 from __future__ import annotations
@@ -13,9 +14,23 @@ from dataclasses import asdict
 from pathlib import Path
 
 
-def _normalised(value):
-    """A setting as compared: tuples and lists alike (a checkpoint may hold either)."""
-    return list(value) if isinstance(value, tuple) else value
+def _comparable(key: str, value, default):
+    """A setting as compared: a dict setting (the network) with the keys an older checkpoint lacks
+    filled from the default (a field added to NetConfig since is at its default in that network);
+    a folder as its resolved path (``../maps`` and ``/work/maps`` are one folder)."""
+    if isinstance(default, dict) and isinstance(value, dict):
+        return {**default, **value}
+    if key == "maps" and value is not None:
+        return str(Path(value).resolve())
+    return value
+
+
+def _difference(key: str, saved, given) -> str:
+    """What differs, naming the sub-keys of a dict setting rather than printing both whole."""
+    if isinstance(saved, dict) and isinstance(given, dict):
+        return "; ".join(f"{key}.{k} {saved.get(k)!r} (given {given.get(k)!r})" for k in sorted(set(saved) | set(given))
+                         if saved.get(k) != given.get(k))
+    return f"{key} {saved!r} (given {given!r})"
 
 
 def check_same_run(out: Path, saved: dict, given, fields: tuple[str, ...]) -> None:
@@ -26,8 +41,12 @@ def check_same_run(out: Path, saved: dict, given, fields: tuple[str, ...]) -> No
 
     defaults = asdict(type(given)())
     now = asdict(given)
-    differ = [f"{k} {saved.get(k, defaults[k])!r} (given {now[k]!r})" for k in fields
-              if _normalised(saved.get(k, defaults[k])) != _normalised(now[k])]
+    differ = []
+    for k in fields:
+        was = _comparable(k, saved.get(k, defaults[k]), defaults[k])
+        is_ = _comparable(k, now[k], defaults[k])
+        if was != is_:
+            differ.append(_difference(k, was, is_))
     if differ:
         raise CheckpointError(f"{out} was trained with {'; '.join(differ)}: resume with the same settings "
                               f"or start another --out")

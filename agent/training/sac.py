@@ -59,11 +59,11 @@ class SACConfig:
 
 
 # settings a resumed run must share with the run it resumes (``agent.training.resume``): what its
-# episodes are (team size, length, seed) and what its updates optimise (discount, target averaging,
-# replay size, entropy target, batch size, message gradients, the network); learning rates, the
-# critic warm-up and the number of updates are schedule and may change
-FIXED_ON_RESUME = ("robots", "seed", "max_steps", "gamma", "tau", "replay", "target_entropy_ratio", "batch_teams",
-                   "detach_messages", "critic_from_actor", "net")
+# episodes are (maps, team size, length, seed) and what its updates optimise (discount, target averaging,
+# replay size, entropy target, batch size, message gradients); learning rates, the critic warm-up
+# and the number of updates are schedule and may change; the network is the checkpoint's own
+FIXED_ON_RESUME = ("maps", "robots", "seed", "max_steps", "gamma", "tau", "replay", "target_entropy_ratio",
+                   "batch_teams", "detach_messages", "critic_from_actor")
 
 
 # ------------------------------------------------------------------------------ data
@@ -331,7 +331,11 @@ def train_sac(cfg: SACConfig) -> None:
     """Rounds of: rollouts on Ray actors with the latest policy -> replay -> SAC updates."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.init:  # the actor is the policy it starts from: its architecture, not the defaults
+    ck = out / "ckpt.pt"
+    blob = torch.load(ck, map_location="cpu", weights_only=False) if ck.exists() else None
+    if blob is not None and blob.get("config", {}).get("net"):  # resumed: the network is the run's own
+        cfg = replace(cfg, net=dict(blob["config"]["net"]))
+    elif cfg.init:  # the actor is the policy it starts from: its architecture, not the defaults
         net = torch.load(cfg.init, map_location="cpu", weights_only=False).get("net_config")
         if net:
             cfg = replace(cfg, net=dict(net))
@@ -339,9 +343,7 @@ def train_sac(cfg: SACConfig) -> None:
     rng = np.random.default_rng(cfg.seed)
     learner = SACLearner(cfg)
     done_updates, replay = 0, []
-    ck = out / "ckpt.pt"
-    if ck.exists():
-        blob = torch.load(ck, map_location="cpu", weights_only=False)
+    if blob is not None:
         check_same_run(out, blob.get("config", {}), cfg, FIXED_ON_RESUME)
         learner.load(blob)
         done_updates = blob["updates"]
