@@ -6,7 +6,11 @@ with every link lost:
 - expert agreement and the share of greedy decisions that differ from the deployed ones (does the
   decision use the messages?),
 - the coverage head's cross-entropy (do the messages tell which nodes team mates have covered?),
-  beside the cross-entropy of the base rate (what a head without information reaches).
+  beside the cross-entropy of the base rate (what a head without information reaches),
+- with ``--ahead K`` (shards of a run trained with ``--intent-ahead K``): how much of where each
+  sender stands K steps later its vector says, as the R^2 of a ridge-regression probe from the
+  64 floats to that offset, fitted on half the team steps and scored on the other half (any policy's
+  vectors can be probed, not only one trained with that target).
 
     python tools/message_probe.py --checkpoint runs/train5/policies/iter_002.pt --data runs/train5/data/iter_003.pt
 """
@@ -85,11 +89,41 @@ def base_rate_bce(teams: list[dict]) -> float | None:
     return float(F.binary_cross_entropy(torch.full((len(ys),), p), torch.from_numpy(ys)))
 
 
+def ahead_r2(net: PolicyNet, teams: list[dict], k: int, ridge: float = 1e-2, batch: int = 16) -> float:
+    """R^2 on held-out team steps of a linear (ridge) map from each robot's vector to its offset K
+    steps on (``intent_ahead_K``): the share of that offset's variance the message says."""
+    from agent.networks import collate
+
+    entry = f"intent_ahead_{k}"
+    teams = [t for t in teams if entry in t]
+    if len(teams) < 4:
+        raise SystemExit(f"--ahead {k}: the shards hold no {entry} (collect them with --intent-ahead {k})")
+    half = len(teams) // 2
+    parts = []
+    with torch.no_grad():
+        for side in (teams[:half], teams[half:]):
+            mus, ys = [], []
+            for j in range(0, len(side), batch):
+                part = side[j:j + batch]
+                g = collate([(f, nb, c) for t in part for f, nb, c in zip(t["feats"], t["neigh"], t["current"])])
+                mus.append(net.encode(g)[1].numpy())
+                ys.append(np.stack([v for t in part for v in t[entry]]))
+            parts.append((np.concatenate(mus), np.concatenate(ys)))
+    (xa, ya), (xb, yb) = parts
+    mean_x, mean_y = xa.mean(0), ya.mean(0)
+    a = xa - mean_x
+    w = np.linalg.solve(a.T @ a + ridge * len(a) * np.eye(a.shape[1]), a.T @ (ya - mean_y))
+    pred = (xb - mean_x) @ w + mean_y
+    return float(1 - ((pred - yb) ** 2).sum() / ((yb - mean_y) ** 2).sum())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True, help="policy checkpoint (.pt)")
     ap.add_argument("--data", required=True, nargs="+", help="labelled shards it was not trained on")
     ap.add_argument("--max-teams", type=int, default=2000, help="team steps probed (the first ones)")
+    ap.add_argument("--ahead", type=int, default=0,
+                    help="also probe how much of where each sender stands this many steps later its vector says")
     a = ap.parse_args()
     torch.set_num_threads(1)
     teams = [t for d in a.data for t in torch.load(d, weights_only=False)][: a.max_teams]
@@ -100,6 +134,9 @@ def main() -> None:
     for mode, r in probe(net, teams, modes).items():
         print(f"| {mode} | {r['agreement']:.4f} | {r['changed']:.3f} | {r.get('coverage_bce', float('nan')):.4f} |",
               flush=True)
+    if a.ahead:
+        print(f"R^2 of the sender's offset {a.ahead} steps on, from its vector (ridge probe, held-out half): "
+              f"{ahead_r2(net, teams, a.ahead):.3f}")
 
 
 if __name__ == "__main__":
