@@ -743,6 +743,7 @@ def train(
     teacher: Optional[Path] = typer.Option(None, "--teacher", help="imitation: label with this policy checkpoint run as learned-global on the team's union map instead of the mTSP expert (copied into --out: a resumed run keeps its teacher)."),
     critic_warmup: int = typer.Option(0, "--critic-warmup", help="sac: the first this many updates train the critics only (the actor and temperature wait)."),
     critic_lr: Optional[float] = typer.Option(None, "--critic-lr", help="sac: the critics' Adam learning rate (default: --lr)."),
+    critic_from_actor: bool = typer.Option(True, "--critic-from-actor/--fresh-critics", help="sac with --init: the critics' graph encoders and state decoders start as the actor's (same features, same lattice), or from random weights."),
     prior_data: str = typer.Option("", "--prior-data", help="imitation: earlier run folders (comma separated) whose data/ shards join the aggregate, read only."),
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
     soft_weight: float = typer.Option(0.0, "--soft-weight", help="imitation with --teacher: weight of a cross-entropy on the teacher's whole distribution over the robot's slots, beside its most likely choice (0 = hard labels only)."),
@@ -813,12 +814,13 @@ def train(
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,
-                            critic_warmup=critic_warmup, critic_lr=critic_lr, net=NetConfig(layers=layers).to_dict()))
+                            critic_warmup=critic_warmup, critic_lr=critic_lr, critic_from_actor=critic_from_actor,
+                            net=NetConfig(layers=layers).to_dict()))
         return
     if mode != "imitation":
         raise UsageError(f"--mode must be imitation or sac, got {mode!r}")
-    if critic_warmup or critic_lr is not None:
-        console.print("note: --critic-warmup and --critic-lr are for --mode sac; imitation ignores them")
+    if critic_warmup or critic_lr is not None or not critic_from_actor:
+        console.print("note: --critic-warmup, --critic-lr and --fresh-critics are for --mode sac; imitation ignores them")
     if init is not None:  # the network to fine-tune must hold the policy (checked now, not after loading data)
         import torch
 
