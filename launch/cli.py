@@ -808,9 +808,11 @@ def train(
         from agent.training.sac import SACConfig, train_sac
 
         if init is not None and (layers != 6 or message_positions):
-            console.print("note: sac takes the network's architecture from --init; --layers and --message-positions are ignored")
-        if teacher is not None:
-            console.print("note: --teacher labels imitation data; sac ignores it")
+            console.print("note: sac takes the network's architecture from --init (from its own checkpoint when it resumes); "
+                          "--layers and --message-positions are ignored")
+        if teacher is not None or intent_weight or intent_ahead or coverage_weight or soft_weight:
+            console.print("note: --teacher and the imitation losses (--intent-weight, --intent-ahead, --coverage-weight, "
+                          "--soft-weight) are for imitation; sac ignores them")
         train_sac(SACConfig(out=str(out), init=str(init) if init else None, maps=str(maps) if maps else None,
                             robots=robots, seed=seed, updates=updates, batch_teams=batch_teams, lr=lr,
                             detach_messages=detach_messages, workers=workers, ray_address=address,

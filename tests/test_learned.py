@@ -505,6 +505,30 @@ def test_a_resumed_run_keeps_the_settings_that_define_it(tmp_path):
     ImitationTrainer(cfg)
 
 
+def test_a_resumed_run_takes_the_new_learning_rate_and_compares_map_folders_resolved(tmp_path, monkeypatch):
+    """The schedule may change on resume, and does: the optimiser's restored state would bring back
+    the saved learning rate (checked to fail without resetting it). A map folder is one folder
+    however it is spelled from wherever the run is resumed; another folder of the same name is not."""
+    from agent.planners import CheckpointError
+    from agent.training.imitation import ImitationConfig, ImitationTrainer
+    from agent.training.sac import SACConfig, SACLearner
+
+    (tmp_path / "a" / "maps").mkdir(parents=True)
+    (tmp_path / "maps").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    cfg = ImitationConfig(out=str(tmp_path / "run"), maps="maps", robots=3, max_steps=10, workers=0,
+                          net=SMALL.to_dict(), lr=3e-4)
+    ImitationTrainer(cfg)._save()
+    monkeypatch.chdir(tmp_path)
+    assert ImitationTrainer(replace(cfg, maps="a/maps", lr=1e-4)).opt.param_groups[0]["lr"] == 1e-4
+    with pytest.raises(CheckpointError, match="trained with maps "):
+        ImitationTrainer(replace(cfg, maps="maps"))
+    sac = SACConfig(robots=2, max_steps=5, lr=1e-5, net=SMALL.to_dict(), workers=0)
+    resumed = SACLearner(replace(sac, lr=1e-4, critic_lr=3e-4))
+    resumed.load(SACLearner(sac).state())
+    assert [o.param_groups[0]["lr"] for o in (resumed.opt_actor, resumed.opt_q, resumed.opt_alpha)] == [1e-4, 3e-4, 1e-3]
+
+
 def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
     """--teacher: the run copies the teacher in and rolls out with the copy; resumed with another
     file in its place it stops with a one-line error (a run's labels come from one teacher)."""

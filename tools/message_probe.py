@@ -9,8 +9,9 @@ with every link lost:
   beside the cross-entropy of the base rate (what a head without information reaches),
 - with ``--ahead K`` (shards of a run trained with ``--intent-ahead K``): how much of where each
   sender stands K steps later its vector says, as the R^2 of a ridge-regression probe from the
-  64 floats to that offset, fitted on half the team steps and scored on the other half (any policy's
-  vectors can be probed, not only one trained with that target).
+  64 floats to that offset (standardised, the ridge weight cross-validated on the first half of
+  the team steps), scored on the second half (any policy's vectors can be probed, not only one
+  trained with that target).
 
     python tools/message_probe.py --checkpoint runs/train5/policies/iter_002.pt --data runs/train5/data/iter_003.pt
 """
@@ -89,15 +90,31 @@ def base_rate_bce(teams: list[dict]) -> float | None:
     return float(F.binary_cross_entropy(torch.full((len(ys),), p), torch.from_numpy(ys)))
 
 
-def ahead_r2(net: PolicyNet, teams: list[dict], k: int, ridge: float = 1e-2, batch: int = 16) -> float:
-    """R^2 on held-out team steps of a linear (ridge) map from each robot's vector to its offset K
-    steps on (``intent_ahead_K``): the share of that offset's variance the message says."""
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Ridge fit on standardised inputs: (input mean, input scale, weights, output mean)."""
+    mx, sx = x.mean(0), x.std(0) + 1e-6
+    a = (x - mx) / sx
+    my = y.mean(0)
+    w = np.linalg.solve(a.T @ a + lam * len(a) * np.eye(a.shape[1]), a.T @ (y - my))
+    return mx, sx, w, my
+
+
+def _r2(fit, x: np.ndarray, y: np.ndarray) -> float:
+    """The standard R^2 on (x, y): against the variance of y about its own mean."""
+    mx, sx, w, my = fit
+    pred = ((x - mx) / sx) @ w + my
+    return float(1 - ((pred - y) ** 2).sum() / ((y - y.mean(0)) ** 2).sum())
+
+
+def ahead_r2(net: PolicyNet, teams: list[dict], k: int, batch: int = 16) -> float:
+    """R^2 on held-out team steps (the second half, in order) of a linear (ridge) map from each
+    robot's vector to its offset K steps on (``intent_ahead_K``), the ridge weight picked by
+    3-fold cross-validation on the first half: the share of that offset's variance the message
+    says linearly."""
     from agent.networks import collate
 
     entry = f"intent_ahead_{k}"
     teams = [t for t in teams if entry in t]
-    if len(teams) < 4:
-        raise SystemExit(f"--ahead {k}: the shards hold no {entry} (collect them with --intent-ahead {k})")
     half = len(teams) // 2
     parts = []
     with torch.no_grad():
@@ -110,11 +127,13 @@ def ahead_r2(net: PolicyNet, teams: list[dict], k: int, ridge: float = 1e-2, bat
                 ys.append(np.stack([v for t in part for v in t[entry]]))
             parts.append((np.concatenate(mus), np.concatenate(ys)))
     (xa, ya), (xb, yb) = parts
-    mean_x, mean_y = xa.mean(0), ya.mean(0)
-    a = xa - mean_x
-    w = np.linalg.solve(a.T @ a + ridge * len(a) * np.eye(a.shape[1]), a.T @ (ya - mean_y))
-    pred = (xb - mean_x) @ w + mean_y
-    return float(1 - ((pred - yb) ** 2).sum() / ((yb - mean_y) ** 2).sum())
+    folds = np.array_split(np.arange(len(xa)), 3)  # contiguous: team steps of one episode stay together
+
+    def cv(lam: float) -> float:
+        return np.mean([_r2(_ridge(np.delete(xa, f, 0), np.delete(ya, f, 0), lam), xa[f], ya[f]) for f in folds])
+
+    lam = max((1e-4, 1e-3, 1e-2, 1e-1, 1.0), key=cv)
+    return _r2(_ridge(xa, ya, lam), xb, yb)
 
 
 def main() -> None:
@@ -125,8 +144,13 @@ def main() -> None:
     ap.add_argument("--ahead", type=int, default=0,
                     help="also probe how much of where each sender stands this many steps later its vector says")
     a = ap.parse_args()
+    if a.ahead < 0:
+        raise SystemExit(f"--ahead must be >= 0, got {a.ahead}")
     torch.set_num_threads(1)
     teams = [t for d in a.data for t in torch.load(d, weights_only=False)][: a.max_teams]
+    if a.ahead and sum(f"intent_ahead_{a.ahead}" in t for t in teams) < 20:
+        raise SystemExit(f"--ahead {a.ahead}: fewer than 20 of the team steps hold intent_ahead_{a.ahead} "
+                         f"(collect them with bwexplore train --intent-ahead {a.ahead})")
     net = load(a.checkpoint)
     print(f"{len(teams)} team steps; coverage base-rate cross-entropy: {base_rate_bce(teams)}")
     print("| messages | expert agreement | decisions changed | coverage cross-entropy |\n|---|---|---|---|")

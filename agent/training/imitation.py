@@ -72,7 +72,7 @@ class ImitationConfig:
 # what its data holds (maps, team sizes, episode length, seeds) and what its loss is (auxiliary and
 # soft-label weights, training-time message loss and format, averaging, batch size, the network);
 # the expert is pinned apart (``ImitationTrainer._pin_teacher``)
-# (``prior_data`` may grow: earlier runs' shards join the aggregate like more DAgger data, and each
+# (``prior_data`` may change: earlier runs' shards join the aggregate like more DAgger data, and each
 # metrics row counts the team steps trained on)
 FIXED_ON_RESUME = ("maps", "robots", "robots_max", "max_steps", "seed", "intent_weight", "intent_ahead",
                    "coverage_weight", "soft_weight", "link_drop", "message_format", "detach_messages", "ema",
@@ -344,6 +344,8 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
 
 class ImitationTrainer:
     def __init__(self, cfg: ImitationConfig):
+        if cfg.maps:  # one folder however it is spelled: the checkpoint compares it on resume
+            cfg = replace(cfg, maps=str(Path(cfg.maps).resolve()))
         self.cfg = cfg
         self.out = Path(cfg.out)
         (self.out / "data").mkdir(parents=True, exist_ok=True)
@@ -377,6 +379,8 @@ class ImitationTrainer:
             check_same_run(self.out, blob.get("config", {}), self.cfg, FIXED_ON_RESUME)
             self.net.load_state_dict(blob["policy"])
             self.opt.load_state_dict(blob["optimizer"])
+            for group in self.opt.param_groups:  # the learning rate given now: loading brings back the saved one
+                group["lr"] = self.cfg.lr
             self.iteration = blob["iteration"]
             if self.ema is not None:
                 saved = blob.get("ema")  # loaded on the CPU: back to the learner's device

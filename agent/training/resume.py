@@ -17,7 +17,8 @@ from pathlib import Path
 def _comparable(key: str, value, default):
     """A setting as compared: a dict setting (the network) with the keys an older checkpoint lacks
     filled from the default (a field added to NetConfig since is at its default in that network);
-    a folder as its resolved path (``../maps`` and ``/work/maps`` are one folder)."""
+    a folder as its resolved path (the trainers store it resolved; a relative one in an older
+    checkpoint is read from where the run is resumed)."""
     if isinstance(default, dict) and isinstance(value, dict):
         return {**default, **value}
     if key == "maps" and value is not None:

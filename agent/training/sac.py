@@ -220,9 +220,11 @@ class SACLearner:
                 q.state_dec.load_state_dict(self.actor.state_dec.state_dict())
         self.q1_t, self.q2_t = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
         self.log_alpha = torch.tensor(float(np.log(cfg.init_alpha)), requires_grad=True)
-        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=cfg.lr if cfg.critic_lr is None else cfg.critic_lr)
-        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr * 10)
+        self.lrs = {"opt_actor": cfg.lr, "opt_q": cfg.lr if cfg.critic_lr is None else cfg.critic_lr,
+                    "opt_alpha": cfg.lr * 10}
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=self.lrs["opt_actor"])
+        self.opt_q = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=self.lrs["opt_q"])
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=self.lrs["opt_alpha"])
 
     def _batch(self, teams: list[dict], which: str):
         """Student graphs, critic graphs, team ids, and the observations each robot's received
@@ -324,27 +326,32 @@ class SACLearner:
         with torch.no_grad():
             self.log_alpha.copy_(blob["log_alpha"])
         for k in ("opt_actor", "opt_q", "opt_alpha"):
-            getattr(self, k).load_state_dict(blob[k])
+            opt = getattr(self, k)
+            opt.load_state_dict(blob[k])
+            for group in opt.param_groups:  # the learning rates given now: loading brings back the saved ones
+                group["lr"] = self.lrs[k]
 
 
 def train_sac(cfg: SACConfig) -> None:
     """Rounds of: rollouts on Ray actors with the latest policy -> replay -> SAC updates."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    if cfg.maps:  # one folder however it is spelled: the checkpoint compares it on resume
+        cfg = replace(cfg, maps=str(Path(cfg.maps).resolve()))
     ck = out / "ckpt.pt"
     blob = torch.load(ck, map_location="cpu", weights_only=False) if ck.exists() else None
-    if blob is not None and blob.get("config", {}).get("net"):  # resumed: the network is the run's own
-        cfg = replace(cfg, net=dict(blob["config"]["net"]))
+    if blob is not None:  # resumed: the run's own network and weights; --init is not read again
+        check_same_run(out, blob.get("config", {}), cfg, FIXED_ON_RESUME)
+        cfg = replace(cfg, net=dict(blob.get("config", {}).get("net") or cfg.net))
     elif cfg.init:  # the actor is the policy it starts from: its architecture, not the defaults
         net = torch.load(cfg.init, map_location="cpu", weights_only=False).get("net_config")
         if net:
             cfg = replace(cfg, net=dict(net))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    learner = SACLearner(cfg)
+    learner = SACLearner(replace(cfg, init=None) if blob is not None else cfg)
     done_updates, replay = 0, []
     if blob is not None:
-        check_same_run(out, blob.get("config", {}), cfg, FIXED_ON_RESUME)
         learner.load(blob)
         done_updates = blob["updates"]
         print(f"resumed after {done_updates} updates")
