@@ -51,13 +51,14 @@ class TeamExpert:
         obs_u = self.graph.observe(anchor, 0, robot_nodes[anchor], robot_nodes, visited=self.visited)
         index = {int(n): j for j, n in enumerate(obs_u.node_ids) if n >= 0}
         targets = self._targets(obs_u, index, robot_nodes)
-        return self._slots_towards(obs_u, index, targets, robot_nodes, student_obs, self._distances(obs_u, targets))
+        sources = sorted(self._label_sources(targets))
+        dist = dict(zip(sources, obs_u.distances_from(sources))) if sources else {}
+        return self._slots_towards(obs_u, index, targets, robot_nodes, student_obs, dist)
 
-    def _distances(self, obs_u: Observation, targets: dict[int, int]) -> dict[int, np.ndarray]:
-        """Union-graph distances from each node labels are made towards (compact index -> row): here
-        the targets, each once however many robots share it."""
-        sources = sorted(set(targets.values()))
-        return dict(zip(sources, obs_u.distances_from(sources))) if sources else {}
+    def _label_sources(self, targets: dict[int, int]) -> set[int]:
+        """The union-graph nodes (compact indices) labels are made towards, each searched from once
+        however many robots share it: here the targets."""
+        return set(targets.values())
 
     def _targets(self, obs_u: Observation, index: dict[int, int], robot_nodes: dict[int, int]) -> dict[int, int]:
         """robot -> compact index (in ``obs_u``, the union graph seen from the lowest robot) of the
@@ -146,11 +147,10 @@ class PolicyTeacher(TeamExpert):
             self._choices[r] = [(index[int(n)], float(q)) for n, q in zip(o.node_ids[acts[keep]], p[keep]) if int(n) in index]
         return targets
 
-    def _distances(self, obs_u: Observation, targets: dict[int, int]) -> dict[int, np.ndarray]:
-        """From every node the teacher might move a robot to (its most likely ones, the targets,
-        among them): one pass serves the hard and the soft labels."""
-        sources = sorted(set(targets.values()) | {u for ch in self._choices.values() for u, _ in ch})
-        return dict(zip(sources, obs_u.distances_from(sources))) if sources else {}
+    def _label_sources(self, targets: dict[int, int]) -> set[int]:
+        """Every node the teacher might move a robot to (its most likely ones, the targets, among
+        them): one pass serves the hard and the soft labels."""
+        return super()._label_sources(targets) | {u for ch in self._choices.values() for u, _ in ch}
 
     def _slots_towards(self, obs_u: Observation, index: dict[int, int], targets: dict[int, int],
                        robot_nodes: dict[int, int], student_obs: dict[int, Observation],

@@ -28,7 +28,7 @@ from tqdm import tqdm
 from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
-from agent.training.resume import check_same_run
+from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
 
@@ -77,6 +77,11 @@ class ImitationConfig:
 FIXED_ON_RESUME = ("maps", "robots", "robots_max", "max_steps", "seed", "intent_weight", "intent_ahead",
                    "coverage_weight", "soft_weight", "link_drop", "message_format", "detach_messages", "ema",
                    "batch_teams", "net")
+
+
+# the weighted losses beside the imitation loss: the metrics column ``batch_loss`` reports each in
+# ``stats`` -> the setting that weighs it (a column appears when its weight is > 0)
+AUX_LOSSES = {"coverage_bce": "coverage_weight", "soft_ce": "soft_weight", "intent_mse": "intent_weight"}
 
 
 # ------------------------------------------------------------------------------ rollouts
@@ -136,7 +141,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     samples: list[dict] = []
     prev: dict[int, tuple] = {}
     where: list[np.ndarray] = []  # the team's positions at each recorded decision (hindsight intents)
-    alive_at: list[list[int]] = []  # the robots of each recorded decision
+    alive_at: list[list[int]] = []  # the robots of each recorded decision (their order in its sample)
 
     def choose(ep, obs, latest) -> dict[int, int]:
         """Record the step (the observations the messages were computed from, the expert's labels)
@@ -162,14 +167,15 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
                         # observation (None before its first decision: it sent no vector)
                         "msg": [prev.get(i) for i in alive]})
         prev.update({i: (obs[i].features, obs[i].neighbours.astype(np.int16), obs[i].current) for i in alive})
-        where.append(xy[[ep.world.nodes[i] for i in range(ep.world.n_robots)]])
+        if cfg.intent_ahead > 0:
+            where.append(xy[list(ep.world.nodes)])
         if net is not None and rng.random() >= beta:
             return {}
         return {i: int(obs[i].node_ids[obs[i].action_nodes()[labels[i]]]) for i in alive}
 
     s = ep.run(choose=choose)
     if cfg.intent_ahead > 0 and samples:
-        where.append(ep.world.node_xy[[ep.world.nodes[i] for i in range(ep.world.n_robots)]])
+        where.append(ep.world.node_xy[list(ep.world.nodes)])
         entry = intent_key(cfg)
         for sample, ahead, alive in zip(samples, offsets_ahead(where, cfg.intent_ahead), alive_at, strict=True):
             sample[entry] = [ahead[i] for i in alive]
@@ -344,8 +350,7 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
 
 class ImitationTrainer:
     def __init__(self, cfg: ImitationConfig):
-        if cfg.maps:  # one folder however it is spelled: the checkpoint compares it on resume
-            cfg = replace(cfg, maps=str(Path(cfg.maps).resolve()))
+        cfg = with_resolved_maps(cfg)
         self.cfg = cfg
         self.out = Path(cfg.out)
         (self.out / "data").mkdir(parents=True, exist_ok=True)
@@ -530,7 +535,9 @@ class ImitationTrainer:
 
     def train_epochs(self) -> dict:
         self.net.train()
-        losses, accs, covs, softs, intents, t0, n = [], [], [], [], [], time.time(), 0
+        losses, accs, t0, n = [], [], time.time(), 0
+        aux: dict[str, list[float]] = {k: [] for k, weight in AUX_LOSSES.items() if getattr(self.cfg, weight) > 0}
+        entry = intent_key(self.cfg)
         bt = self.cfg.batch_teams
         per_epoch = len(self.data) // bt
         total = per_epoch * self.cfg.epochs_per_iter
@@ -544,13 +551,10 @@ class ImitationTrainer:
                 loss, acc = batch_loss(self.net, [self.data[j] for j in batch], self.cfg.detach_messages,
                                        self.cfg.link_drop, self.rng, self.cfg.intent_weight,
                                        self.cfg.message_format, self.cfg.coverage_weight, stats,
-                                       soft_weight=self.cfg.soft_weight, intent_entry=intent_key(self.cfg))
-                if "coverage_bce" in stats:
-                    covs.append(stats["coverage_bce"])
-                if "soft_ce" in stats:
-                    softs.append(stats["soft_ce"])
-                if "intent_mse" in stats:
-                    intents.append(stats["intent_mse"])
+                                       soft_weight=self.cfg.soft_weight, intent_entry=entry)
+                for k, values in aux.items():
+                    if k in stats:
+                        values.append(stats[k])
                 self.opt.zero_grad()
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
@@ -565,10 +569,7 @@ class ImitationTrainer:
         dt = time.time() - t0
         return {"loss": float(np.mean(losses[-200:])) if losses else float("nan"),
                 "accuracy": float(np.mean(accs[-200:])) if accs else float("nan"),
-                **({"coverage_bce": float(np.mean(covs[-200:])) if covs else float("nan")}
-                   if self.cfg.coverage_weight > 0 else {}),
-                **({"soft_ce": float(np.mean(softs[-200:])) if softs else float("nan")} if self.cfg.soft_weight > 0 else {}),
-                **({"intent_mse": float(np.mean(intents[-200:])) if intents else float("nan")} if self.cfg.intent_weight > 0 else {}),
+                **{k: float(np.mean(v[-200:])) if v else float("nan") for k, v in aux.items()},
                 "train_s": dt, "samples_per_s": n / max(dt, 1e-9), "updates_per_s": len(losses) / max(dt, 1e-9)}
 
     def evaluate(self) -> dict:

@@ -10,8 +10,14 @@ pieces of a long run.
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
+
+
+def with_resolved_maps(cfg):
+    """The settings with their map folder (``maps``) resolved, as a run stores it: one folder
+    however it is spelled and wherever the run is resumed from."""
+    return replace(cfg, maps=str(Path(cfg.maps).resolve())) if cfg.maps else cfg
 
 
 def _comparable(key: str, value, default):

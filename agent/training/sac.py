@@ -24,7 +24,7 @@ from tqdm import tqdm
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 from agent.training.metrics import append_metrics_row
-from agent.training.resume import check_same_run
+from agent.training.resume import check_same_run, with_resolved_maps
 
 UPDATE_STATS = ("loss_q", "loss_pi", "alpha", "entropy")  # what SACLearner.update returns: metrics.csv columns
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
@@ -336,8 +336,7 @@ def train_sac(cfg: SACConfig) -> None:
     """Rounds of: rollouts on Ray actors with the latest policy -> replay -> SAC updates."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    if cfg.maps:  # one folder however it is spelled: the checkpoint compares it on resume
-        cfg = replace(cfg, maps=str(Path(cfg.maps).resolve()))
+    cfg = with_resolved_maps(cfg)
     ck = out / "ckpt.pt"
     blob = torch.load(ck, map_location="cpu", weights_only=False) if ck.exists() else None
     if blob is not None:  # resumed: the run's own network and weights; --init is not read again
