@@ -13,7 +13,7 @@ import numpy as np
 
 from agent.belief import Belief
 from agent.graph import POS_SCALE_M, InformativeGraph, Observation
-from agent.planners.learned import action_slots
+from agent.planners.learned import action_slots, slot_offsets
 from agent.planners.mtsp import plan_team
 from world.lattice import Lattice
 
@@ -137,7 +137,8 @@ class PolicyTeacher(TeamExpert):
         for k, (r, o) in enumerate(zip(robots, obs)):
             mates = [j for j in range(len(robots)) if j != k]
             rel = (xy[mates] - xy[k]) / np.float32(POS_SCALE_M)
-            logp = self.policy.decide(enc[k][0], enc[k][1], action_slots(o), mus[mates], rel)
+            slots = action_slots(o)
+            logp = self.policy.decide(enc[k][0], enc[k][1], slots, mus[mates], rel, slot_offsets(o, slots))
             acts = o.action_nodes()
             node = int(o.node_ids[acts[int(np.argmax(logp))]])
             if node in index:

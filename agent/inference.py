@@ -226,6 +226,43 @@ class _Block:
         return (_softmax_rows(s) @ vh).transpose(1, 0, 2).reshape(nq, d)
 
 
+class _SlotReader:
+    """networks.SlotReader: each slot's node state attends to the messages keyed by where their
+    senders stand from the slot (and a null key); a small MLP turns the read into a logit bonus."""
+
+    def __init__(self, sd: dict, heads: int):
+        lin = lambda name: _Linear(np.ascontiguousarray(sd[f"reader.{name}.weight"].T), sd[f"reader.{name}.bias"])
+        self.pos0, self.pos2 = lin("pos.0"), lin("pos.2")
+        self.ln_q = (sd["reader.ln_q.weight"], sd["reader.ln_q.bias"])
+        self.ln_k = (sd["reader.ln_k.weight"], sd["reader.ln_k.bias"])
+        self.q, self.kv, self.o = lin("att.q"), lin("att.kv"), lin("att.o")
+        self.null = sd["reader.null"].reshape(1, -1)
+        self.out0, self.out2 = lin("out.0"), lin("out.2")
+        self.h = heads
+
+    def __call__(self, hs: np.ndarray, slot_rel: np.ndarray, msgs: np.ndarray, received_rel: np.ndarray) -> np.ndarray:
+        """hs (K, d), slot_rel (K, 2), msgs (M, d) through coop_in, received_rel (M, 2) -> (K,)."""
+        k, d = hs.shape
+        m = len(msgs)
+        hid = self.pos0((received_rel[None] - slot_rel[:, None]).reshape(-1, 2))  # (K*M, d)
+        np.maximum(hid, 0, out=hid)
+        keys = np.concatenate([np.broadcast_to(self.null, (k, 1, d)),
+                               (msgs[None] + self.pos2(hid).reshape(k, m, d))], 1)  # (K, M+1, d)
+        kv = self.kv(_layer_norm(keys.reshape(-1, d), *self.ln_k)).reshape(k, m + 1, 2 * d)
+        q = self.q(_layer_norm(hs, *self.ln_q))  # (K, d)
+        dh = d // self.h
+        qh = q.reshape(k, self.h, 1, dh)
+        kh = kv[..., :d].reshape(k, m + 1, self.h, dh).transpose(0, 2, 3, 1)  # (K, h, dh, M+1)
+        vh = kv[..., d:].reshape(k, m + 1, self.h, dh).transpose(0, 2, 1, 3)  # (K, h, M+1, dh)
+        s = (qh @ kh) * (1.0 / np.sqrt(dh))
+        s = np.exp(s - s.max(-1, keepdims=True))
+        s /= s.sum(-1, keepdims=True)
+        r = self.o((s @ vh).reshape(k, d))
+        y = self.out0(np.concatenate([r, hs], -1))
+        np.maximum(y, 0, out=y)
+        return self.out2(y)[:, 0]
+
+
 class NumpyPolicy:
     """PolicyNet.encode / decide for greedy or sampled deployment, on packed team batches."""
 
@@ -243,6 +280,7 @@ class NumpyPolicy:
         self.null_msg = sd["null_msg"].reshape(1, -1)
         self.ptr_q, self.ptr_k = lin("ptr_q"), lin("ptr_k")
         self.msg_pos = (lin("msg_pos.0"), lin("msg_pos.2")) if c.get("message_positions") else None
+        self.reader = _SlotReader(sd, c["heads"]) if c.get("slot_reader") else None
 
     @classmethod
     def load(cls, checkpoint: str | Path) -> "NumpyPolicy":
@@ -276,22 +314,24 @@ class NumpyPolicy:
         return [(h[starts[g]:starts[g + 1]], mu[g]) for g in range(len(items))]
 
     def decide(self, h: np.ndarray, mu: np.ndarray, slots: np.ndarray, received: np.ndarray,
-               received_rel: np.ndarray | None = None) -> np.ndarray:
+               received_rel: np.ndarray | None = None, slot_rel: np.ndarray | None = None) -> np.ndarray:
         """Log-probabilities over the K action slots (-inf where ``slots`` is -1), as PolicyNet.decide.
         h (n, d) one robot's node features, mu (64,), slots (K,) node index per slot, received (M, 64),
         received_rel (M, 2) their senders' offsets from this robot / POS_SCALE_M (read when the
-        policy was trained with ``message_positions``)."""
+        policy was trained with ``message_positions``), slot_rel (K, 2) each slot's node's offset
+        from this robot / POS_SCALE_M (its first two features; read with ``slot_reader``)."""
         blk = self.coop_dec
         q0 = self.coop_in(mu[None])
         keys = self.null_msg
+        coop = np.zeros((0, self.d), np.float32)
         if len(received):
-            msgs = self.coop_in(received.astype(np.float32, copy=False))
+            coop = msgs = self.coop_in(received.astype(np.float32, copy=False))
             if self.msg_pos is not None:
                 if received_rel is None or len(received_rel) != len(received):
                     raise ValueError("this policy reads where messages come from: pass received_rel, one per message")
                 hid = self.msg_pos[0](received_rel.astype(np.float32, copy=False))
                 np.maximum(hid, 0, out=hid)
-                msgs += self.msg_pos[1](hid)
+                msgs = msgs + self.msg_pos[1](hid)
             keys = np.concatenate([self.null_msg, msgs])
         kv = blk.kv(_layer_norm(keys, *blk.ln_kv))
         att = blk.attend(blk.q(_layer_norm(q0, *blk.ln_q)), kv[:, :self.d], kv[:, self.d:], None)
@@ -299,6 +339,11 @@ class NumpyPolicy:
         valid = slots >= 0
         k = self.ptr_k(h[np.where(valid, slots, 0)])  # (K, d)
         logits = (k @ self.ptr_q(f_co)[0]) / np.sqrt(k.shape[-1])
+        if self.reader is not None:
+            if slot_rel is None or len(slot_rel) != len(slots):
+                raise ValueError("this policy reads messages per action slot: pass slot_rel, one per slot")
+            rel = np.zeros((0, 2), np.float32) if not len(received) else received_rel.astype(np.float32, copy=False)
+            logits = logits + self.reader(h[np.where(valid, slots, 0)], slot_rel.astype(np.float32, copy=False), coop, rel)
         logits = self.clip * np.tanh(logits)
         logits = np.where(valid, logits, -np.inf)
         m = logits.max()

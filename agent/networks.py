@@ -35,6 +35,7 @@ class NetConfig:
     intent_head: bool = False  # training aid: predict the sender's target direction from its message
     coverage_head: bool = False  # training aid: from the team context, at which own-utility nodes utility remains for the team
     message_positions: bool = False  # a received message's key also holds where its sender is, relative to the receiver
+    slot_reader: bool = False  # each action slot reads the messages placed where their senders stand from it (needs message_positions)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -144,6 +145,43 @@ def _gather_nodes(h: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(h, 1, idx[..., None].expand(-1, -1, h.shape[-1]))
 
 
+class SlotReader(nn.Module):
+    """Per action slot, a read of the received messages, added to the slot's logit.
+
+    Why: the pointer scores every slot against one team context, a single d-vector that one
+    attention read condensed from all messages; which of the robot's moves a team mate's message
+    concerns (this way lies the room it has covered, that way the one it heads to) has to survive
+    that condensation. Here each slot's node state attends to the messages, each keyed also by
+    where its sender stands from that slot (the slot's offset is its node's first two features,
+    the sender's the header's, both / POS_SCALE_M), plus a null key (no message heard is well
+    defined). The output layer starts at zero, so a policy fine-tuned from one without the reader
+    starts out deciding exactly as that one."""
+
+    def __init__(self, c: NetConfig):
+        super().__init__()
+        self.pos = nn.Sequential(nn.Linear(2, c.d), nn.ReLU(), nn.Linear(c.d, c.d))
+        self.ln_q = nn.LayerNorm(c.d)
+        self.ln_k = nn.LayerNorm(c.d)
+        self.att = Attention(c.d, c.heads)
+        self.null = nn.Parameter(torch.zeros(1, 1, 1, c.d))
+        self.out = nn.Sequential(nn.Linear(2 * c.d, c.d), nn.ReLU(), nn.Linear(c.d, 1))
+        nn.init.zeros_(self.out[2].weight)
+        nn.init.zeros_(self.out[2].bias)
+
+    def forward(self, hs: torch.Tensor, slot_rel: torch.Tensor, msgs: torch.Tensor, received_rel: torch.Tensor,
+                received_mask: torch.Tensor) -> torch.Tensor:
+        """hs (B, K, d) slot node states, slot_rel (B, K, 2), msgs (B, M, d) the messages through
+        coop_in, received_rel (B, M, 2), received_mask (B, M) -> (B, K) logit bonus."""
+        b, k, d = hs.shape
+        m = msgs.shape[1]
+        keys = msgs[:, None] + self.pos(received_rel[:, None] - slot_rel[:, :, None])  # (B, K, M, d)
+        keys = torch.cat([self.null.expand(b, k, 1, d), keys], 2).reshape(b * k, m + 1, d)
+        mask = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=hs.device), received_mask], 1)
+        mask = mask[:, None, None, :].expand(b, k, 1, m + 1).reshape(b * k, 1, m + 1)
+        r = self.att(self.ln_q(hs).reshape(b * k, 1, d), self.ln_k(keys), mask).reshape(b, k, d)
+        return self.out(torch.cat([r, hs], -1)).squeeze(-1)
+
+
 class _GraphStateNet(nn.Module):
     """Shared trunk of actor and critic: graph encoder, then the current-state decoder (the current
     node cross-attending to all nodes)."""
@@ -192,6 +230,9 @@ class PolicyNet(_GraphStateNet):
         if self.msg_pos is not None:
             nn.init.zeros_(self.msg_pos[2].weight)
             nn.init.zeros_(self.msg_pos[2].bias)
+        if c.slot_reader and not c.message_positions:
+            raise ValueError("slot_reader places messages where their senders stand: it needs message_positions")
+        self.reader = SlotReader(c) if c.slot_reader else None
 
     def encode(self, g: GraphBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (node features (B, N, d), message mu (B, 64))."""
@@ -227,8 +268,12 @@ class PolicyNet(_GraphStateNet):
         received_rel (B, M, 2) their senders' offsets (``team_messages``).
         """
         f_co = self.team_context(mu, received, received_mask, received_rel)  # (B, 1, d)
-        k = self.ptr_k(_gather_nodes(h, g.slots))  # (B, K, d)
+        hs = _gather_nodes(h, g.slots)  # (B, K, d)
+        k = self.ptr_k(hs)
         logits = (self.ptr_q(f_co) * k).sum(-1) / math.sqrt(k.shape[-1])
+        if self.reader is not None:
+            slot_rel = _gather_nodes(g.feats[..., :2], g.slots)  # each slot's offset from the robot
+            logits = logits + self.reader(hs, slot_rel, self.coop_in(received), received_rel, received_mask)
         logits = self.config.clip * torch.tanh(logits)
         logits = logits.masked_fill(~g.slot_mask, float("-inf"))
         logp = F.log_softmax(logits, -1)

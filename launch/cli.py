@@ -748,6 +748,7 @@ def train(
     ema: float = typer.Option(0.0, "--ema", help="imitation: roll out, evaluate and save an exponential average of the weights with this decay per update (e.g. 0.995; 0 = the trained weights)."),
     soft_weight: float = typer.Option(0.0, "--soft-weight", help="imitation with --teacher: weight of a cross-entropy on the teacher's whole distribution over the robot's slots, beside its most likely choice (0 = hard labels only)."),
     message_positions: bool = typer.Option(False, "--message-positions", help="imitation: a received message's key also holds its sender's position relative to the receiver (from the header; added to a policy given with --init at zero, so it starts deciding as that one)."),
+    slot_reader: bool = typer.Option(False, "--slot-reader", help="imitation (with --message-positions): each action slot also reads the received messages, keyed by where their senders stand from the slot, into a bonus on its logit (added to a policy given with --init at zero)."),
 ) -> None:
     """Train the learned planner: imitation of the map-sharing mTSP expert or a --teacher policy (BC, then DAgger), then
     optionally SAC with a privileged critic. Resumable: rerun the same command to continue."""
@@ -807,9 +808,9 @@ def train(
     if mode == "sac":
         from agent.training.sac import SACConfig, train_sac
 
-        if init is not None and (layers != 6 or message_positions):
+        if init is not None and (layers != 6 or message_positions or slot_reader):
             console.print("note: sac takes the network's architecture from --init (from its own checkpoint when it resumes); "
-                          "--layers and --message-positions are ignored")
+                          "--layers, --message-positions and --slot-reader are ignored")
         if teacher is not None or intent_weight or intent_ahead or coverage_weight or soft_weight:
             console.print("note: --teacher and the imitation losses (--intent-weight, --intent-ahead, --coverage-weight, "
                           "--soft-weight) are for imitation; sac ignores them")
@@ -834,6 +835,10 @@ def train(
             raise UsageError(f"--init {init} has {given.get('layers')} encoder layers: pass --layers {given.get('layers')}")
         if given.get("message_positions") and not message_positions:
             raise UsageError(f"--init {init} reads message positions: pass --message-positions too")
+        if given.get("slot_reader") and not slot_reader:
+            raise UsageError(f"--init {init} reads messages per action slot: pass --slot-reader too")
+    if slot_reader and not message_positions:
+        raise UsageError("--slot-reader places messages where their senders stand: pass --message-positions too")
     cfg = ImitationConfig(out=str(out), maps=str(maps) if maps else None, robots=robots, seed=seed, iterations=iterations,
                           episodes_per_iter=eps, betas=bs, epochs_per_iter=epochs, batch_teams=batch_teams, lr=lr,
                           batches_per_iter=batches_per_iter,
@@ -843,7 +848,7 @@ def train(
                           prior_data=priors, ema=ema, coverage_weight=coverage_weight,
                           teacher=str(teacher) if teacher else None, soft_weight=soft_weight,
                           net=NetConfig(layers=layers, intent_head=intent_weight > 0, coverage_head=coverage_weight > 0,
-                                        message_positions=message_positions).to_dict())
+                                        message_positions=message_positions, slot_reader=slot_reader).to_dict())
     ImitationTrainer(cfg).run()
 
 

@@ -7,7 +7,7 @@ import torch
 from agent.inference import NumpyPolicy, export_npz, load_weights, sidecar_path
 from agent.networks import NetConfig, PolicyNet, collate, obs_item
 from agent.planners import DEFAULT_CHECKPOINT
-from agent.planners.learned import LearnedPlanner, _numpy_of, action_slots, load_policy
+from agent.planners.learned import LearnedPlanner, _numpy_of, action_slots, load_policy, slot_offsets
 from tests.conftest import greedy_team_steps
 
 
@@ -27,16 +27,17 @@ def _torch_team(net, obs, received, rel=None):
     return h.numpy(), mu.numpy(), logp.numpy()
 
 
-@pytest.mark.parametrize("seed,positions", [(0, False), (1, False), (2, True)])
-def test_numpy_policy_equals_torch(team_steps, seed, positions):
+@pytest.mark.parametrize("seed,positions,reader", [(0, False, False), (1, False, False), (2, True, False), (3, True, True)])
+def test_numpy_policy_equals_torch(team_steps, seed, positions, reader):
     torch.manual_seed(seed)
-    net = PolicyNet(NetConfig(message_positions=positions)).eval()  # the shipped architecture, random weights
+    net = PolicyNet(NetConfig(message_positions=positions, slot_reader=reader)).eval()  # random weights
     rng = np.random.default_rng(seed)
     rel = None
-    if positions:  # its position embedding starts at zero: made to matter, or the test could not fail
+    if positions:  # its position embedding (and the slot reader's output) start at zero: made to matter, or the test could not fail
         with torch.no_grad():
-            net.msg_pos[2].weight.normal_(0, 0.5)
-            net.msg_pos[2].bias.normal_(0, 0.5)
+            for layer in (net.msg_pos[2], *((net.reader.out[2],) if reader else ())):
+                layer.weight.normal_(0, 0.5)
+                layer.bias.normal_(0, 0.5)
         rel = rng.normal(size=(3, 2)).astype(np.float32)
     pol = _numpy_of(net)
     received = rng.normal(size=(3, 64)).astype(np.float32)
@@ -48,18 +49,23 @@ def test_numpy_policy_equals_torch(team_steps, seed, positions):
             assert np.allclose(hn, h[j, :n], atol=1e-4) and np.allclose(mun, mu[j], atol=1e-4)
             alone_h, alone_mu = pol.encode([obs_item(o)])[0]  # packing does not change a robot's result
             assert np.allclose(alone_h, hn, atol=1e-5) and np.allclose(alone_mu, mun, atol=1e-5)
-            lp = pol.decide(hn, mun, action_slots(o), received, rel)
+            lp = pol.decide(hn, mun, action_slots(o), received, rel, slot_offsets(o, action_slots(o)))
             fin = np.isfinite(logp[j])
             assert np.array_equal(np.isfinite(lp), fin)  # masked slots stay masked
             assert np.allclose(lp[fin], logp[j][fin], atol=1e-4)
             assert lp.argmax() == logp[j].argmax()
         none = np.zeros((0, 64), np.float32)  # no messages heard: only the learned null key
-        alone = pol.decide(packed[0][0], packed[0][1], action_slots(obs[0]), none, None if rel is None else rel[:0])
+        alone = pol.decide(packed[0][0], packed[0][1], action_slots(obs[0]), none, None if rel is None else rel[:0],
+                           slot_offsets(obs[0], action_slots(obs[0])))
         ref = _torch_team(net, obs[:1], none, None if rel is None else rel[:0])[2][0]
         assert np.allclose(alone[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
     if positions:  # the offsets change the decision: where a message comes from is read
-        moved = pol.decide(hn, mun, action_slots(o), received, rel + 1.0)
+        moved = pol.decide(hn, mun, action_slots(o), received, rel + 1.0, slot_offsets(o, action_slots(o)))
         assert not np.allclose(moved[fin], lp[fin], atol=1e-3)
+    if reader:  # the slot reader reads the messages on its own: with the team context's read of them fixed, it still moves the decision
+        sd = {k: v.detach().numpy() for k, v in net.state_dict().items() if not k.startswith("reader.")}
+        without = NumpyPolicy(sd, {**net.config.to_dict(), "slot_reader": False}).decide(hn, mun, action_slots(o), received, rel)
+        assert not np.allclose(without[fin], lp[fin], atol=1e-3)
 
 
 def test_weights_follow_training_updates():

@@ -153,7 +153,8 @@ class LearnedPlanner:
         # its (x, y) only for a node outside the lattice (compact formats carry x, y as float16)
         rel = (np.array([_header_xy(m, view) for m in heard], np.float32).reshape(-1, 2)
                - obs.xy[obs.current].astype(np.float32)) / np.float32(POS_SCALE_M)
-        logp = self.net.decide(h, mu, action_slots(obs), self._ablate(vecs), rel)
+        slots = action_slots(obs)
+        logp = self.net.decide(h, mu, slots, self._ablate(vecs), rel, slot_offsets(obs, slots))
         if self.sample:
             p = np.exp(logp - logp.max())
             p /= p.sum()
@@ -260,6 +261,12 @@ def _header_xy(m, view) -> tuple[float, float]:
 
 def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:
     return obs.features, obs.neighbours, obs.current
+
+
+def slot_offsets(obs, slots: np.ndarray) -> np.ndarray:
+    """(K, 2): each action slot's node's offset from the robot / POS_SCALE_M (its first two
+    features; zeros for unused slots), what a policy with a slot reader places messages against."""
+    return np.where((slots >= 0)[:, None], obs.features[np.maximum(slots, 0), :2], 0).astype(np.float32)
 
 
 def action_slots(obs) -> np.ndarray:

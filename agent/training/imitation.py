@@ -334,7 +334,7 @@ def batch_loss(net: PolicyNet, teams: list[dict], detach: bool, link_drop: float
         if cov is not None:
             loss = loss + coverage_weight * cov
             if stats is not None:
-                stats["coverage_bce"] = float(cov)
+                stats["coverage_bce"] = cov.item()
     acc = float((logp.argmax(-1) == y).float().mean())
     if intent_weight > 0 and net.intent is not None and any(intent_entry in t for t in teams):
         nan = np.full(2, np.nan, np.float32)  # a team step without the target (an older shard): no intent loss
@@ -366,7 +366,7 @@ class ImitationTrainer:
         if cfg.init and not (self.out / "ckpt.pt").exists():
             blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
             missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
-            if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.")) for k in missing):
+            if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.", "reader.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
         self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()} if cfg.ema > 0 else None
         if cfg.soft_weight > 0 and not cfg.teacher:
