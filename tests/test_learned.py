@@ -708,17 +708,21 @@ def test_team_positions_read_back_from_the_features(dungeon):
     assert team_positions([o.features for o in moved]) is None
 
 
-def test_training_hears_each_message_from_where_deployment_does(dungeon):
+@pytest.mark.parametrize("reader", [False, True])
+def test_training_hears_each_message_from_where_deployment_does(dungeon, reader):
     """With message positions, a receiver's decision reads each sender's offset. Deployment takes it
     from the message header, training from the stored features: the log-probabilities every robot
-    computed in an episode are the ones team_logp recomputes from the stored team steps."""
+    computed in an episode are the ones team_logp recomputes from the stored team steps. With a
+    slot reader, each slot's offset too (deployment: ``slot_offsets``; training: the batch's features)."""
     from agent.planners.learned import _numpy_of
     from agent.training.imitation import team_logp
 
     torch.manual_seed(0)
-    net = PolicyNet(NetConfig(layers=2, message_positions=True)).eval()
-    with torch.no_grad():  # it starts at zero (a fine-tune decides as before): make it matter
+    net = PolicyNet(NetConfig(layers=2, message_positions=True, slot_reader=reader)).eval()
+    with torch.no_grad():  # they start at zero (a fine-tune decides as before): make them matter
         net.msg_pos[2].weight.normal_(0, 1.0)
+        if reader:
+            net.reader.out[2].weight.normal_(0, 1.0)
     pol = _numpy_of(net)
     deployed: list[np.ndarray] = []
     decide = pol.decide
@@ -742,6 +746,8 @@ def test_training_hears_each_message_from_where_deployment_does(dungeon):
     fin = np.isfinite(ours)
     assert np.array_equal(fin, np.isfinite(logp.numpy()))
     assert np.allclose(ours[fin], logp.numpy()[fin], atol=1e-4)
+    if reader:
+        return
     with torch.no_grad():  # and the offsets matter: heard from nowhere, the decisions differ
         net.msg_pos[2].bias.fill_(0.0)
         far = team_logp(net, [{**t, "feats": [f * np.array([3, 3, 1, 1, 1], np.float32) for f in t["feats"]]}
@@ -764,6 +770,26 @@ def test_a_policy_given_message_positions_starts_deciding_as_before(observations
         new.decide(g, h, mu, rec, mask)  # a policy that reads positions is never run without them
 
 
+def test_a_policy_given_a_slot_reader_starts_deciding_as_before(observations):
+    torch.manual_seed(0)
+    cfg = {**SMALL.to_dict(), "message_positions": True}
+    old = PolicyNet(NetConfig(**cfg)).eval()
+    with torch.no_grad():
+        old.msg_pos[2].weight.normal_(0, 1.0)
+    new = PolicyNet(NetConfig(**{**cfg, "slot_reader": True})).eval()
+    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("reader.") for k in missing)
+    g = collate([obs_item(o) for o in observations[:3]])
+    with torch.no_grad():
+        h, mu = old.encode(g)
+        rec, mask, rel = team_messages(mu, torch.zeros(3, dtype=torch.long), pos=torch.randn(3, 2))
+        assert torch.allclose(old.decide(g, h, mu, rec, mask, rel), new.decide(g, h, mu, rec, mask, rel))
+        new.reader.out[2].weight.normal_(0, 1.0)  # and once trained it reads: the decision moves
+        assert not torch.allclose(old.decide(g, h, mu, rec, mask, rel), new.decide(g, h, mu, rec, mask, rel), atol=1e-3)
+    with pytest.raises(ValueError):
+        PolicyNet(NetConfig(**{**SMALL.to_dict(), "slot_reader": True}))  # a reader places messages: it needs positions
+
+
 def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
     """Checked before any data loads, with a one-line error: a policy that reads message positions
     fine-tuned without --message-positions (or with other --layers)."""
@@ -773,9 +799,14 @@ def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
     ck = tmp_path / "p.pt"
     cfg = NetConfig(layers=1, message_positions=True)
     torch.save({"policy": PolicyNet(cfg).state_dict(), "net_config": cfg.to_dict()}, ck)
-    for extra, says in (([], "--message-positions"), (["--message-positions"], "--layers 1")):
+    rd = tmp_path / "r.pt"
+    cfg_r = NetConfig(layers=1, message_positions=True, slot_reader=True)
+    torch.save({"policy": PolicyNet(cfg_r).state_dict(), "net_config": cfg_r.to_dict()}, rd)
+    for init, extra, says in ((ck, [], "--message-positions"), (ck, ["--message-positions"], "--layers 1"),
+                              (rd, ["--message-positions"], "--slot-reader"), (None, ["--slot-reader"], "--message-positions")):
         layers = [] if says == "--layers 1" else ["--layers", "1"]
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "train", "--init", str(ck), "--out", str(tmp_path / "o"),
+        given = ["--init", str(init)] if init else []
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "train", *given, "--out", str(tmp_path / "o"),
                             "--workers", "0", *layers, *extra], capture_output=True, text=True, timeout=120)
         assert r.returncode != 0 and says in r.stderr + r.stdout, r.stderr[-800:]
         assert "Traceback" not in r.stderr and not (tmp_path / "o" / "data").exists()
