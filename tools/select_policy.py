@@ -1,7 +1,7 @@
 """Model selection (not a test): policies compared on the same held-out generated maps, paired.
 
     python tools/select_policy.py --checkpoints agent/checkpoints/learned.pt runs/train3/policies/iter_*.pt \
-        [--generate 50] [--seed 5000] [--robots 4 8] [--workers 2] [--out runs/select] [--ablation]
+        [--generate 50] [--seed 5000 [6000 ...]] [--robots 4 8] [--workers 2] [--out runs/select] [--ablation]
 
 Each checkpoint runs ``bwexplore bench --planners learned --checkpoint P`` on the same maps and
 seeds (records keyed by the checkpoint's content hash, so a rerun reuses finished episodes and a
@@ -10,7 +10,11 @@ retrained file is measured again). The table gives, per team size, success, D's 
 reference) with its own interval: on the same maps, the paired interval is far tighter than the two
 means' intervals suggest; select.md, select.csv and select.png (D per policy) go to --out.
 ``--ablation`` adds each policy with ``--message-ablation zero`` and its
-paired change (positive: zeroing the vectors makes D longer, the messages carry what it uses).
+change (positive: zeroing the vectors makes D longer, the messages carry what it uses).
+Several ``--seed`` values pool map sets (``--generate`` maps from each; the sets must not overlap).
+Relative changes (the D ratio against the first policy, the zero-vector gap) are ratios of means
+minus 1 (what the issue's criteria compare), with a bootstrap 95 % interval over maps (5000 draws,
+seeded, maps resampled with both of their episodes so the pairing stays).
 Use seeds that neither training (generated 8000+ for its evaluation) nor the test bench (9000) use.
 """
 
@@ -26,8 +30,8 @@ import numpy as np
 from scipy import stats
 
 
-def run_bench(ck: Path, out: Path, a, ablation: bool) -> dict[tuple[str, int], dict]:
-    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", str(a.generate), "--seed", str(a.seed),
+def run_bench(ck: Path, out: Path, a, seed: int, ablation: bool) -> dict[tuple[str, int], dict]:
+    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", str(a.generate), "--seed", str(seed),
            "--robots", *map(str, a.robots), "--planners", "learned", "--checkpoint", str(ck), "--workers",
            str(a.workers), "--out", str(out), "--no-oracle"] + (["--message-ablation", "zero"] if ablation else [])
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
@@ -42,11 +46,24 @@ def interval(x: np.ndarray) -> tuple[float, float]:
     return float(x.mean() - h), float(x.mean() + h)
 
 
+BOOTSTRAP_DRAWS = 5000
+
+
+def ratio_interval(num: np.ndarray, den: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
+    """mean(num) / mean(den) - 1 in %, with a bootstrap 95 % interval over the paired maps."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(num), size=(BOOTSTRAP_DRAWS, len(num)))
+    draws = num[idx].mean(1) / den[idx].mean(1) - 1
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return float(num.mean() / den.mean() - 1) * 100, float(lo) * 100, float(hi) * 100
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description="Compare policies on the same held-out generated maps, paired.")
     ap.add_argument("--checkpoints", nargs="+", type=Path, required=True, help="policy .pt files; the first is the reference")
     ap.add_argument("--generate", type=int, default=50, help="number of generated maps (default 50)")
-    ap.add_argument("--seed", type=int, default=5000, help="first map seed (maps seed..seed+generate-1; default 5000)")
+    ap.add_argument("--seed", type=int, nargs="+", default=[5000],
+                    help="first map seed of each map set (maps seed..seed+generate-1; several pool their sets; default 5000)")
     ap.add_argument("--robots", type=int, nargs="+", default=[4, 8], help="team sizes (default 4 8)")
     ap.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
     ap.add_argument("--out", type=Path, default=Path("runs/select"), help="folder for records and tables (reused)")
@@ -55,18 +72,25 @@ def main() -> None:
     for ck in a.checkpoints:
         if not ck.is_file():
             sys.exit(f"error: {ck}: no such checkpoint")
+    starts = sorted(a.seed)
+    if any(s1 < s0 + a.generate for s0, s1 in zip(starts, starts[1:])):
+        sys.exit(f"error: --seed {' '.join(map(str, a.seed))}: map sets of {a.generate} overlap (a map would count twice)")
     a.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for k, ck in enumerate(a.checkpoints):
         name = f"{k:02d}_{ck.parent.parent.name}_{ck.stem}" if ck.parent.name == "policies" else f"{k:02d}_{ck.stem}"
         print(f"[{k + 1}/{len(a.checkpoints)}] {ck}", file=sys.stderr)
-        results[ck] = {False: run_bench(ck, a.out / name, a, False)}
-        if a.ablation:
-            results[ck][True] = run_bench(ck, a.out / f"{name}_zero", a, True)
+        results[ck] = {False: {}, True: {}}
+        for seed in a.seed:
+            tag = "" if len(a.seed) == 1 else f"_s{seed}"  # one set: the folders earlier runs wrote
+            results[ck][False] |= run_bench(ck, a.out / f"{name}{tag}", a, seed, False)
+            if a.ablation:
+                results[ck][True] |= run_bench(ck, a.out / f"{name}{tag}_zero", a, seed, True)
     ref = results[a.checkpoints[0]][False]
-    head = "| policy | N | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI | median paired (m) | shorter on |"
+    head = ("| policy | N | maps | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI | median paired (m) | shorter on "
+            "| D vs first | 95 % CI |")
     if a.ablation:
-        head += " zero-vector change | 95 % CI |"
+        head += " zero-vector gap | 95 % CI |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     table = []
     for ck in a.checkpoints:
@@ -80,16 +104,17 @@ def main() -> None:
             # one failed episode (~1000 m) moves a 50-map mean by 20 m: the median paired difference
             # and the share of maps where this policy is shorter than the reference are not moved by it
             med, wins = float(np.median(d - d0)), float(np.mean(d < d0 - 1e-6))
+            ratio, rlo, rhi = ratio_interval(d, d0)
             row = {"policy": str(ck), "N": n, "maps": len(keys), "success": ok, "D": d.mean(), "D_lo": lo, "D_hi": hi,
-                   "paired": (d - d0).mean(), "paired_lo": plo, "paired_hi": phi, "paired_median": med, "shorter": wins}
-            line = (f"| {ck} | {n} | {ok:.0%} | {d.mean():.1f} | {lo:.1f}-{hi:.1f} | {(d - d0).mean():+.1f} | "
-                    f"{plo:+.1f} to {phi:+.1f} | {med:+.1f} | {wins:.0%} |")
+                   "paired": (d - d0).mean(), "paired_lo": plo, "paired_hi": phi, "paired_median": med, "shorter": wins,
+                   "vs_first_pct": ratio, "vs_first_lo": rlo, "vs_first_hi": rhi}
+            line = (f"| {ck} | {n} | {len(keys)} | {ok:.0%} | {d.mean():.1f} | {lo:.1f}-{hi:.1f} | {(d - d0).mean():+.1f} | "
+                    f"{plo:+.1f} to {phi:+.1f} | {med:+.1f} | {wins:.0%} | {ratio:+.1f} % | {rlo:+.1f} to {rhi:+.1f} % |")
             if a.ablation:
                 z = np.array([float(results[ck][True][k]["D_m"]) for k in keys])
-                rel = (z - d) / d.mean() * 100
-                zlo, zhi = interval(rel)
-                row |= {"zero_pct": rel.mean(), "zero_lo": zlo, "zero_hi": zhi}
-                line += f" {rel.mean():+.1f} % | {zlo:+.1f} to {zhi:+.1f} % |"
+                gap, zlo, zhi = ratio_interval(z, d)
+                row |= {"zero_D": z.mean(), "zero_pct": gap, "zero_lo": zlo, "zero_hi": zhi}
+                line += f" {gap:+.1f} % | {zlo:+.1f} to {zhi:+.1f} % |"
             lines.append(line)
             table.append(row)
     text = "\n".join(lines)
