@@ -77,8 +77,9 @@ def main() -> None:
         out = npol.encode(st)
         mus = np.stack([m for _, m in out])
         rel = np.zeros((len(st) - 1, 2), np.float32)
-        return [int(np.argmax(npol.decide(h, mu, _slots_of(it), np.delete(mus, k, 0), rel)))
-                for k, ((h, mu), it) in enumerate(zip(out, st))]
+        return [int(np.argmax(npol.decide(h, mu, sl, np.delete(mus, k, 0), rel,
+                                          np.where((sl >= 0)[:, None], it[0][np.maximum(sl, 0), :2], 0).astype(np.float32))))
+                for k, ((h, mu), it) in enumerate(zip(out, st)) for sl in [_slots_of(it)]]
 
     def _slots_of(it):
         _, nb, c = it
