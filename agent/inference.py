@@ -343,7 +343,7 @@ class NumpyPolicy:
             if slot_rel is None or len(slot_rel) != len(slots):
                 raise ValueError("this policy reads messages per action slot: pass slot_rel, one per slot")
             rel = np.zeros((0, 2), np.float32) if not len(received) else received_rel.astype(np.float32, copy=False)
-            logits = logits + self.reader(h[np.where(valid, slots, 0)], slot_rel.astype(np.float32, copy=False), coop, rel)
+            logits[valid] += self.reader(h[slots[valid]], slot_rel[valid].astype(np.float32, copy=False), coop, rel)
         logits = self.clip * np.tanh(logits)
         logits = np.where(valid, logits, -np.inf)
         m = logits.max()

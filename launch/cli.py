@@ -811,6 +811,9 @@ def train(
         if init is not None and (layers != 6 or message_positions or slot_reader):
             console.print("note: sac takes the network's architecture from --init (from its own checkpoint when it resumes); "
                           "--layers, --message-positions and --slot-reader are ignored")
+        elif message_positions or slot_reader:
+            console.print("note: sac from random weights builds the paper's network; --message-positions and --slot-reader "
+                          "are ignored (fine-tune a policy that has them with --init)")
         if teacher is not None or intent_weight or intent_ahead or coverage_weight or soft_weight:
             console.print("note: --teacher and the imitation losses (--intent-weight, --intent-ahead, --coverage-weight, "
                           "--soft-weight) are for imitation; sac ignores them")
