@@ -755,39 +755,33 @@ def test_training_hears_each_message_from_where_deployment_does(dungeon, reader)
     assert not np.allclose(far.numpy()[fin], logp.numpy()[fin], atol=1e-3)
 
 
-def test_a_policy_given_message_positions_starts_deciding_as_before(observations):
+@pytest.mark.parametrize("added", ["message_positions", "slot_reader"])
+def test_a_policy_given_a_message_reader_starts_deciding_as_before(observations, added):
+    """A part added to a policy to fine-tune it (message positions, the slot reader) starts at
+    zero: the decisions are the old policy's until training moves it, and then they move."""
     torch.manual_seed(0)
-    old = PolicyNet(SMALL).eval()
-    new = PolicyNet(NetConfig(**{**SMALL.to_dict(), "message_positions": True})).eval()
+    base = {**SMALL.to_dict(), "message_positions": added == "slot_reader"}
+    old = PolicyNet(NetConfig(**base)).eval()
+    if old.msg_pos is not None:
+        with torch.no_grad():
+            old.msg_pos[2].weight.normal_(0, 1.0)
+    new = PolicyNet(NetConfig(**{**base, added: True})).eval()
     missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("msg_pos.") for k in missing)
+    prefix = {"message_positions": "msg_pos.", "slot_reader": "reader."}[added]
+    assert not unexpected and missing and all(k.startswith(prefix) for k in missing)
     g = collate([obs_item(o) for o in observations[:3]])
     with torch.no_grad():
         h, mu = old.encode(g)
         rec, mask, rel = team_messages(mu, torch.zeros(3, dtype=torch.long), pos=torch.randn(3, 2))
-        assert torch.allclose(old.decide(g, h, mu, rec, mask), new.decide(g, h, mu, rec, mask, rel))
-    with pytest.raises(ValueError):
-        new.decide(g, h, mu, rec, mask)  # a policy that reads positions is never run without them
-
-
-def test_a_policy_given_a_slot_reader_starts_deciding_as_before(observations):
-    torch.manual_seed(0)
-    cfg = {**SMALL.to_dict(), "message_positions": True}
-    old = PolicyNet(NetConfig(**cfg)).eval()
-    with torch.no_grad():
-        old.msg_pos[2].weight.normal_(0, 1.0)
-    new = PolicyNet(NetConfig(**{**cfg, "slot_reader": True})).eval()
-    missing, unexpected = new.load_state_dict(old.state_dict(), strict=False)
-    assert not unexpected and missing and all(k.startswith("reader.") for k in missing)
-    g = collate([obs_item(o) for o in observations[:3]])
-    with torch.no_grad():
-        h, mu = old.encode(g)
-        rec, mask, rel = team_messages(mu, torch.zeros(3, dtype=torch.long), pos=torch.randn(3, 2))
-        assert torch.allclose(old.decide(g, h, mu, rec, mask, rel), new.decide(g, h, mu, rec, mask, rel))
-        new.reader.out[2].weight.normal_(0, 1.0)  # and once trained it reads: the decision moves
-        assert not torch.allclose(old.decide(g, h, mu, rec, mask, rel), new.decide(g, h, mu, rec, mask, rel), atol=1e-3)
-    with pytest.raises(ValueError):
-        PolicyNet(NetConfig(**{**SMALL.to_dict(), "slot_reader": True}))  # a reader places messages: it needs positions
+        before = old.decide(g, h, mu, rec, mask, rel if old.msg_pos is not None else None)
+        assert torch.allclose(before, new.decide(g, h, mu, rec, mask, rel))
+        (new.msg_pos[2] if added == "message_positions" else new.reader.out[2]).weight.normal_(0, 1.0)
+        assert not torch.allclose(before, new.decide(g, h, mu, rec, mask, rel), atol=1e-3)
+    with pytest.raises(ValueError):  # never run without positions: it reads them
+        if added == "message_positions":
+            new.decide(g, h, mu, rec, mask)
+        else:
+            PolicyNet(NetConfig(**{**SMALL.to_dict(), "slot_reader": True}))
 
 
 def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
