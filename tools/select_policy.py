@@ -9,8 +9,9 @@ retrained file is measured again). The table gives, per team size, success, D's 
 95 % interval of the mean, and D's mean paired difference from the first checkpoint (the
 reference) with its own interval: on the same maps, the paired interval is far tighter than the two
 means' intervals suggest; select.md, select.csv and select.png (D per policy) go to --out.
-``--ablation`` adds each policy with ``--message-ablation zero`` and its
-change (positive: zeroing the vectors makes D longer, the messages carry what it uses).
+``--ablation`` adds each policy with ``--message-ablation zero``, its
+change (positive: zeroing the vectors makes D longer, the messages carry what it uses) and that
+gap minus the first policy's on the same maps.
 Several ``--seed`` values pool map sets (``--generate`` maps from each; the sets must not overlap).
 Relative changes (the D ratio against the first policy, the zero-vector gap) are ratios of means
 minus 1 (what the issue's criteria compare), with a bootstrap 95 % interval over maps (5000 draws,
@@ -49,13 +50,25 @@ def interval(x: np.ndarray) -> tuple[float, float]:
 BOOTSTRAP_DRAWS = 5000
 
 
-def ratio_interval(num: np.ndarray, den: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """mean(num) / mean(den) - 1 in %, with a bootstrap 95 % interval over the paired maps."""
+def _bootstrap(stat, *columns: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
+    """stat(*column means) in %, with a bootstrap 95 % interval: maps resampled (seeded) with every
+    column's value for that map, so the pairing stays."""
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(num), size=(BOOTSTRAP_DRAWS, len(num)))
-    draws = num[idx].mean(1) / den[idx].mean(1) - 1
+    idx = rng.integers(0, len(columns[0]), size=(BOOTSTRAP_DRAWS, len(columns[0])))
+    draws = stat(*(c[idx].mean(1) for c in columns))
     lo, hi = np.percentile(draws, [2.5, 97.5])
-    return float(num.mean() / den.mean() - 1) * 100, float(lo) * 100, float(hi) * 100
+    return float(stat(*(c.mean() for c in columns))) * 100, float(lo) * 100, float(hi) * 100
+
+
+def ratio_interval(num: np.ndarray, den: np.ndarray) -> tuple[float, float, float]:
+    """mean(num) / mean(den) - 1 in %, with a bootstrap 95 % interval over the paired maps."""
+    return _bootstrap(lambda n, d: n / d - 1, num, den)
+
+
+def gap_difference(z: np.ndarray, d: np.ndarray, z0: np.ndarray, d0: np.ndarray) -> tuple[float, float, float]:
+    """A policy's zero-vector gap minus the reference's (points of %), on the same maps, with a
+    bootstrap 95 % interval (is the gap larger, beyond the maps drawn?)."""
+    return _bootstrap(lambda z, d, z0, d0: (z / d) - (z0 / d0), z, d, z0, d0)
 
 
 def main() -> None:
@@ -90,7 +103,7 @@ def main() -> None:
     head = ("| policy | N | maps | success | D (m) | 95 % CI | paired vs first (m) | 95 % CI | median paired (m) | shorter on "
             "| D vs first | 95 % CI |")
     if a.ablation:
-        head += " zero-vector gap | 95 % CI |"
+        head += " zero-vector gap | 95 % CI | gap vs first (points) | 95 % CI |"
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     table = []
     for ck in a.checkpoints:
@@ -112,9 +125,12 @@ def main() -> None:
                     f"{plo:+.1f} to {phi:+.1f} | {med:+.1f} | {wins:.0%} | {ratio:+.1f} % | {rlo:+.1f} to {rhi:+.1f} % |")
             if a.ablation:
                 z = np.array([float(results[ck][True][k]["D_m"]) for k in keys])
+                z0 = np.array([float(results[a.checkpoints[0]][True][k]["D_m"]) for k in keys])
                 gap, zlo, zhi = ratio_interval(z, d)
-                row |= {"zero_D": z.mean(), "zero_pct": gap, "zero_lo": zlo, "zero_hi": zhi}
-                line += f" {gap:+.1f} % | {zlo:+.1f} to {zhi:+.1f} % |"
+                dg, dlo, dhi = gap_difference(z, d, z0, d0)
+                row |= {"zero_D": z.mean(), "zero_pct": gap, "zero_lo": zlo, "zero_hi": zhi,
+                        "gap_vs_first": dg, "gap_vs_first_lo": dlo, "gap_vs_first_hi": dhi}
+                line += f" {gap:+.1f} % | {zlo:+.1f} to {zhi:+.1f} % | {dg:+.1f} | {dlo:+.1f} to {dhi:+.1f} |"
             lines.append(line)
             table.append(row)
     text = "\n".join(lines)
