@@ -138,7 +138,7 @@ class PolicyTeacher(TeamExpert):
             mates = [j for j in range(len(robots)) if j != k]
             rel = (xy[mates] - xy[k]) / np.float32(POS_SCALE_M)
             slots = action_slots(o)
-            logp = self.policy.decide(enc[k][0], enc[k][1], slots, mus[mates], rel, slot_offsets(o, slots))
+            logp = self.policy.decide(enc[k][0], enc[k][1], slots, mus[mates], rel, slot_offsets(o.features, slots))
             acts = o.action_nodes()
             node = int(o.node_ids[acts[int(np.argmax(logp))]])
             if node in index:

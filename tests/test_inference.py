@@ -49,23 +49,32 @@ def test_numpy_policy_equals_torch(team_steps, seed, positions, reader):
             assert np.allclose(hn, h[j, :n], atol=1e-4) and np.allclose(mun, mu[j], atol=1e-4)
             alone_h, alone_mu = pol.encode([obs_item(o)])[0]  # packing does not change a robot's result
             assert np.allclose(alone_h, hn, atol=1e-5) and np.allclose(alone_mu, mun, atol=1e-5)
-            lp = pol.decide(hn, mun, action_slots(o), received, rel, slot_offsets(o, action_slots(o)))
+            lp = pol.decide(hn, mun, action_slots(o), received, rel, slot_offsets(o.features, action_slots(o)))
             fin = np.isfinite(logp[j])
             assert np.array_equal(np.isfinite(lp), fin)  # masked slots stay masked
             assert np.allclose(lp[fin], logp[j][fin], atol=1e-4)
             assert lp.argmax() == logp[j].argmax()
         none = np.zeros((0, 64), np.float32)  # no messages heard: only the learned null key
         alone = pol.decide(packed[0][0], packed[0][1], action_slots(obs[0]), none, None if rel is None else rel[:0],
-                           slot_offsets(obs[0], action_slots(obs[0])))
+                           slot_offsets(obs[0].features, action_slots(obs[0])))
         ref = _torch_team(net, obs[:1], none, None if rel is None else rel[:0])[2][0]
         assert np.allclose(alone[np.isfinite(ref)], ref[np.isfinite(ref)], atol=1e-4)
     if positions:  # the offsets change the decision: where a message comes from is read
-        moved = pol.decide(hn, mun, action_slots(o), received, rel + 1.0, slot_offsets(o, action_slots(o)))
+        moved = pol.decide(hn, mun, action_slots(o), received, rel + 1.0, slot_offsets(o.features, action_slots(o)))
         assert not np.allclose(moved[fin], lp[fin], atol=1e-3)
-    if reader:  # the slot reader reads the messages on its own: with the team context's read of them fixed, it still moves the decision
+    if reader:
+        sl = action_slots(o)
+        offsets = slot_offsets(o.features, sl)
         sd = {k: v.detach().numpy() for k, v in net.state_dict().items() if not k.startswith("reader.")}
-        without = NumpyPolicy(sd, {**net.config.to_dict(), "slot_reader": False}).decide(hn, mun, action_slots(o), received, rel)
-        assert not np.allclose(without[fin], lp[fin], atol=1e-3)
+        without = NumpyPolicy(sd, {**net.config.to_dict(), "slot_reader": False}).decide(hn, mun, sl, received, rel)
+        assert not np.allclose(without[fin], lp[fin], atol=1e-3)  # it adds to the decision
+        ok = sl >= 0
+        coop = pol.coop_in(received)
+        heard = pol.reader(hn[sl[ok]], offsets[ok], coop, rel)
+        assert not np.allclose(heard, pol.reader(hn[sl[ok]], offsets[ok], pol.coop_in(np.zeros_like(received)), rel), atol=1e-3)
+        assert not np.allclose(heard, pol.reader(hn[sl[ok]], offsets[ok], coop, rel + 1.0), atol=1e-3)  # what and from where
+        with pytest.raises(ValueError):  # never run without the slots' offsets: it reads them
+            pol.decide(hn, mun, sl, received, rel)
 
 
 def test_weights_follow_training_updates():

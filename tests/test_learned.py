@@ -777,7 +777,7 @@ def test_a_policy_given_a_message_reader_starts_deciding_as_before(observations,
         assert torch.allclose(before, new.decide(g, h, mu, rec, mask, rel))
         (new.msg_pos[2] if added == "message_positions" else new.reader.out[2]).weight.normal_(0, 1.0)
         assert not torch.allclose(before, new.decide(g, h, mu, rec, mask, rel), atol=1e-3)
-    with pytest.raises(ValueError):  # never run without positions: it reads them
+    with pytest.raises(ValueError):  # never built or run without positions: it reads them
         if added == "message_positions":
             new.decide(g, h, mu, rec, mask)
         else:

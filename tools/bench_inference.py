@@ -51,6 +51,7 @@ def main() -> None:
     from agent.inference import NumpyPolicy
     from agent.networks import NetConfig, PolicyNet, collate, obs_item
     from agent.planners import DEFAULT_CHECKPOINT
+    from agent.planners.learned import slot_offsets
     from world.maps import generate_dungeon, load_map
 
     gmap = load_map(a.map) if a.map else generate_dungeon(7)
@@ -77,8 +78,7 @@ def main() -> None:
         out = npol.encode(st)
         mus = np.stack([m for _, m in out])
         rel = np.zeros((len(st) - 1, 2), np.float32)
-        return [int(np.argmax(npol.decide(h, mu, sl, np.delete(mus, k, 0), rel,
-                                          np.where((sl >= 0)[:, None], it[0][np.maximum(sl, 0), :2], 0).astype(np.float32))))
+        return [int(np.argmax(npol.decide(h, mu, sl, np.delete(mus, k, 0), rel, slot_offsets(it[0], sl))))
                 for k, ((h, mu), it) in enumerate(zip(out, st)) for sl in [_slots_of(it)]]
 
     def _slots_of(it):

@@ -154,7 +154,7 @@ class LearnedPlanner:
         rel = (np.array([_header_xy(m, view) for m in heard], np.float32).reshape(-1, 2)
                - obs.xy[obs.current].astype(np.float32)) / np.float32(POS_SCALE_M)
         slots = action_slots(obs)
-        logp = self.net.decide(h, mu, slots, self._ablate(vecs), rel, slot_offsets(obs, slots))
+        logp = self.net.decide(h, mu, slots, self._ablate(vecs), rel, slot_offsets(obs.features, slots))
         if self.sample:
             p = np.exp(logp - logp.max())
             p /= p.sum()
@@ -263,10 +263,10 @@ def _item(obs) -> tuple[np.ndarray, np.ndarray, int]:
     return obs.features, obs.neighbours, obs.current
 
 
-def slot_offsets(obs, slots: np.ndarray) -> np.ndarray:
+def slot_offsets(features: np.ndarray, slots: np.ndarray) -> np.ndarray:
     """(K, 2): each action slot's node's offset from the robot / POS_SCALE_M (its first two
-    features; zeros for unused slots), what a policy with a slot reader places messages against."""
-    return np.where((slots >= 0)[:, None], obs.features[np.maximum(slots, 0), :2], 0).astype(np.float32)
+    ``features``; zeros for unused slots), what a policy with a slot reader places messages against."""
+    return np.where((slots >= 0)[:, None], features[np.maximum(slots, 0), :2], 0).astype(np.float32)
 
 
 def action_slots(obs) -> np.ndarray:
