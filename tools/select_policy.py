@@ -48,6 +48,9 @@ def interval(x: np.ndarray) -> tuple[float, float]:
 
 
 BOOTSTRAP_DRAWS = 5000
+# generated-map seeds with another use: training's evaluation episodes (ImitationTrainer.evaluate,
+# 6 maps by default) and the test maps the bench and the model card's 300-map runs use
+RESERVED_MAPS = ((8000, 8100, "training's evaluation maps"), (9000, 9300, "the test maps"))
 
 
 def _bootstrap(stat, *columns: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
@@ -88,6 +91,11 @@ def main() -> None:
     starts = sorted(a.seed)
     if any(s1 < s0 + a.generate for s0, s1 in zip(starts, starts[1:])):
         sys.exit(f"error: --seed {' '.join(map(str, a.seed))}: map sets of {a.generate} overlap (a map would count twice)")
+    for start, stop, what in RESERVED_MAPS:
+        hit = [s for s in a.seed if s < stop and start < s + a.generate]
+        if hit:
+            print(f"warning: --seed {' '.join(map(str, hit))}: these maps overlap {what} (seeds {start}-{stop - 1}); "
+                  "a policy selected on them is not judged on maps it was not chosen on", file=sys.stderr)
     a.out.mkdir(parents=True, exist_ok=True)
     results = {}
     for k, ck in enumerate(a.checkpoints):
