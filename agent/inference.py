@@ -255,9 +255,7 @@ class _SlotReader:
         kh = kv[..., :d].reshape(k, m + 1, self.h, dh).transpose(0, 2, 3, 1)  # (K, h, dh, M+1)
         vh = kv[..., d:].reshape(k, m + 1, self.h, dh).transpose(0, 2, 1, 3)  # (K, h, M+1, dh)
         s = (qh @ kh) * (1.0 / np.sqrt(dh))
-        s = np.exp(s - s.max(-1, keepdims=True))
-        s /= s.sum(-1, keepdims=True)
-        r = self.o((s @ vh).reshape(k, d))
+        r = self.o((_softmax_rows(s) @ vh).reshape(k, d))
         y = self.out0(np.concatenate([r, hs], -1))
         np.maximum(y, 0, out=y)
         return self.out2(y)[:, 0]
@@ -323,15 +321,15 @@ class NumpyPolicy:
         blk = self.coop_dec
         q0 = self.coop_in(mu[None])
         keys = self.null_msg
-        coop = np.zeros((0, self.d), np.float32)
+        coop = self.coop_in(received.astype(np.float32, copy=False))  # (M, d): read by the team context and the slot reader
         if len(received):
-            coop = msgs = self.coop_in(received.astype(np.float32, copy=False))
+            msgs = coop
             if self.msg_pos is not None:
                 if received_rel is None or len(received_rel) != len(received):
                     raise ValueError("this policy reads where messages come from: pass received_rel, one per message")
                 hid = self.msg_pos[0](received_rel.astype(np.float32, copy=False))
                 np.maximum(hid, 0, out=hid)
-                msgs = msgs + self.msg_pos[1](hid)
+                msgs = coop + self.msg_pos[1](hid)
             keys = np.concatenate([self.null_msg, msgs])
         kv = blk.kv(_layer_norm(keys, *blk.ln_kv))
         att = blk.attend(blk.q(_layer_norm(q0, *blk.ln_q)), kv[:, :self.d], kv[:, self.d:], None)

@@ -240,14 +240,15 @@ class PolicyNet(_GraphStateNet):
         mu = self.msg_proj(torch.cat([dec, cur], -1)).squeeze(1)
         return h, mu
 
-    def team_context(self, mu: torch.Tensor, received: torch.Tensor, received_mask: torch.Tensor,
+    def team_context(self, mu: torch.Tensor, coop: torch.Tensor, received_mask: torch.Tensor,
                      received_rel: torch.Tensor | None = None) -> torch.Tensor:
         """(B, 1, d): the robot's state attending over the received messages (and a null one);
-        ``received_rel`` (B, M, 2): each sender's offset from the receiver (read with
-        ``message_positions``)."""
+        ``coop`` (B, M, d): the messages through ``coop_in`` (computed once in ``decide``, where the
+        slot reader reads them too); ``received_rel`` (B, M, 2): each sender's offset from the
+        receiver (read with ``message_positions``)."""
         b = mu.shape[0]
         q = self.coop_in(mu)[:, None]
-        msgs = self.coop_in(received)
+        msgs = coop
         if self.msg_pos is not None:
             if received_rel is None:
                 raise ValueError("this policy reads where messages come from: pass received_rel")
@@ -267,13 +268,14 @@ class PolicyNet(_GraphStateNet):
         received (B, M, 64) messages from other robots, received_mask (B, M) bool (M may be 0),
         received_rel (B, M, 2) their senders' offsets (``team_messages``).
         """
-        f_co = self.team_context(mu, received, received_mask, received_rel)  # (B, 1, d)
+        coop = self.coop_in(received)  # (B, M, d)
+        f_co = self.team_context(mu, coop, received_mask, received_rel)  # (B, 1, d)
         hs = _gather_nodes(h, g.slots)  # (B, K, d)
         k = self.ptr_k(hs)
         logits = (self.ptr_q(f_co) * k).sum(-1) / math.sqrt(k.shape[-1])
         if self.reader is not None:
             slot_rel = _gather_nodes(g.feats[..., :2], g.slots)  # each slot's offset from the robot
-            logits = logits + self.reader(hs, slot_rel, self.coop_in(received), received_rel, received_mask)
+            logits = logits + self.reader(hs, slot_rel, coop, received_rel, received_mask)
         logits = self.config.clip * torch.tanh(logits)
         logits = logits.masked_fill(~g.slot_mask, float("-inf"))
         logp = F.log_softmax(logits, -1)
