@@ -17,7 +17,7 @@ import numpy as np
 from agent.belief import BBox
 from agent.frontier import frontier_mask, update_frontier
 from world.geometry import segment_free, sight_unblocked  # used inside the compiled kernels
-from world.lattice import N_STENCIL, Lattice, reachable_from, update_edges
+from world.lattice import N_STENCIL, Lattice, node_free_mask, pack_neighbours, reachable_from, update_edges
 
 POS_SCALE_M = 40.0  # node positions are given relative to the robot, divided by this
 UTILITY_SCALE = 30.0  # the original code divides utilities by 30
@@ -247,14 +247,14 @@ class InformativeGraph:
         self.neighbours = lattice.neighbour_table()
         n = lattice.n_nodes
         self.node_free = np.zeros(n, bool)
-        self.edges = np.zeros((n, N_STENCIL), bool)
+        self.edges = np.zeros(self.neighbours.shape, bool)
         self.utility = np.zeros(n, np.int64)  # frontier cells no team mate has presumably seen
         self.utility_raw = self.utility  # all frontier cells (a separate array once team mates are heard)
         self.frontier = np.zeros(lattice.shape, bool)
         self.team_seen = np.zeros(lattice.shape, bool)  # cells a team mate presumably saw (``presume_seen``)
         self.presumes = False  # True once ``presume_seen`` ran: ``utility`` then leaves team_seen out
         self.radius_cells = utility_radius_m / lattice.cell_size
-        self._reach = 2 * lattice.spacing_cells  # an edge spans at most this many cells per axis
+        self._reach = 3 * lattice.spacing_cells  # an edge spans at most this many cells per axis (placed nodes: up to 3 squares)
         self.version = 0  # bumped on every change, so cached structures know they are stale
         self._structure: GraphStructure | None = None
         self._structure_key: tuple[int, int] | None = None
@@ -288,7 +288,7 @@ class InformativeGraph:
         update_frontier(self.frontier, belief, bbox)
         t1 = time.perf_counter()
         near_edges = self._nodes_near(bbox, self._reach)
-        self.node_free[near_edges] = belief[self.node_cells[near_edges, 0], self.node_cells[near_edges, 1]] == 0
+        self.node_free[near_edges] = node_free_mask(belief, self.node_cells[near_edges])
         update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges, near_edges)
         near_util = self._nodes_near(bbox, self.radius_cells + 1)
         self._utilities(belief, near_util)
@@ -300,7 +300,7 @@ class InformativeGraph:
         """Full recomputation (reference for the incremental path, and after a map merge)."""
         self.version += 1
         self.frontier = frontier_mask(belief)
-        self.node_free = belief[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
+        self.node_free = node_free_mask(belief, self.node_cells)
         update_edges(belief, self.node_cells, self.node_free, self.neighbours, self.edges)
         self._utilities(belief, np.arange(self.lattice.n_nodes, dtype=np.int64))
 
@@ -344,14 +344,8 @@ class InformativeGraph:
         index = np.full(self.lattice.n_nodes, -1, np.int64)
         index[ids] = np.arange(len(ids))
         n_real = len(ids)
-        # neighbour lists: self first, then graph neighbours (stencil order = nearest first)
-        neigh = np.full((n_real, N_STENCIL + 1), -1, np.int64)
-        neigh[:, 0] = np.arange(n_real)
-        e = self.edges[ids]
-        targets = index[np.where(e, self.neighbours[ids], 0)]
-        targets[~e] = -1
-        order = np.argsort(targets < 0, axis=1, kind="stable")  # stable left-pack of valid entries per row
-        neigh[:, 1:] = np.take_along_axis(targets, order, 1)
+        # neighbour lists: self first, then graph neighbours nearest first (the stencil's order)
+        neigh = pack_neighbours(ids, index, self.edges, self.neighbours, self.node_cells)
         cur = int(index[current_node])
         xy = np.ascontiguousarray(self.node_xy[ids])
         dist, pred = _dijkstra(neigh, xy, cur)

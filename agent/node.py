@@ -91,7 +91,9 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                             tl.mark_cpu("loop_end", robot)
                         break
                     if agent is None:
-                        lat = Lattice(m.map_shape, m.cell_size, m.spacing_m)
+                        if m.node_cells is None:
+                            raise MessageError("the first scan carries no node placement (a world of another version?)")
+                        lat = Lattice.placed(m.map_shape, m.cell_size, m.spacing_m, m.node_cells)
                         agent = RobotAgent(robot, n, lat, planner, LatticeSpec(m.spacing_m, m.utility_radius_m),
                                            seed=seeds_for(cfg.seed, n).robot(robot))
                         if tl is not None:

@@ -49,7 +49,7 @@ from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 from agent.graph import shortest_paths
 from agent.planners.mtsp import ROUTE_SCALE
 from world.core import seeds_for
-from world.lattice import N_STENCIL
+from world.lattice import pack_neighbours
 from world.maps import GridMap
 from world.truth import TruthGraph
 from world.world import World, WorldConfig
@@ -159,13 +159,7 @@ def compact_graph(truth: TruthGraph, component: np.ndarray) -> tuple[np.ndarray,
     ids = np.flatnonzero(component)
     index = np.full(len(component), -1, np.int64)
     index[ids] = np.arange(len(ids))
-    neigh = np.full((len(ids), N_STENCIL + 1), -1, np.int64)
-    neigh[:, 0] = np.arange(len(ids))
-    e = truth.edges[ids]
-    targets = index[np.where(e, truth.neighbours[ids], 0)]
-    targets[~e] = -1
-    order = np.argsort(targets < 0, axis=1, kind="stable")
-    neigh[:, 1:] = np.take_along_axis(targets, order, 1)
+    neigh = pack_neighbours(ids, index, truth.edges, truth.neighbours, truth.lattice.node_cells())
     xy = np.ascontiguousarray(truth.lattice.node_xy()[ids])
     return ids, index, neigh, xy
 

@@ -37,6 +37,7 @@ class RobotAgent:
         self.others: dict[int, int] = {}  # last heard lattice node of each team mate
         self.planning_time_s = 0.0
         self.decisions = 0
+        self.stops = 0  # decisions turned into staying: no utility left in its graph
         self.observation_builds = 0  # exactly one per step (tested)
         self.belief = Belief.empty(lattice.shape)
         self.graph = InformativeGraph(lattice, spec.utility_radius_m)
@@ -143,8 +144,13 @@ class RobotAgent:
     def decide(self, latest: list[RobotMessage]) -> int:
         """The next waypoint, from this step's observation and the (already received) messages."""
         t0 = time.perf_counter()
-        self.decided_obs = self.observe()
-        target = int(self.planner.decide(self.decided_obs, latest, self.view))
+        self.decided_obs = obs = self.observe()
+        target = int(self.planner.decide(obs, latest, self.view))
+        if not obs.utility[: obs.n_real].any() and target != self.node:
+            # nothing left to see anywhere it can reach: stay rather than wander (a learned policy
+            # with no utility in its graph walks back and forth; the world ends a team that stays)
+            target = self.node
+            self.stops += 1
         self.planning_time_s += time.perf_counter() - t0
         self.decisions += 1
         return target
@@ -165,4 +171,7 @@ class RobotAgent:
     def planner_events(self) -> dict[str, int]:
         """The planner's event counts so far (``Planner.events``; none for planners without)."""
         events = getattr(self.planner, "events", None)
-        return dict(events()) if events is not None else {}
+        out = dict(events()) if events is not None else {}
+        if self.stops:
+            out["stopped_nothing_left"] = self.stops
+        return out

@@ -421,13 +421,16 @@ def _decode_compact(data: bytes) -> RobotMessage:
 # ----------------------------------------------------------------------------- world <-> robot
 def encode_scan(robot: int, step: int, node: int, origin: tuple[int, int], cell: tuple[int, int],
                 window: np.ndarray, map_shape: tuple[int, int], cell_size: float, *, spacing_m: float,
-                utility_radius_m: float, done: bool = False) -> bytes:
-    """World -> robot: the robot's pose (lattice node), its scan window (int8, 1 byte a cell) and
-    the lattice spec (node spacing, utility radius) the world's graph is built with."""
+                utility_radius_m: float, done: bool = False, node_cells: np.ndarray | None = None) -> bytes:
+    """World -> robot: the robot's pose (lattice node), its scan window (int8, 1 byte a cell), the
+    lattice spec (node spacing, utility radius) the world's graph is built with and, in a robot's
+    first scan, where the lattice's nodes stand on this map ((n, 2) cells, uint16; empty after)."""
     w = np.ascontiguousarray(window, np.int8)
+    cells = b"" if node_cells is None else np.ascontiguousarray(node_cells, "<u2").tobytes()
     return msgpack.packb([SCHEMA_VERSION, "s", int(robot), int(step), int(node), list(map(int, origin)),
                           list(map(int, cell)), list(w.shape), w.tobytes(), list(map(int, map_shape)),
-                          float(cell_size), bool(done), float(spacing_m), float(utility_radius_m)], use_bin_type=True)
+                          float(cell_size), bool(done), float(spacing_m), float(utility_radius_m), cells],
+                         use_bin_type=True)
 
 
 @dataclass
@@ -443,6 +446,7 @@ class ScanMessage:
     done: bool
     spacing_m: float
     utility_radius_m: float
+    node_cells: np.ndarray | None = None  # (n, 2) int32, in a robot's first scan only
 
 
 def decode_scan(data: bytes) -> ScanMessage:
@@ -450,10 +454,11 @@ def decode_scan(data: bytes) -> ScanMessage:
         v = msgpack.unpackb(data, raw=False)
         if not isinstance(v, list) or len(v) < 2 or v[0] != SCHEMA_VERSION or v[1] != "s":
             raise MessageError("not a scan message of this schema version")
-        ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done, spacing, radius = v
+        ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done, spacing, radius, cells = v
         window = np.frombuffer(raw, np.int8).reshape(shape)
+        node_cells = np.frombuffer(cells, "<u2").reshape(-1, 2).astype(np.int32) if cells else None
         return ScanMessage(robot, step, node, tuple(origin), tuple(cell), window, tuple(map_shape), cs, done,
-                           spacing, radius)
+                           spacing, radius, node_cells)
     except MessageError:
         raise
     except Exception as exc:

@@ -378,10 +378,10 @@ def plot(records: list[dict], spec: BenchSpec, out: Path) -> None:
 
 
 def list_maps(folder: Path, count: int | None) -> list[str]:
-    if not folder.is_dir():
-        raise BenchError(f"{folder}: not a folder of maps")
-    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in (".png", ".npy")),
-                   key=lambda p: (len(p.stem), p.stem) if p.stem.isdigit() else (1 << 30, p.stem))
-    if not files:
-        raise BenchError(f"{folder}: no .png or .npy maps in it")
+    from world.maps import MapError, map_files
+
+    try:
+        files = map_files(folder)
+    except MapError as exc:
+        raise BenchError(str(exc)) from None
     return [str(p) for p in (files[:count] if count else files)]

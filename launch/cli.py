@@ -225,6 +225,7 @@ def sim(
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
+    start: Optional[str] = O.StartOpt,
     seed: int = O.SeedOpt,
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
@@ -347,7 +348,7 @@ def _int_list(text: str, flag: str) -> list[int]:
 @with_scenario
 def bench(
     ctx: typer.Context,
-    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files (the paper's PNG format)."),
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files: the paper's PNGs, plain NPYs or map_server YAMLs (0.4 m cells)."),
     count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order (1, 2, ..., 10, ...)."),
     generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
     seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
@@ -427,7 +428,7 @@ def _sweep_values(text: str, flag: str, parse) -> list:
 @app.command()
 @user_errors
 def sweep(
-    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files (the paper's PNG format)."),
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files: the paper's PNGs, plain NPYs or map_server YAMLs (0.4 m cells)."),
     count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order."),
     generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
     seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
@@ -544,6 +545,7 @@ def world(
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
+    start: Optional[str] = O.StartOpt,
     seed: int = O.SeedOpt,
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
@@ -632,6 +634,7 @@ def run(
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
+    start: Optional[str] = O.StartOpt,
     seed: int = O.SeedOpt,
     threshold: float = O.ThresholdOpt,
     max_steps: int = O.MaxStepsOpt,
@@ -714,7 +717,7 @@ def run(
 @app.command()
 @user_errors
 def train(
-    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of paper-format training maps (default: generated dungeons)."),
+    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of training maps: the paper's PNGs and/or map_server YAMLs (e.g. from `maps generate --style office`); default: generated dungeons."),
     out: Path = typer.Option(Path("runs/train"), "--out", help="Run folder: ckpt.pt (resume), best.pt, data/, metrics.csv, curve.png."),
     robots: int = typer.Option(4, "--robots", help="Robots per training episode (the smallest, with --robots-max)."),
     robots_max: Optional[int] = typer.Option(None, "--robots-max", help="Draw each episode's team size from --robots..this (e.g. 3..8: one policy for N = 4 and 8)."),
@@ -781,8 +784,10 @@ def train(
 
         if not torch.cuda.is_available():
             raise UsageError("--device cuda: no CUDA device here (this torch build or machine has none)")
-    if maps is not None and not any(maps.glob("*.png")):
-        raise UsageError(f"{maps}: no .png maps in it")
+    if maps is not None:
+        from world.maps import map_files
+
+        map_files(maps)  # a folder with no maps is a one-line error now, not after Ray starts
     if init is not None and not init.exists():
         raise UsageError(f"--init {init}: checkpoint not found")
     priors = tuple(v for v in prior_data.replace(",", " ").split())
@@ -915,42 +920,76 @@ def export(
 def maps_generate(
     count: int = typer.Option(10, "--count", help="How many maps to write (>= 1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the first map; map k uses seed + k."),
-    out: Path = typer.Option(Path("maps"), "--out", help="Folder for the PNG files (created if missing)."),
+    out: Path = typer.Option(Path("maps"), "--out", help="Folder for the map files (created if missing)."),
+    style: str = typer.Option("dungeon", "--style", help="dungeon: the paper's kind (PNG, 100 m, 0.2 m px); office: "
+                              "corridors 1-2.5 m, doors 0.8-1 m, rooms 3-10 m, halls, clutter (30-60 m a side); "
+                              "warehouse: racks, 1.5-3 m aisles, an office corner, docks. Buildings are written as "
+                              "map_server YAML + PGM (0.05 m px) with their start in the YAML (bwexplore_start)."),
+    size: Optional[str] = typer.Option(None, "--size", help="Buildings only: WIDTH,HEIGHT in metres (default: drawn from the seed)."),
 ) -> None:
-    """Write seeded dungeon maps in the paper's PNG format (500 x 500 px, 127/195/208)."""
+    """Write seeded maps: dungeons in the paper's PNG format, or buildings as ROS map_server YAML + PGM."""
+    import numpy as np
+
+    from world.buildings import STYLES, generate_building
     from world.maps import generate_dungeon
 
     if count < 1:
         raise UsageError(f"--count must be >= 1, got {count}")
+    if style not in ("dungeon", *STYLES):
+        raise UsageError(f"--style must be one of dungeon, {', '.join(STYLES)}; got {style!r}")
+    size_m = None
+    if size is not None:
+        if style == "dungeon":
+            raise UsageError("--size applies to --style office or warehouse (dungeons are the paper's 100 m)")
+        try:
+            size_m = tuple(float(v) for v in size.split(","))
+        except ValueError:
+            size_m = ()
+        if len(size_m) != 2 or not all(np.isfinite(v) and v > 0 for v in size_m):
+            raise UsageError(f"--size must be WIDTH,HEIGHT in metres, e.g. 40,30; got {size!r}")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"{out}: cannot create folder ({exc.strerror})") from None
     for k in range(count):
-        m = generate_dungeon(seed + k)
-        m.to_paper_png(out / f"dungeon_{seed + k:05d}.png")
-    console.print(f"wrote {count} maps to {out}/")
+        if style == "dungeon":
+            generate_dungeon(seed + k).to_paper_png(out / f"dungeon_{seed + k:05d}.png")
+        else:
+            generate_building(style, seed + k, size_m).write(out / f"{style}_{seed + k:05d}.yaml")
+    console.print(f"wrote {count} {style} maps to {out}/")
 
 
 @maps_app.command("show")
 @user_errors
 def maps_show(
-    file: Path = typer.Argument(..., help="Map file to draw."),
+    file: Path = typer.Argument(..., help="Map file to draw: the paper's PNG, a plain PNG/NPY with --cell-size, or a map_server YAML."),
     out: Path = typer.Option(Path("preview.png"), "--out", help="PNG to write."),
     cell_size: Optional[float] = O.CellSizeOpt,
+    start: Optional[str] = O.StartOpt,
+    graph: bool = typer.Option(True, "--graph/--no-graph", help="Draw the waypoint graph the team can reach (nodes, edges) and what it can see."),
 ) -> None:
-    """Draw a map (walls, free space, start region) to a PNG and print its statistics."""
+    """Draw a map (walls, free space, unknown, start region, and its graph) to a PNG and print its statistics."""
     from world.images import write_rgb
     from world.maps import draw_map, load_map
 
-    m = load_map(file, cell_size)
+    m = load_map(file, cell_size, O.parse_start(start))
+    img = draw_map(m)
+    stats = ""
+    if graph:
+        from world.viz_graph import draw_graph
+
+        img, info = draw_graph(m)
+        stats = (f", graph {info['nodes']} nodes ({info['second']} second nodes in squares), explorable "
+                 f"{info['explorable_m2']:.0f} of {info['free_m2']:.0f} m2 free")
+    O.check_output(out, "--out")
     try:
-        write_rgb(str(out), draw_map(m))
+        write_rgb(str(out), img)
     except OSError as exc:
         raise UsageError(str(exc)) from None
     w, h = m.size_m
-    console.print(f"{file}: {m.shape[1]}x{m.shape[0]} cells of {m.cell_size} m ({w:.0f} x {h:.0f} m), "
-                  f"free {m.free_count / m.occupied.size * 100:.1f}%, start region {int(m.start_mask.sum())} cells -> {out}")
+    x0, y0 = m.origin_xy
+    console.print(f"{file}: {m.shape[1]}x{m.shape[0]} cells of {m.cell_size} m ({w:.0f} x {h:.0f} m, origin {x0:g}, {y0:g}), "
+                  f"free {m.free_count / m.occupied.size * 100:.1f}%, start region {int(m.start_mask.sum())} cells{stats} -> {out}")
 
 
 @app.command()

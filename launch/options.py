@@ -16,10 +16,14 @@ from world.maps import MapError
 
 
 # ---------------------------------------------------------------- option declarations
-MapOpt = typer.Option(None, "--map", help="Map file: the paper's PNG (127/195/208, 0.4 m cells after 2x2 min-pool), "
-                      "or a plain occupancy PNG/NPY with --cell-size.")
+MapOpt = typer.Option(None, "--map", help="Map file: a ROS map_server YAML (PGM/PNG image; resampled to 0.4 m cells, "
+                      "unknown space neither explored nor seen through), the paper's PNG (127/195/208, 0.4 m cells after "
+                      "2x2 min-pool), or a plain occupancy PNG/NPY with --cell-size.")
 GenerateOpt = typer.Option(None, "--generate", help="Generate a 100 m x 100 m dungeon map from this seed instead of --map.")
-CellSizeOpt = typer.Option(None, "--cell-size", help="Metres per cell of a plain occupancy map (not needed for the paper's PNG).")
+CellSizeOpt = typer.Option(None, "--cell-size", help="Metres per cell: of a plain occupancy map (required there), or the planning cells a map_server YAML is resampled to (default 0.4; not for the paper's PNG).")
+StartOpt = typer.Option(None, "--start", help="X,Y in metres in the map's frame (ROS: x right, y up from the YAML's origin; "
+                        "the lower-left corner of other maps): the team starts in a 5 m square around it, instead of "
+                        "the map's start region (a YAML's bwexplore_start, else its most open point).")
 RobotsOpt = typer.Option(4, "--robots", "-n", help="Number of robots N (>= 1).")
 SeedOpt = typer.Option(0, "--seed", help="Episode seed: start nodes, channel randomness, stochastic planners.")
 ThresholdOpt = typer.Option(0.95, "--threshold", help="Explored rate theta in (0, 1] at which the episode succeeds.")
@@ -47,6 +51,22 @@ ViewerHostOpt = typer.Option("127.0.0.1", "--viewer-host", help="Address the --v
 ViewerLingerOpt = typer.Option(None, "--viewer-linger", help="With --viewer web: keep serving this many seconds after the "
                                "episode (default: until Ctrl-C).")
 VIEWER_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
+def parse_start(text: Optional[str]) -> Optional[tuple[float, float]]:
+    """--start X,Y (metres, finite) -> (x, y); None when not given."""
+    import math
+
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        x, y = (float(v) for v in parts)
+    except ValueError:
+        raise UsageError(f"--start must be X,Y in metres, e.g. 3.5,-2; got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise UsageError(f"--start must be finite metres, got {text!r}")
+    return x, y
 
 
 def check_output(path: Path, flag: str) -> None:

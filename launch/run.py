@@ -170,10 +170,8 @@ def warm_robot_code(server) -> None:
     area), and the run's own planner is not loaded here (its libraries stay out of this process)."""
     from agent.planners import make_planner
     from agent.robot import RobotAgent
-    from world.lattice import Lattice
-
     w, g, spec = server.world, server.gmap, server.spec
-    agent = RobotAgent(0, server.n, Lattice(g.shape, g.cell_size, spec.spacing_m), make_planner("greedy"), spec)
+    agent = RobotAgent(0, server.n, w.lattice, make_planner("greedy"), spec)
     agent.sense(w.sensor.scan(g.occupied, w.cell_of(0)), int(w.nodes[0]), 0)
     agent.compose().encode()
     agent.graph.presume_seen(agent.belief.grid, [agent.node])  # the presumed-seen kernel (robots that do not share maps)

@@ -16,7 +16,7 @@ from pathlib import Path
 import typer
 
 from comms.link import ChannelConfigError, LinkConfig, parse_rate
-from world.maps import GridMap, generate_dungeon, load_map
+from world.maps import GridMap, generate_dungeon, load_map, start_region
 from world.world import WorldConfig
 
 
@@ -29,6 +29,7 @@ class MapSettings:
     file: Path | None = None
     generate: int | None = None
     cell_size: float | None = None
+    start: tuple[float, float] | None = None  # map frame, metres: where the team starts (None: the map's own start)
 
     @property
     def name(self) -> str:
@@ -36,8 +37,9 @@ class MapSettings:
 
     def load(self) -> GridMap:
         if self.file is None:
-            return generate_dungeon(self.generate or 0)
-        return load_map(self.file, self.cell_size)
+            m = generate_dungeon(self.generate or 0)
+            return m if self.start is None else start_region(m, self.start, 5.0, self.name)
+        return load_map(self.file, self.cell_size, self.start)
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,7 @@ SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 SCENARIO_KEYS = {"bandwidth": "bandwidth", "burst": "burst", "latency": "latency", "jitter": "jitter", "loss": "loss",
                  "gilbert": "gilbert", "range": "range_m", "max-message-bytes": "max_message_bytes", "queue": "queue",
                  "robots": "robots", "planner": "planner", "threshold": "threshold", "max-steps": "max_steps",
-                 "seed": "seed", "generate": "generate", "map": "map_file", "deadline": "deadline"}
+                 "seed": "seed", "generate": "generate", "map": "map_file", "deadline": "deadline", "start": "start"}
 
 
 def scenario_path(name: str) -> Path:
@@ -173,6 +175,12 @@ def check_episode(robots: int, threshold: float, max_steps: int) -> None:
         raise UsageError(f"--max-steps must be >= 1, got {max_steps}")
 
 
+def _start(text) -> tuple[float, float] | None:
+    from launch.options import parse_start
+
+    return parse_start(text)
+
+
 def settings_from(p: dict) -> RunSettings:
     """One validated settings tree from a command's (scenario-applied) parameters."""
     robots = p.get("robots", 4)
@@ -190,7 +198,8 @@ def settings_from(p: dict) -> RunSettings:
     ablation = p.get("message_ablation")
     fmt = p.get("message_format") or "f32"  # (values and combinations: agent.planners.check_options)
     return RunSettings(
-        map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size")),
+        map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size"),
+                        _start(p.get("start"))),
         team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation, fmt),
         world=WorldConfig(threshold=threshold, max_steps=max_steps),
         link=link_from(p),

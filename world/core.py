@@ -96,7 +96,9 @@ class WorldStep:
         start = w.node_xy[w.nodes].copy()
         report = w.move(targets)
         scans = self.scans()
-        rec = StepRecord(w.step_count, list(w.nodes), report, w.explored_rate, int(w.explored.sum()) - before,
+        new_cells = int(w.explored.sum()) - before
+        w.note_sensed(new_cells)
+        rec = StepRecord(w.step_count, list(w.nodes), report, w.explored_rate, new_cells,
                          w.node_xy[w.nodes] - start, self.channel.drain_events())
         return rec, scans
 

@@ -33,12 +33,26 @@ class GridMap:
     start_mask: np.ndarray  # (H, W) bool, free cells of the start region
     cell_size: float = PAPER_CELL_SIZE_M  # metres per cell
     name: str = "map"
+    origin_xy: tuple[float, float] = (0.0, 0.0)  # map-frame (x right, y up) metres of the grid's lower-left corner
+    unknown: np.ndarray | None = None  # (H, W) bool: cells the map file leaves unknown (also in ``occupied``)
     free_count: int = field(init=False)
 
     def __post_init__(self) -> None:
         self.occupied = np.ascontiguousarray(self.occupied, dtype=bool)
         self.start_mask = np.ascontiguousarray(self.start_mask, dtype=bool)
         self.free_count = int((~self.occupied).sum())
+
+    # ROS's map frame: x right, y up from ``origin_xy``; grid row 0 is the top (as in the image)
+    def cell_to_xy(self, r: int, c: int) -> tuple[float, float]:
+        """Map-frame metres of a cell's centre."""
+        return (self.origin_xy[0] + (c + 0.5) * self.cell_size,
+                self.origin_xy[1] + (self.shape[0] - r - 0.5) * self.cell_size)
+
+    def xy_to_cell(self, x: float, y: float) -> tuple[int, int]:
+        """The cell holding map-frame point (x, y) (may lie outside the grid)."""
+        c = int(np.floor((x - self.origin_xy[0]) / self.cell_size))
+        r = self.shape[0] - 1 - int(np.floor((y - self.origin_xy[1]) / self.cell_size))
+        return r, c
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -57,6 +71,13 @@ class GridMap:
     def start_center_cell(self) -> tuple[int, int]:
         rows, cols = np.nonzero(self.start_mask)
         return int(round(rows.mean())), int(round(cols.mean()))
+
+    def start_free_cell(self) -> tuple[int, int]:
+        """The start region's cell nearest its centre (the centre itself may be a wall)."""
+        rows, cols = np.nonzero(self.start_mask)
+        r, c = self.start_center_cell()
+        i = int(np.argmin((rows - r) ** 2 + (cols - c) ** 2))
+        return int(rows[i]), int(cols[i])
 
     def to_paper_png(self, path: str | os.PathLike) -> None:
         """Write the paper's format (2x upsampled, 127/195/208) so generated maps load like shipped ones."""
@@ -92,6 +113,51 @@ def _validate(m: GridMap, source: str) -> GridMap:
             "(fill them as walls or connect them)"
         )
     return m
+
+
+def free_component(free: np.ndarray, seed: np.ndarray | tuple[int, int] | None) -> np.ndarray:
+    """Free cells 8-connected to ``seed`` (a cell or a mask); None: the largest free area."""
+    n, labels = cv2.connectedComponents(free.astype(np.uint8), connectivity=8)
+    if seed is None:
+        sizes = np.bincount(labels[free], minlength=n)
+        return (labels == int(np.argmax(sizes))) & free if n > 1 else free.copy()
+    keys = np.unique(labels[seed]) if isinstance(seed, np.ndarray) else np.array([labels[seed]])
+    return np.isin(labels, keys[keys > 0]) & free
+
+
+def nearest_free_xy(gm: GridMap, r: int, c: int) -> tuple[float, float]:
+    rows, cols = np.nonzero(~gm.occupied)
+    i = int(np.argmin((rows - r) ** 2 + (cols - c) ** 2))
+    return gm.cell_to_xy(int(rows[i]), int(cols[i]))
+
+
+def start_region(gm: GridMap, xy: tuple[float, float], size_m: float, source: str,
+                 drop_unreachable: bool = False) -> GridMap:
+    """``gm`` with its start region a ``size_m`` square around map-frame point ``xy`` (its free part
+    connected to that point). ``drop_unreachable``: free space not connected to the start becomes
+    blocked (a SLAM map's laser streaks outside the building); otherwise it is an error."""
+    x, y = (float(v) for v in xy)
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise MapError(f"{source}: start ({x}, {y}) must be finite metres")
+    r, c = gm.xy_to_cell(x, y)
+    h, w = gm.shape
+    if not (0 <= r < h and 0 <= c < w):
+        nx, ny = nearest_free_xy(gm, min(max(r, 0), h - 1), min(max(c, 0), w - 1))
+        x0, y0 = gm.origin_xy
+        raise MapError(f"{source}: start ({x:g}, {y:g}) m lies outside the map (x {x0:g} to {x0 + w * gm.cell_size:g}, "
+                       f"y {y0:g} to {y0 + h * gm.cell_size:g}); nearest free point: ({nx:.2f}, {ny:.2f})")
+    if gm.occupied[r, c]:
+        nx, ny = nearest_free_xy(gm, r, c)
+        what = "unknown space" if gm.unknown is not None and gm.unknown[r, c] else "a wall"
+        raise MapError(f"{source}: start ({x:g}, {y:g}) m lies in {what}; nearest free point: ({nx:.2f}, {ny:.2f})")
+    occupied = gm.occupied.copy()
+    if drop_unreachable:
+        occupied |= ~free_component(~occupied, (r, c))
+    half = max(0, int(round(size_m / gm.cell_size / 2)))
+    square = np.zeros_like(occupied)
+    square[max(0, r - half): r + half + 1, max(0, c - half): c + half + 1] = True
+    start = free_component(square & ~occupied, (r, c))
+    return _validate(GridMap(occupied, start, gm.cell_size, gm.name, gm.origin_xy, gm.unknown), source)
 
 
 def _read_gray(path: Path) -> np.ndarray:
@@ -187,14 +253,42 @@ def load_occupancy(
     return _validate(GridMap(occupied, start, cell_size, path.stem), str(path))
 
 
-def load_map(path: str | os.PathLike, cell_size: float | None = None) -> GridMap:
-    """Load any supported map: the paper's PNG when it looks like one, else a plain occupancy grid."""
+def load_map(path: str | os.PathLike, cell_size: float | None = None,
+             start_xy: tuple[float, float] | None = None) -> GridMap:
+    """Load any supported map: a map_server YAML (resampled to ``cell_size``, default 0.4 m), the
+    paper's PNG when it looks like one, else a plain occupancy grid; ``start_xy`` (map frame,
+    metres: x right, y up from the map's lower-left corner or the YAML's origin) moves the start."""
     path = Path(path)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        from world.rosmap import load_ros_map
+
+        return load_ros_map(path, PAPER_CELL_SIZE_M if cell_size is None else cell_size, start_xy)
+    m = _load_grid(path, cell_size)
+    return m if start_xy is None else start_region(m, start_xy, 5.0, str(path))
+
+
+def _load_grid(path: Path, cell_size: float | None) -> GridMap:
     if path.suffix.lower() == ".png" and cell_size is None:
         return load_paper_png(path)
     if cell_size is None:
         raise MapError(f"{path}: plain occupancy maps need --cell-size (metres per cell)")
     return load_occupancy(path, cell_size)
+
+
+MAP_SUFFIXES = (".png", ".npy", ".yaml", ".yml")
+
+
+def map_files(folder: str | os.PathLike) -> list[Path]:
+    """The map files of a folder (the paper's PNGs, plain NPYs, map_server YAMLs), in natural name
+    order (1, 2, ..., 10, ...; other names after the numbered ones, alphabetically)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MapError(f"{folder}: not a folder of maps")
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in MAP_SUFFIXES),
+                   key=lambda p: (0, len(p.stem), p.stem) if p.stem.isdigit() else (1, 0, p.stem))
+    if not files:
+        raise MapError(f"{folder}: no maps in it (.png, .npy or map_server .yaml)")
+    return files
 
 
 # --------------------------------------------------------------------------------------------

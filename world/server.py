@@ -71,6 +71,7 @@ class WorldServer:
         self.spec = wcfg.lattice_spec
         self.planning = [0.0] * n
         self.planner_events: list[dict[str, int]] = [{} for _ in range(n)]
+        self._placement_sent: set[int] = set()  # robots whose first scan (with the node placement) went out
         self.missed = [0] * n  # phases (message or action) a live robot missed its deadline in
         self.outages = [0] * n  # times a robot was lost (liveliness lapsed) and came back
         self._scanned_at: dict[int, int] = {}  # robot -> step of the last scan it was sent
@@ -207,8 +208,11 @@ class WorldServer:
         for i, sc in scans.items():
             self._scanned_at[i] = w.step_count
             if w.alive[i]:
+                first = i not in self._placement_sent  # the node placement travels once, with the first scan
+                self._placement_sent.add(i)
                 data = encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window, g.shape, g.cell_size,
-                                   spacing_m=self.spec.spacing_m, utility_radius_m=self.spec.utility_radius_m)
+                                   spacing_m=self.spec.spacing_m, utility_radius_m=self.spec.utility_radius_m,
+                                   node_cells=w.node_cells if first else None)
                 if tl is not None:
                     tl.mark("scan_put", w.step_count, i)  # as the put starts: its receiver may run before it returns
                 self.session.put(Z.key_scan(i), data)

@@ -11,11 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from world.geometry import segment_free
-from world.lattice import Lattice, LatticeSpec
+from world.geometry import ray_table, segment_free, visible_cells_from
+from world.lattice import Lattice, LatticeSpec, node_free_mask
 from world.maps import GridMap, MapError
+from world.placement import place_nodes
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
+
+IDLE_STEPS_DONE = 3  # steps in which every live robot chose to stay and nothing new was seen: the team is done
 
 
 @dataclass(frozen=True)
@@ -30,6 +33,17 @@ class WorldConfig:
     @property
     def lattice_spec(self) -> LatticeSpec:
         return LatticeSpec(self.node_spacing_m, self.utility_radius_m)
+
+
+def placed_lattice(gmap: GridMap, spacing_m: float, sensor_range_m: float) -> Lattice:
+    """The map's lattice with its nodes placed on free cells (``world.placement``), cached per map."""
+    key = (spacing_m, sensor_range_m)
+    cache = gmap.__dict__.setdefault("_placed_lattices", {})
+    if key not in cache:
+        plain = Lattice(gmap.shape, gmap.cell_size, spacing_m)
+        cells = place_nodes(gmap.occupied, gmap.start_free_cell(), plain, sensor_range_m)
+        cache[key] = Lattice.placed(gmap.shape, gmap.cell_size, spacing_m, cells)
+    return cache[key]
 
 
 @dataclass
@@ -53,12 +67,13 @@ class World:
     def __post_init__(self) -> None:
         if self.n_robots < 1:
             raise ValueError("need at least one robot")
-        self.lattice = Lattice(self.gmap.shape, self.gmap.cell_size, self.config.node_spacing_m)
+        self.lattice = placed_lattice(self.gmap, self.config.node_spacing_m, self.config.sensor_range_m)
         self.sensor = RangeSensor(self.config.sensor_range_m, self.gmap.cell_size)
         self.node_cells = self.lattice.node_cells()
         self.node_xy = self.lattice.node_xy()
         self.neighbours = self.lattice.neighbour_table()
         self._truth: TruthGraph | None = None
+        self._explorable: np.ndarray | None = None
         self.grid = self.gmap.grid
         self.reset(self.seed)
 
@@ -73,6 +88,7 @@ class World:
         self._explored_count = 0  # explored.sum(), kept up to date by sense()
         self.step_count = 0
         self.clock_s = 0.0
+        self.idle_steps = 0  # consecutive steps in which every live robot chose to stay and nothing new was seen
 
     def start_nodes(self, seed: int) -> list[int]:
         """Distinct free lattice nodes nearest the start region, connected on the true map.
@@ -80,12 +96,13 @@ class World:
         A 5 m start region holds only one or two 4 m lattice nodes, so robots take the nodes
         nearest its centre; the seed picks which of the closest ones each robot gets.
         """
-        free = self.grid[self.node_cells[:, 0], self.node_cells[:, 1]] == 0
+        free = node_free_mask(self.grid, self.node_cells)
         centre = np.array(self.gmap.start_center_cell())
-        seed_node = self.lattice.nearest_node(tuple(centre))
-        comp = self.truth.component(seed_node) if free[seed_node] else None
         d = np.linalg.norm(self.node_cells - centre, axis=1)
-        ok = free if comp is None else free & comp
+        if not free.any():
+            raise MapError(f"{self.gmap.name}: no free waypoint on the map")
+        seed_node = int(np.argmin(np.where(free, d, np.inf)))
+        ok = free & self.truth.component(seed_node)
         order = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
         if len(order) < self.n_robots:
             raise MapError(
@@ -118,28 +135,75 @@ class World:
         return scan
 
     @property
+    def explorable(self) -> np.ndarray:
+        """(H, W) bool: the free cells a scan could reveal from some node the team can reach from its
+        start nodes (sensor range and occlusion as in ``sense``): the denominator of the explored
+        rate. A map's nooks that no reachable node sees, and free space walled off from the start,
+        are not asked of the team. Computed once per world."""
+        if self._explorable is None:
+            t = self.truth
+            reach = np.zeros(self.lattice.n_nodes, bool)
+            for n in self.trajectories_start:
+                reach |= t.component(n)
+            offsets, lengths = ray_table(float(self.sensor.range_cells))
+            h, w = self.gmap.shape
+            stamp = np.full(h * w, -1, np.int64)
+            buf = np.empty(h * w, np.int64)
+            seen = np.zeros(h * w, bool)
+            for i in np.flatnonzero(reach & t.node_free):
+                r, c = self.node_cells[i]
+                k = visible_cells_from(self.gmap.occupied, int(r), int(c), offsets, lengths, stamp, int(i), buf)
+                seen[buf[:k]] = True
+            self._explorable = seen.reshape(h, w)
+            self._explorable_count = int(seen.sum())
+        return self._explorable
+
+    @property
+    def explorable_count(self) -> int:
+        self.explorable  # noqa: B018  (computes it once)
+        return self._explorable_count
+
+    @property
+    def trajectories_start(self) -> list[int]:
+        return [t[0] for t in self.trajectories]
+
+    @property
     def explored_rate(self) -> float:
-        # a scan reports a cell free only where the true map is free, so explored cells are free ones
-        return self._explored_count / self.gmap.free_count
+        """Explored share of the explorable area (a scan reports a cell free only where the true map
+        is free, and only from reachable nodes, so explored cells are explorable ones)."""
+        return self._explored_count / max(1, self.explorable_count)
 
     @property
     def success(self) -> bool:
         return self.explored_rate >= self.config.threshold
 
     @property
+    def done_reason(self) -> str | None:
+        """Why the episode ended (None while it runs): ``theta`` (explored >= theta of explorable),
+        ``nothing_left`` (every live robot stayed with nothing new seen for IDLE_STEPS_DONE steps:
+        no planner has anything left it can reach), ``all_lost``, or ``max_steps``."""
+        if self.success:
+            return "theta"
+        if not self.alive.any():
+            return "all_lost"
+        if self.idle_steps >= IDLE_STEPS_DONE:
+            return "nothing_left"
+        if self.step_count >= self.config.max_steps:
+            return "max_steps"
+        return None
+
+    @property
     def done(self) -> bool:
-        return self.success or self.step_count >= self.config.max_steps or not self.alive.any()
+        return self.done_reason is not None
 
     # ---------------------------------------------------------------- motion
     def valid_move(self, src: int, dst: int) -> bool:
         if dst == src:
             return True
-        if not (0 <= dst < self.lattice.n_nodes):
-            return False
-        (r0, c0), (r1, c1) = self.node_cells[src], self.node_cells[dst]
-        sp = self.lattice.spacing_cells
-        if max(abs(int(r1) - int(r0)), abs(int(c1) - int(c0))) > 2 * sp:
+        if not (0 <= dst < self.lattice.n_nodes) or dst not in self.neighbours[src] \
+                or not self.lattice.node_exists()[dst]:
             return False  # only lattice-stencil neighbours are one step away
+        (r0, c0), (r1, c1) = self.node_cells[src], self.node_cells[dst]
         return bool(segment_free(self.grid, int(r0), int(c0), int(r1), int(c1)))
 
     def move(self, requested: list[int | None]) -> MoveReport:
@@ -188,7 +252,16 @@ class World:
         step_time = max(dist) / self.config.speed_mps if dist else 0.0
         self.clock_s += step_time
         self.step_count += 1
+        stayed = all(requested[i] is not None and req[i] == self.nodes[i] and dist[i] == 0.0
+                     for i in range(n) if self.alive[i])
+        self._idle_pending = stayed  # settled by ``note_sensed`` once the new scans are in
         return MoveReport(req, granted, reason, dist, step_time)
+
+    def note_sensed(self, new_cells: int) -> None:
+        """After a step's scans: count the step as idle when every live robot chose to stay and the
+        scans added nothing (such a team is done: nothing it can still reach is left to see)."""
+        self.idle_steps = self.idle_steps + 1 if getattr(self, "_idle_pending", False) and new_cells == 0 else 0
+        self._idle_pending = False
 
     def _stencil_nodes(self, node: int) -> list[int]:
         return [int(j) for j in self.neighbours[node] if j >= 0]
@@ -202,9 +275,14 @@ class World:
 
     # ---------------------------------------------------------------- metrics
     def metrics(self) -> dict:
+        cell_m2 = self.gmap.cell_size ** 2
         return {
             "success": bool(self.success),
+            "done_reason": self.done_reason or "running",
             "explored_rate": round(self.explored_rate, 6),
+            "free_area_m2": round(self.gmap.free_count * cell_m2, 2),
+            "explorable_area_m2": round(self.explorable_count * cell_m2, 2),
+            "explored_area_m2": round(self._explored_count * cell_m2, 2),
             "steps": int(self.step_count),
             "distance_max_m": round(float(self.distance_m.max()), 4),
             "distance_per_robot_m": [round(float(d), 4) for d in self.distance_m],

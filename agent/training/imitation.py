@@ -13,6 +13,8 @@ the best policy is saved. Everything is checkpointed and resumes.
 
 from __future__ import annotations
 
+import functools
+
 import csv
 import json
 import shutil
@@ -88,14 +90,21 @@ AUX_LOSSES = {"coverage_bce": "coverage_weight", "soft_ce": "soft_weight", "inte
 def _map_for(cfg: ImitationConfig, k: int):
     """Map k of the training set (paper maps or generated dungeons); k < 0: generated dungeon -k,
     the held-out evaluation maps (training never draws negative indices)."""
-    from world.maps import generate_dungeon, load_paper_png
+    from world.maps import generate_dungeon, load_map, map_files
 
     if k < 0:
         return generate_dungeon(-k)
     if cfg.maps:
-        files = sorted(Path(cfg.maps).glob("*.png"))
-        return load_paper_png(files[k % len(files)])
+        files = _folder_maps(cfg.maps)
+        return load_map(files[k % len(files)])
     return generate_dungeon(k)
+
+
+@functools.lru_cache(maxsize=4)
+def _folder_maps(folder: str) -> tuple:
+    from world.maps import map_files
+
+    return tuple(sorted(map_files(folder), key=lambda p: p.name))  # the order training always used
 
 
 def intent_key(cfg: ImitationConfig) -> str:

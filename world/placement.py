@@ -1,0 +1,268 @@
+"""Where each waypoint of the lattice stands: a free cell of its lattice square, chosen on the map.
+
+The paper puts a node on every lattice point (4 m apart) that happens to be free. In a building
+that misses a 1-2 m corridor the lattice does not hit and a 0.8 m door no segment between two
+lattice points passes through, so a team never leaves its start room. Here each lattice square
+(the ``spacing`` x ``spacing`` cells around a lattice point) keeps one node, placed in two passes:
+
+1. **Clearance.** The free cell of the square farthest from walls, with the clearance capped at
+   ``cap_m`` (0.8 m: any cell that far from a wall is as good as another), ties to the cell nearest
+   the lattice point. On open floor the node stays on its lattice point, as in the paper; in a
+   corridor it sits on the centre line; a square whose lattice point is in a wall still gets a node
+   where it has free space.
+2. **Connection.** Starting from the start's square, squares join the team's graph through
+   collision-free segments to stencil neighbours already joined (breadth-first). When that stalls,
+   a square that has free space reachable from the start but no segment to the joined graph moves
+   its node to the best-clearance cell of it that has one (a node in or just behind a doorway, at a
+   corridor's mouth), and the search goes on. Nodes already joined never move, so a square keeps its
+   pass-1 place wherever that place already connects.
+
+The placement is a property of the map (computed once by the world from the true map, like the
+lattice's size) and is handed to every robot with its first scan: a robot uses a node only once its
+own scans show the node's cell free and edges only where it knows the segment free, so the place of
+a node tells it nothing it could plan with before seeing it. Node ids, the 24-slot stencil and the
+features are the paper's, so the learned policy reads the same observation.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numba as nb
+import numpy as np
+
+from world.geometry import ray_table, segment_free, visible_cells_from
+from world.lattice import Lattice
+
+CLEARANCE_CAP_M = 0.8
+
+
+@nb.njit(cache=True, nogil=True)
+def _better(clear: float, d2: int, best_clear: float, best_d2: int) -> bool:
+    return clear > best_clear or (clear == best_clear and d2 < best_d2)
+
+
+@nb.njit(cache=True, nogil=True)
+def _block_bounds(b: int, n_rows: int, n_cols: int, s: int, h: int, w: int):
+    bi, bj = b // n_cols, b % n_cols
+    r0, c0 = bi * s, bj * s
+    r1 = h if bi == n_rows - 1 else min(h, r0 + s)
+    c1 = w if bj == n_cols - 1 else min(w, c0 + s)
+    return r0, r1, c0, c1
+
+
+@nb.njit(cache=True, nogil=True)
+def _sees(grid, r, c, v, cells, neighbours, joined, include_self) -> bool:
+    """Is cell (r, c) in line of sight of a joined node among square v's candidates (its stencil's
+    nodes and its other node; ``include_self``: v's first node too)?"""
+    if include_self and joined[v] and segment_free(grid, r, c, cells[v, 0], cells[v, 1]):
+        return True
+    for k in range(neighbours.shape[1]):
+        j = neighbours[v, k]
+        if j >= 0 and joined[j] and segment_free(grid, r, c, cells[j, 0], cells[j, 1]):
+            return True
+    return False
+
+
+@nb.njit(cache=True, nogil=True)
+def _served(grid, r, c, v, cells, neighbours, joined, nsq) -> bool:
+    """Is cell (r, c) of square v in line of sight of a joined node of v or of the 8 squares around it?
+    (Nearer than the 24-square stencil a candidate may link to, so a corridor seen only from two
+    squares away still gets a node of its own, and the chain of nodes along it goes on.)"""
+    for slot in range(2):
+        j = v + slot * nsq
+        if j < joined.shape[0] and joined[j] and segment_free(grid, r, c, cells[j, 0], cells[j, 1]):
+            return True
+    for k in range(8):  # the stencil's first 8 entries: the squares at offsets (-1..1, -1..1)
+        for slot in range(2):
+            j = neighbours[v, k]
+            if j < 0:
+                continue
+            j += slot * nsq
+            if j < joined.shape[0] and joined[j] and segment_free(grid, r, c, cells[j, 0], cells[j, 1]):
+                return True
+    return False
+
+
+@nb.njit(cache=True, nogil=True)
+def _segment_seen(stamp, tag, w, r0, c0, r1, c1) -> bool:
+    """Are all cells of the segment r0,c0 - r1,c1 (the cells ``segment_free`` walks) stamped ``tag``?"""
+    if r0 > r1 or (r0 == r1 and c0 > c1):
+        r0, c0, r1, c1 = r1, c1, r0, c0
+    dr = abs(r1 - r0)
+    dc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    err = dc - dr
+    r, c = r0, c0
+    while True:
+        if stamp[r * w + c] != tag:
+            return False
+        if r == r1 and c == c1:
+            return True
+        e2 = 2 * err
+        if e2 > -dr:
+            err -= dr
+            c += sc
+        if e2 < dc:
+            err += dc
+            r += sr
+
+
+@nb.njit(cache=True, nogil=True)
+def _observable(occupied, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, tags, ok):
+    """ok[r - r0, c - c0] = a robot standing on some joined node near square v sees cell (r, c)
+    and every cell of the segment to it with the world's own sensor (rays, range): an edge the
+    team can find, not only one that exists (a door seen at a grazing angle from far away shows a
+    streak of floor, not the straight line to a node behind it)."""
+    h, w = occupied.shape
+    ok[:, :] = False
+    for k in range(-1, neighbours.shape[1]):
+        j = v if k < 0 else neighbours[v, k]
+        if j < 0 or not joined[j]:
+            continue
+        tags[0] += 1
+        tag = tags[0]
+        visible_cells_from(occupied, cells[j, 0], cells[j, 1], offsets, lengths, stamp, tag, buf)
+        for r in range(r0, r1):
+            for c in range(c0, c1):
+                if not ok[r - r0, c - c0] and stamp[r * w + c] == tag and \
+                        _segment_seen(stamp, tag, w, cells[j, 0], cells[j, 1], r, c):
+                    ok[r - r0, c - c0] = True
+
+
+@nb.njit(cache=True, nogil=True)
+def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbours, cells, joined,
+                  offsets, lengths, stamp, buf, tags):
+    """Best cell of square v for a new node: it must see a joined node; it should see as many of the
+    square's unserved free cells (seen from no joined node near it) as it can, then stand clear of
+    walls, then near the lattice point. (-1, -1) when no cell is unserved or none sees a joined node."""
+    h, w = free.shape
+    r0, r1, c0, c1 = _block_bounds(v, n_rows, n_cols, s, h, w)
+    nu = 0
+    ur = np.empty((r1 - r0) * (c1 - c0), np.int64)
+    uc = np.empty_like(ur)
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if free[r, c] and not _served(grid, r, c, v, cells, neighbours, joined, n_rows * n_cols):
+                ur[nu], uc[nu] = r, c
+                nu += 1
+    if nu == 0:
+        return -1, -1
+    lr, lc = points[v, 0], points[v, 1]
+    ok = np.zeros((r1 - r0, c1 - c0), np.bool_)
+    _observable(grid != 0, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, tags, ok)
+    best_n, best_c, best_d2, br, bc = 0, -1.0, 1 << 30, -1, -1
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if not free[r, c] or not ok[r - r0, c - c0]:
+                continue
+            seen = 0
+            for t in range(nu):
+                if segment_free(grid, r, c, ur[t], uc[t]):
+                    seen += 1
+            cl = min(clear[r, c], cap)
+            d2 = (r - lr) * (r - lr) + (c - lc) * (c - lc)
+            if seen > best_n or (seen == best_n and seen > 0 and _better(cl, d2, best_c, best_d2)):
+                best_n, best_c, best_d2, br, bc = seen, cl, d2, r, c
+    return br, bc
+
+
+@nb.njit(cache=True, nogil=True)
+def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, start, cells, offsets, lengths):
+    """Breadth-first join from ``start``; new nodes where the search stalls (module docstring).
+    ``cells`` (2 n_squares, 2): first nodes on their lattice points, second nodes absent (-1)."""
+    h, w = free.shape
+    nsq = n_rows * n_cols
+    n = cells.shape[0]
+    has = np.zeros(nsq, np.bool_)  # the square holds free space
+    for b in range(nsq):
+        r0, r1, c0, c1 = _block_bounds(b, n_rows, n_cols, s, h, w)
+        for r in range(r0, r1):
+            for c in range(c0, c1):
+                if free[r, c]:
+                    has[b] = True
+    joined = np.zeros(n, np.bool_)
+    dirty = np.ones(nsq, np.bool_)  # squares whose neighbourhood gained a joined node since last looked at
+    stamp = np.full(h * w, -1, np.int64)
+    buf = np.empty(h * w, np.int64)
+    tags = np.zeros(1, np.int64)
+    queue = np.empty(n, np.int64)
+    head, tail = 0, 0
+    joined[start] = True
+    queue[tail] = start
+    tail += 1
+    while True:
+        while head < tail:
+            u = queue[head]
+            head += 1
+            for k in range(neighbours.shape[1]):
+                v = neighbours[u, k]
+                if v >= 0 and not joined[v] and cells[v, 0] >= 0 and free[cells[v, 0], cells[v, 1]] and \
+                        segment_free(grid, cells[u, 0], cells[u, 1], cells[v, 0], cells[v, 1]):
+                    joined[v] = True
+                    queue[tail] = v
+                    tail += 1
+            sq = u % nsq
+            dirty[sq] = True
+            for k in range(24):
+                j = neighbours[sq, k]
+                if j >= 0:
+                    dirty[j % nsq] = True
+        moved = False
+        for v in range(nsq):
+            if not has[v] or not dirty[v] or (joined[v] and joined[v + nsq]):
+                continue
+            dirty[v] = False
+            near = joined[v]
+            for k in range(neighbours.shape[1]):
+                j = neighbours[v, k]
+                if j >= 0 and joined[j]:
+                    near = True
+                    break
+            if not near:
+                continue
+            br, bc = _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbours, cells, joined,
+                                   offsets, lengths, stamp, buf, tags)
+            if br >= 0:
+                node = v if not joined[v] else v + nsq  # the square's first node, else its second
+                cells[node, 0], cells[node, 1] = br, bc
+                joined[node] = True
+                queue[tail] = node
+                tail += 1
+                moved = True
+        if not moved:
+            return joined
+
+
+def clearance(free: np.ndarray) -> np.ndarray:
+    """Euclidean distance (cells) from each free cell to the nearest cell that is not free."""
+    padded = np.pad(free.astype(np.uint8), 1)  # beyond the map counts as wall
+    return cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1].astype(np.float64)
+
+
+def place_nodes(occupied: np.ndarray, start_cell: tuple[int, int], lattice: Lattice, sensor_range_m: float = 20.0,
+                cap_m: float = CLEARANCE_CAP_M) -> np.ndarray:
+    """(2 n_squares, 2) int32 cells of the lattice's nodes on a map (``occupied``: True = wall or
+    unknown), two slots a square (row -1: no such node), connected from ``start_cell`` (free)."""
+    free = np.ascontiguousarray(~occupied)
+    grid = occupied.astype(np.int8)
+    clear = clearance(free)
+    base = Lattice(lattice.shape, lattice.cell_size, lattice.spacing_m)  # the lattice points
+    points = np.ascontiguousarray(base.points())
+    nsq = base.n_squares
+    cells = np.concatenate([points, np.full((nsq, 2), -1, np.int32)], 0)
+    sr, sc = (int(v) for v in start_cell)
+    if not free[sr, sc]:
+        raise ValueError(f"start cell {start_cell} is not free")
+    s = base.spacing_cells
+    start = min(sr // s, base.n_rows - 1) * base.n_cols + min(sc // s, base.n_cols - 1)
+    lr, lc = (int(v) for v in cells[start])
+    if not (free[lr, lc] and segment_free(grid, lr, lc, sr, sc)):
+        cells[start] = (sr, sc)  # the start square's node stands where the team starts
+    two = Lattice.placed(lattice.shape, lattice.cell_size, lattice.spacing_m, cells)
+    _connect(grid, free, clear, points, base.n_rows, base.n_cols, s, cap_m / lattice.cell_size,
+             np.ascontiguousarray(two.neighbour_table()), start, cells, *ray_table(sensor_range_m / lattice.cell_size))
+    if (cells[nsq:, 0] < 0).all():
+        cells = cells[:nsq]  # no square needed a second node: the paper's one node a square
+    cells.flags.writeable = False
+    return cells
