@@ -424,9 +424,9 @@ def encode_scan(robot: int, step: int, node: int, origin: tuple[int, int], cell:
                 utility_radius_m: float, done: bool = False, node_cells: np.ndarray | None = None) -> bytes:
     """World -> robot: the robot's pose (lattice node), its scan window (int8, 1 byte a cell), the
     lattice spec (node spacing, utility radius) the world's graph is built with and, in a robot's
-    first scan, where the lattice's nodes stand on this map ((n, 2) cells, uint16; empty after)."""
+    first scan, where the lattice's nodes stand on this map ((n, 2) cells, int32, row -1: no node; empty after)."""
     w = np.ascontiguousarray(window, np.int8)
-    cells = b"" if node_cells is None else np.ascontiguousarray(node_cells, "<u2").tobytes()
+    cells = b"" if node_cells is None else np.ascontiguousarray(node_cells, "<i4").tobytes()
     return msgpack.packb([SCHEMA_VERSION, "s", int(robot), int(step), int(node), list(map(int, origin)),
                           list(map(int, cell)), list(w.shape), w.tobytes(), list(map(int, map_shape)),
                           float(cell_size), bool(done), float(spacing_m), float(utility_radius_m), cells],
@@ -456,7 +456,7 @@ def decode_scan(data: bytes) -> ScanMessage:
             raise MessageError("not a scan message of this schema version")
         ver, tag, robot, step, node, origin, cell, shape, raw, map_shape, cs, done, spacing, radius, cells = v
         window = np.frombuffer(raw, np.int8).reshape(shape)
-        node_cells = np.frombuffer(cells, "<u2").reshape(-1, 2).astype(np.int32) if cells else None
+        node_cells = np.frombuffer(cells, "<i4").reshape(-1, 2).astype(np.int32) if cells else None
         return ScanMessage(robot, step, node, tuple(origin), tuple(cell), window, tuple(map_shape), cs, done,
                            spacing, radius, node_cells)
     except MessageError:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numba as nb
 import numpy as np
 
 from world.maps import GridMap, MapError, free_component, start_region
@@ -174,16 +175,56 @@ JAMB_COVERAGE = 0.3  # a wall cell less than this much wall, at the end of a wal
 
 def open_jambs(wall: np.ndarray, coverage: np.ndarray) -> np.ndarray:
     """Give doors back the cells their jambs took: a wall cell with less than JAMB_COVERAGE of its
-    area wall that does not lie inside a wall line (no wall cell on two opposite sides) is the end
-    of a wall, mostly free: it becomes free. Without this a 0.8 m door, wherever it falls between
-    0.4 m cells, keeps one free cell in two of every three placements, and a range sensor sees
-    through a one-cell gap only straight on. A thin wall's middle cells have wall on two opposite
-    sides and stay walls, so a wall is never opened, only shortened at its free end."""
-    p = np.pad(wall, 1)
-    n, s_, w, e = p[:-2, 1:-1], p[2:, 1:-1], p[1:-1, :-2], p[1:-1, 2:]
-    inside = (n & s_) | (w & e)
-    corner = (n | s_) & (w | e)  # where two walls meet: keep (freeing it would open a diagonal)
-    return wall & ~((coverage < JAMB_COVERAGE) & ~inside & ~corner)
+    area wall becomes free when that joins nothing that was apart: the open cells around it form one
+    8-connected group (the end of a wall, with the door on one side). Without this a 0.8 m door,
+    wherever it falls between 0.4 m cells, keeps a single free cell in most placements, and a range
+    sensor sees through a one-cell gap only straight on. A wall's middle cells (open on two sides, or
+    between two wall cells) and corners stay walls, so no wall is ever opened, only shortened at a free end; cells are
+    taken one at a time, each tested on the walls left by the ones before."""
+    out = wall.copy()
+    _open_jambs(out, coverage, JAMB_COVERAGE)
+    return out
+
+
+_RING = np.array([(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], np.int64)
+
+
+@nb.njit(cache=True, nogil=True)
+def _one_open_group(wall, r, c) -> bool:
+    """Do the open cells around wall cell (r, c) form one run around it? Consecutive ring cells touch
+    side by side; two cells touching only at a corner beside (r, c) squeeze between walls, which
+    ``close_diagonals`` forbids, so they do not count as joined. One run: freeing (r, c) joins
+    nothing that was apart."""
+    h, w = wall.shape
+    opened = np.zeros(8, np.bool_)
+    for k in range(8):
+        rr, cc = r + _RING[k, 0], c + _RING[k, 1]
+        opened[k] = 0 <= rr < h and 0 <= cc < w and not wall[rr, cc]
+    runs = 0
+    for k in range(8):
+        if opened[k] and not opened[k - 1]:  # k - 1 = -1 wraps to the last ring cell
+            runs += 1
+    if runs == 0:
+        return opened[0]  # all open (an isolated speck): nothing to join
+    return runs == 1
+
+
+@nb.njit(cache=True, nogil=True)
+def _open_jambs(wall, coverage, limit):
+    h, w = wall.shape
+    cand = np.zeros((h, w), np.bool_)
+    for r in range(h):  # the ends of walls as drawn (never the cells a freed end exposes)
+        for c in range(w):
+            n = r == 0 or wall[r - 1, c]
+            s_ = r == h - 1 or wall[r + 1, c]
+            w_ = c == 0 or wall[r, c - 1]
+            e = c == w - 1 or wall[r, c + 1]
+            inside = (n and s_) or (w_ and e)  # the middle of a wall line (the map's edge counts as wall)
+            cand[r, c] = wall[r, c] and coverage[r, c] < limit and not inside and _one_open_group(wall, r, c)
+    for r in range(h):
+        for c in range(w):
+            if cand[r, c] and _one_open_group(wall, r, c):  # still safe beside the ones freed before
+                wall[r, c] = False
 
 
 def close_diagonals(blocked: np.ndarray) -> np.ndarray:

@@ -1,0 +1,221 @@
+"""Real buildings: map_server YAML maps, start poses, a graph through doors and corridors, explorable
+area and honest termination (issue 28)."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from agent.episode import Episode, EpisodeConfig
+from agent.planners import make_planner
+from world.buildings import generate_building, generate_office
+from world.lattice import Lattice, build_graph, reachable_from
+from world.maps import MapError, free_component, generate_dungeon, load_map
+from world.rosmap import close_diagonals, load_ros_map, resample, write_pixels
+from world.world import World, WorldConfig
+
+
+def write_yaml(tmp_path, name, image_name, lines):
+    p = tmp_path / name
+    p.write_text("\n".join([f"image: {image_name}"] + lines) + "\n")
+    return p
+
+
+def test_yaml_with_negate_origin_and_png_gives_the_hand_computed_grid_and_start(tmp_path):
+    # 40 x 30 px at 0.1 m, negate 1 (white = wall), origin (-2, 3): 0.4 m cells are 4 x 4 px,
+    # anchored at the lower-left pixel, so the grid is 10 columns x 8 rows (the top row holds 2 px rows)
+    img = np.zeros((30, 40), np.uint8)  # 0 -> p = 0 -> free (negated)
+    img[0, :] = img[-1, :] = 255
+    img[:, 0] = img[:, -1] = 255
+    img[:, 21] = 255  # a one-pixel wall in cell column 5 ...
+    img[8:16, 21] = 0  # ... with a 0.8 m door in image rows 8-15
+    img[18:26, 4:12] = 128  # p = 0.5: unknown (cells rows 5-6, columns 1-2)
+    cv2.imwrite(str(tmp_path / "floor.png"), img)
+    y = write_yaml(tmp_path, "floor.yaml", "floor.png", ["resolution: 0.1", "origin: [-2.0, 3.0, 0.0]", "negate: 1",
+                                                      "occupied_thresh: 0.65", "free_thresh: 0.196", "mode: trinary"])
+    start = (-0.6, 3.6)  # cell column floor((x + 2) / 0.4) = 3, row 7 - floor((y - 3) / 0.4) = 6
+    m = load_map(y, start_xy=start)
+    assert m.shape == (8, 10) and m.cell_size == 0.4 and m.origin_xy == (-2.0, 3.0)
+    assert m.xy_to_cell(*start) == (6, 3) and m.start_mask[6, 3]
+    assert m.cell_to_xy(6, 3) == pytest.approx((-0.6, 3.6))
+    wall_col = m.occupied[:, 5]
+    # the wall is closed except the door: cells of rows 2-4 (row 3 whole door pixels, rows 2 and 4 the
+    # jambs' cells: 2 wall pixels of 16 at the end of the wall, given back to the door)
+    assert wall_col.tolist() == [True, True, False, False, False, True, True, True]
+    assert m.unknown[5:7, 1:3].all() and m.occupied[5:7, 1:3].all()
+    assert not m.unknown[:, 5:].any()
+    assert m.occupied[0].all() and m.occupied[-1].all()  # the top row's 2 px rows include the border
+
+
+@pytest.mark.parametrize("angle_deg", [0, 17, 30, 45, 61, 90, 123])
+def test_a_one_pixel_wall_is_never_crossed(angle_deg):
+    h = w = 400  # 20 m at 0.05 m
+    img = np.zeros((h, w), np.int8)  # free
+    img[[0, -1], :] = 1
+    img[:, [0, -1]] = 1
+    t = np.deg2rad(angle_deg)
+    c = np.array([h / 2, w / 2])
+    for s in np.linspace(-400, 400, 8000):  # a one-pixel straight wall through the centre, edge to edge
+        r, q = (c + s * np.array([np.sin(t), np.cos(t)])).astype(int)
+        if 0 <= r < h and 0 <= q < w:
+            img[r, q] = 1
+    cells = resample(img, 0.05, 0.4)
+    free = ~close_diagonals(cells != 0)
+    n, _ = cv2.connectedComponents(free.astype(np.uint8), connectivity=8)
+    assert n - 1 == 2  # two sides, never joined by an 8-connected path (so by no segment either)
+
+
+def corridor_and_door_building():
+    """Room A (start), a 1 m corridor off the lattice rows to room B, a 0.8 m door in a one-pixel
+    wall from B to room C: 0.05 m pixels, 1 wall 0 free -1 unknown."""
+    px = lambda m: int(round(m / 0.05))  # noqa: E731
+    img = np.full((px(24), px(36)), -1, np.int8)
+
+    def box(x0, y0, x1, y1, v):  # metres, y down from the top
+        img[px(y0):px(y1), px(x0):px(x1)] = v
+
+    box(0, 0, 36, 24, 1)
+    box(0.2, 0.2, 10, 10, 0)  # room A
+    box(10, 3.3, 18, 4.3, 0)  # 1 m corridor, rows 8.25-10.75 cells: between lattice rows 5 and 15
+    box(18, 0.2, 35.8, 23.8, 0)  # rooms B and C ...
+    img[:, px(27)] = 1  # ... split by a one-pixel wall
+    box(26.9, 15.1, 27.1, 15.9, 0)  # with a 0.8 m door
+    return img
+
+
+def test_corridor_and_door_the_old_lattice_missed_are_crossed():
+    from world.rosmap import grid_from_pixels
+
+    m = grid_from_pixels(corridor_and_door_building(), 0.05, (0.0, 0.0), 0.4, (4.0, 19.0), "test", "test")
+    old = Lattice(m.shape, m.cell_size, 4.0)
+    free, neigh, edges = build_graph(m.grid, old)
+    start_old = int(np.argmin(np.where(free, np.abs(old.node_cells() - m.start_free_cell()).sum(1), 1 << 30)))
+    reach_old = reachable_from(start_old, edges, neigh)
+    cols_old = old.node_cells()[reach_old][:, 1]
+    assert cols_old.max() * m.cell_size < 10.5  # the old lattice never left room A
+
+    w = World(m, 4, WorldConfig())
+    reach = w.truth.component(w.nodes[0])
+    xs = w.lattice.node_cells()[reach][:, 1] * m.cell_size
+    assert (xs > 12).any() and (xs > 19).any() and (xs > 28).any()  # corridor, room B, room C (behind the door)
+    assert w.explorable_count >= 0.97 * m.free_count
+    s = Episode(m, lambda i: make_planner("mtsp"), EpisodeConfig(n_robots=4, seed=1)).run()
+    assert s["success"] and s["done_reason"] == "theta"
+
+
+def test_placement_keeps_the_papers_lattice_on_its_maps():
+    m = generate_dungeon(9000)
+    w = World(m, 4)
+    assert w.lattice.slots == 1
+    assert np.array_equal(w.lattice.node_cells(), Lattice(m.shape, m.cell_size, 4.0).node_cells())
+
+
+@pytest.mark.parametrize("planner", ["greedy", "frontier", "mtsp", "learned"])
+def test_no_planner_walks_on_once_nothing_is_left(planner):
+    """A small office, theta 1.0 (beyond reach: some explorable cells show only as tiny utilities):
+    D never grows over 10 steps in which the explored area stands still, and the team ends as done."""
+    m = generate_office(3, (16.0, 14.0)).grid()
+    hist = []
+    ep = Episode(m, lambda i: make_planner(planner), EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(threshold=1.0, max_steps=100)),
+                 on_step=lambda e, rec: hist.append((int(e.world.explored.sum()), float(e.world.distance_m.sum()))))
+    s = ep.run()
+    for k in range(len(hist) - 10):
+        if hist[k][0] == hist[k + 10][0]:
+            assert hist[k + 10][1] == hist[k][1], f"{planner}: D grew with nothing new explored from step {k}"
+    assert s["done_reason"] in ("theta", "nothing_left"), s["done_reason"]
+    assert s["steps"] < 100
+
+
+def test_summary_reports_areas_and_why_it_ended():
+    m = generate_building("warehouse", 1).grid()
+    s = Episode(m, lambda i: make_planner("mtsp"), EpisodeConfig(n_robots=4, seed=0)).run()
+    assert s["done_reason"] == "theta" and s["success"]
+    assert s["explored_area_m2"] >= 0.95 * s["explorable_area_m2"]
+    assert s["explorable_area_m2"] <= s["free_area_m2"] and s["explorable_area_m2"] >= 0.95 * s["free_area_m2"]
+    assert s["free_area_m2"] == pytest.approx(m.free_count * 0.16)
+
+
+@pytest.mark.parametrize("case,needle", [
+    ("missing_image", "image file is not found"),
+    ("bad_threshold", "thresholds must satisfy"),
+    ("no_free", "no free space"),
+    ("bad_mode", "'mode' must be one of"),
+    ("no_origin", "missing 'origin'"),
+])
+def test_bad_yaml_maps_are_one_line_errors(tmp_path, case, needle):
+    img = np.full((40, 40), 254, np.uint8)
+    img[0] = 0
+    if case == "no_free":
+        img[:] = 0
+    cv2.imwrite(str(tmp_path / "m.pgm"), img)
+    lines = ["resolution: 0.05", "origin: [0, 0, 0]", "occupied_thresh: 0.65", "free_thresh: 0.196"]
+    image = "m.pgm"
+    if case == "missing_image":
+        image = "nope.pgm"
+    if case == "bad_threshold":
+        lines[2] = "occupied_thresh: 0.1"
+    if case == "bad_mode":
+        lines.append("mode: fuzzy")
+    if case == "no_origin":
+        lines = lines[:1] + lines[2:]
+    y = write_yaml(tmp_path, "m.yaml", image, lines)
+    with pytest.raises(MapError, match=needle) as e:
+        load_ros_map(y)
+    assert "\n" not in str(e.value) and "m.yaml" in str(e.value) or "nope.pgm" in str(e.value)
+
+
+def test_a_start_in_a_wall_names_the_nearest_free_point(tmp_path):
+    b = generate_building("office", 2)
+    b.write(tmp_path / "o.yaml")
+    with pytest.raises(MapError, match=r"lies in a wall; nearest free point: \(") as e:
+        load_map(tmp_path / "o.yaml", start_xy=(0.0, 5.0))  # on the outer wall
+    assert "\n" not in str(e.value)
+    with pytest.raises(MapError, match=r"lies in unknown space; nearest free point: \("):
+        load_map(tmp_path / "o.yaml", start_xy=(-0.9, -0.9))  # outside the building
+    with pytest.raises(MapError, match="outside the map"):
+        load_map(tmp_path / "o.yaml", start_xy=(500.0, 0.0))
+
+
+def test_sim_runs_on_a_generated_office_yaml_with_a_start(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "maps", "generate", "--style", "office", "--count", "1",
+                        "--seed", "5", "--size", "24,20", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    y = tmp_path / "office_00005.yaml"
+    m = load_map(y)
+    x, yy = m.cell_to_xy(*m.start_free_cell())
+    out = tmp_path / "s.json"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--map", str(y), "--start", f"{x:.2f},{yy:.2f}",
+                        "--robots", "4", "--planner", "mtsp", "--summary-json", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr + r.stdout
+    s = json.loads(out.read_text())
+    assert s["success"] and s["done_reason"] == "theta"
+    assert s["explorable_area_m2"] >= 0.95 * s["free_area_m2"]
+    # the start is where it was asked: every robot's first node is near it
+    w = World(load_map(y, start_xy=(x, yy)), 4)
+    d = [np.hypot(*(np.array(w.lattice.node_xy()[t[0]]) - w.lattice.node_xy()[w.nodes[0]])) for t in s["trajectories"]]
+    assert max(d) < 12
+
+
+def test_distributed_run_on_a_building_equals_in_process(tmp_path):
+    """The node placement (two nodes in some squares) travels to the robot processes with the
+    first scan: a run over Zenoh gives the in-process trajectories and bytes."""
+    b = generate_building("office", 7, (24.0, 20.0))
+    b.write(tmp_path / "o.yaml")
+    out = tmp_path / "d.json"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--map", str(tmp_path / "o.yaml"), "--robots", "3",
+                        "--planner", "learned", "--max-steps", "25", "--loss", "0.1", "--summary-json", str(out), "--quiet"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr + r.stdout
+    d = json.loads(out.read_text())
+    from comms.link import LinkConfig
+
+    m = load_map(tmp_path / "o.yaml")
+    assert World(m, 3).lattice.slots == 2  # the case that needs the placement on the wire
+    cfg = EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(max_steps=25), link=LinkConfig(loss=0.1))
+    s = Episode(m, lambda i: make_planner("learned"), cfg).run()
+    assert d["trajectories"] == s["trajectories"] and d["upload_bytes"] == s["upload_bytes"]
+    assert d["done_reason"] == s["done_reason"] and d["explorable_area_m2"] == s["explorable_area_m2"]
