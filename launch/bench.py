@@ -38,7 +38,8 @@ PAPER = {
     ("learned", 8): {"D": (168.9, 84.5), "UV": 4.5, "DV": 32.0},
 }
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
-CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "explored_rate", "steps", "D_m", "worst_robot",
+CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "done_reason", "explored_rate", "free_area_m2",
+              "explorable_area_m2", "explored_area_m2", "steps", "D_m", "worst_robot",
               "UV_bytes", "DV_bytes", "UV_z_bytes", "DV_z_bytes", "T_ms", "sim_time_s", "wall_s", "missed_deadlines",
               "rule_overrides", "D_oracle_m", "D_over_oracle"]
 ORACLE_FIELDS = ("D_oracle_m", "D_over_oracle")  # empty in the CSV when the oracle is off
@@ -81,12 +82,27 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
     decision-logic version among them (from version 2 on: version-1 records keep their keys)."""
     from agent.planners import planner_version
 
+    from world.world import WORLD_VERSION
+
     version = {"planner_version": planner_version(planner)} if planner_version(planner) > 1 else {}
-    return version | {"map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
+    return version | {"world_version": WORLD_VERSION, "map_sha256": _map_digest(map_name), "map": map_name, "planner": planner, "robots": n, "seed": spec.seed + k, "threshold": spec.threshold,
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
             "message_ablation": spec.message_ablation if planner in LEARNED else None,
             "message_format": spec.message_format if planner == "learned" else "f32"}
+
+
+def _map_digest(map_name: str) -> str | None:
+    """A map file's content (with a YAML's image): a map edited in place is a new map."""
+    if map_name.startswith("generated:"):
+        return None
+    p = Path(map_name)
+    h = hashlib.sha256(p.read_bytes())
+    if p.suffix.lower() in (".yaml", ".yml"):
+        from world.rosmap import read_meta
+
+        h.update(read_meta(p).image.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def episode_key(settings: dict) -> str:
@@ -176,7 +192,9 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
     return {
         "map": _map_label(map_name),
         "planner": planner, "robots": n, "seed": seed, "success": s["success"],
-        "explored_rate": s["explored_rate"], "steps": s["steps"], "D_m": s["distance_max_m"], "worst_robot": worst,
+        "done_reason": s["done_reason"], "explored_rate": s["explored_rate"], "free_area_m2": s["free_area_m2"],
+        "explorable_area_m2": s["explorable_area_m2"], "explored_area_m2": s["explored_area_m2"],
+        "steps": s["steps"], "D_m": s["distance_max_m"], "worst_robot": worst,
         "UV_bytes": uv[worst], "DV_bytes": dv[worst], "UV_total_bytes": int(sum(uv)), "UV_z_bytes": int(zup[worst]), "DV_z_bytes": int(zdown[worst]),
         "T_ms": round(float(np.mean(s["planning_time_s_per_robot"])) * 1e3, 4),
         "sim_time_s": s["sim_time_s"], "wall_s": round(wall, 3),
@@ -313,9 +331,9 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         "(viewpoint cover, min-max OR-tools routes, local search; agent.oracle): a reference, an upper bound on "
         "the best D a planner knowing the map could reach; D / oracle = mean over maps of D / D_oracle.",
         "",
-        "| planner | N | success | D (m) | D 95% CI (m) | D_oracle (m) | D / oracle | UV (MB) | DV (MB) | UV z (MB) | "
+        "| planner | N | success | explorable / free | D (m) | D 95% CI (m) | D_oracle (m) | D / oracle | UV (MB) | DV (MB) | UV z (MB) | "
         "DV z (MB) | T (ms) | paper D (m) | paper UV / DV (MB) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for p, n, rs in _groups(records, spec):
         D = np.array([r["D_m"] for r in rs])
@@ -333,13 +351,15 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         ratio = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]
         dor_s = f"{np.mean(dor):.1f}" if dor else "-"
         ratio_s = f"{np.mean(ratio):.2f}" if ratio else "-"
-        lines.append(f"| {name} | {n} | {succ:.0f}% | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "
+        ex = [r["explorable_area_m2"] / r["free_area_m2"] for r in rs if r.get("free_area_m2")]
+        ex_s = f"{np.mean(ex) * 100:.1f}%" if ex else "-"
+        lines.append(f"| {name} | {n} | {succ:.0f}% | {ex_s} | {D.mean():.1f} +- {D.std():.1f} | {D.mean() - half:.1f} - "
                      f"{D.mean() + half:.1f} | {dor_s} | {ratio_s} | {m('UV_bytes')} | {m('DV_bytes')} | "
                      f"{m('UV_z_bytes')} | {m('DV_z_bytes')} | {T:.2f} | {pd} | {pb} |")
     if not spec.paper_maps:
         lines += ["", "Paper numbers are from its 100 test maps; these maps differ, compare trends, not digits."]
     else:
-        lines += ["", "Paper numbers are from its 100 test maps; these are maps of its data set (training split)."]
+        lines += ["", "Paper numbers are from its 100 test maps; these maps are not them: compare trends, not digits."]
     lines += ["", "The paper's UV / DV column is its own accounting, about 1000x ours: 5.7 MB of 256-byte messages "
               "would be 22,000 messages from one robot in at most 128 steps, so it cannot be the raw bytes of the "
               "messages it describes. Compare our UV / DV columns with each other (they are the encoded bytes a "

@@ -206,9 +206,12 @@ def print_summary(summary: dict) -> None:
         console.print(f"[yellow]warning:[/] {sum(missed)} missed deadlines (robots held position): D depends on this "
                       "machine's load; a longer --deadline or fewer robots per core avoids it")
     status = "[green]success[/]" if summary["success"] else "[red]not reached[/]"
+    why = {"theta": "", "nothing_left": ", ended: nothing the team can reach is left",
+           "max_steps": ", ended: --max-steps", "all_lost": ", ended: every robot lost"}.get(summary.get("done_reason"), "")
     console.print(
-        f"{status}: explored {summary['explored_rate'] * 100:.1f}% (theta {summary['threshold']}) in "
-        f"{summary['steps']} steps; D = max distance {summary['distance_max_m']:.1f} m; "
+        f"{status}: explored {summary['explored_rate'] * 100:.1f}% of the explorable "
+        f"{summary.get('explorable_area_m2', 0):.0f} m2 (free {summary.get('free_area_m2', 0):.0f} m2; theta "
+        f"{summary['threshold']}) in {summary['steps']} steps{why}; D = max distance {summary['distance_max_m']:.1f} m; "
         f"messages sent {summary['messages']['sent']}, delivered {summary['messages']['delivered']}, "
         f"dropped {sum(summary['messages']['dropped'].values())}"
     )

@@ -146,9 +146,16 @@ def resample(pixels: np.ndarray, resolution: float, cell_size: float) -> np.ndar
         last = np.minimum((((k + 1) * resolution - 1e-9) / cell_size).astype(np.int64), n_cells - 1)
         return first, last
 
+    fi = int(round(f))
+    if abs(f - fi) < 1e-9:  # whole pixels per cell (the usual case): count by reshaping, no index arrays
+        pad = np.full((hc * fi, wc * fi), 127, np.int8)  # 127: no pixel (past the image's top or right edge)
+        pad[hc * fi - h:, :w] = pixels
+        blocks = pad.reshape(hc, fi, wc, fi)
+        counts = np.stack([(blocks == cls).sum(axis=(1, 3)) for cls in (WALL, FREE, UNKNOWN)])
+        return _classify(counts)
     rf, rl = spans(h, hc)  # pixel rows counted from the bottom: the cell rows they overlap
     cf, cl = spans(w, wc)
-    bottom_up = pixels[::-1]
+    bottom_up = pixels[::-1]  # counted bottom-up, so the grid is flipped back below
     R0, C0 = np.meshgrid(rf, cf, indexing="ij")
     R1, C1 = np.meshgrid(rl, cl, indexing="ij")
     counts = np.zeros((3, hc * wc), np.int64)  # wall, free, unknown pixels overlapping each cell
@@ -161,13 +168,18 @@ def resample(pixels: np.ndarray, resolution: float, cell_size: float) -> np.ndar
             flat, vals = flat[k], vals[k]
         for plane, cls in enumerate((WALL, FREE, UNKNOWN)):
             counts[plane] += np.bincount(flat, weights=(vals == cls), minlength=hc * wc).astype(np.int64)
-    counts = counts.reshape(3, hc, wc)
+    return _classify(counts.reshape(3, hc, wc)[:, ::-1])
+
+
+def _classify(counts: np.ndarray) -> np.ndarray:
+    """Cells from their (wall, free, unknown) pixel counts, row 0 = top (see the module docstring)."""
+    hc, wc = counts.shape[1:]
     wall = open_jambs(counts[0] > 0, counts[0] / np.maximum(1, counts.sum(0)))
     free = ~wall & (counts[1] > 0) & (counts[1] >= counts[2])
     cells = np.full((hc, wc), UNKNOWN, np.int8)
     cells[free] = FREE
     cells[wall] = WALL
-    return cells[::-1].copy()  # row 0 = top again
+    return cells
 
 
 JAMB_COVERAGE = 0.3  # a wall cell less than this much wall, at the end of a wall, is a door's jamb

@@ -18,6 +18,7 @@ from world.placement import place_nodes
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
 
+WORLD_VERSION = 2  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end
 IDLE_STEPS_DONE = 3  # steps in which every live robot chose to stay and nothing new was seen: the team is done
 
 
