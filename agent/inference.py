@@ -57,10 +57,10 @@ def _cache_dir() -> Path:
 
 def export_npz(checkpoint: Path, out: Path | None = None) -> Path:
     """Write the NumPy weights of a torch policy checkpoint (needs torch), tagged with its hash."""
-    import torch
+    from agent.checkpoint import read_checkpoint
 
     checkpoint = Path(checkpoint)
-    blob = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    blob = read_checkpoint(checkpoint)
     arrays = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in blob["policy"].items()}
     meta = {"net_config": blob["net_config"], "source_sha256": file_sha256(checkpoint)}
     out = Path(out) if out is not None else sidecar_path(checkpoint)

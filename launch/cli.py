@@ -839,7 +839,9 @@ def train(
         import torch
 
         try:
-            given = torch.load(init, map_location="cpu", weights_only=False).get("net_config") or {}
+            from agent.checkpoint import read_checkpoint
+
+            given = read_checkpoint(init).get("net_config") or {}
         except Exception as exc:  # noqa: BLE001 -- any unreadable file
             raise UsageError(f"--init {init}: not a policy checkpoint ({exc})") from None
         if given.get("layers", 6) != layers:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import torch
+from agent.checkpoint import read_checkpoint
 
 
 def main() -> None:
@@ -24,7 +25,7 @@ def main() -> None:
     ap.add_argument("checkpoints", nargs="+", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    blobs = [torch.load(p, map_location="cpu", weights_only=False) for p in a.checkpoints]
+    blobs = [read_checkpoint(p) for p in a.checkpoints]
     cfgs = {str(b["net_config"]) for b in blobs}
     if len(cfgs) != 1:
         sys.exit(f"error: the checkpoints have different network configurations: {sorted(cfgs)}")

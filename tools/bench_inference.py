@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 import torch
+from agent.checkpoint import read_checkpoint
 
 
 def record(gmap, n: int):
@@ -57,7 +58,7 @@ def main() -> None:
     gmap = load_map(a.map) if a.map else generate_dungeon(7)
     steps = record(gmap, a.robots)
     items = [[obs_item(o) for o in st] for st in steps]
-    blob = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=False)
+    blob = read_checkpoint(DEFAULT_CHECKPOINT)
     net = PolicyNet(NetConfig(**blob["net_config"]))
     net.load_state_dict(blob["policy"])
     net.eval()

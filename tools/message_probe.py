@@ -24,12 +24,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from agent.checkpoint import read_checkpoint
 from agent.networks import NetConfig, PolicyNet
 from agent.training.imitation import coverage_loss, coverage_targets, team_logp
 
 
 def load(checkpoint: str) -> PolicyNet:
-    blob = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    blob = read_checkpoint(checkpoint)
     net = PolicyNet(NetConfig(**blob["net_config"]))
     net.load_state_dict(blob["policy"])
     return net.eval()

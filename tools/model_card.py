@@ -11,6 +11,7 @@ import csv
 from pathlib import Path
 
 import torch
+from agent.checkpoint import read_checkpoint
 
 
 def main() -> None:
@@ -21,7 +22,7 @@ def main() -> None:
     ap.add_argument("--command", default="", help="the training command, for the record")
     ap.add_argument("--out", default="agent/checkpoints/README.md")
     a = ap.parse_args()
-    blob = torch.load(a.checkpoint, map_location="cpu", weights_only=False)
+    blob = read_checkpoint(a.checkpoint)
     meta = blob.get("trained", {})
     n_params = sum(v.numel() for v in blob["policy"].values())
     rows = list(csv.DictReader(open(a.metrics))) if Path(a.metrics).exists() else []

@@ -1,27 +1,31 @@
-"""Where each waypoint of the lattice stands: a free cell of its lattice square, chosen on the map.
+"""Where the waypoints stand: the paper's lattice points where free, more nodes where a building needs them.
 
-The paper puts a node on every lattice point (4 m apart) that happens to be free. In a building
-that misses a 1-2 m corridor the lattice does not hit and a 0.8 m door no segment between two
-lattice points passes through, so a team never leaves its start room. Here each lattice square
-(the ``spacing`` x ``spacing`` cells around a lattice point) keeps one node, placed in two passes:
+The paper puts a node on every 4 m lattice point that happens to be free. In a building that misses
+a 1-2 m corridor the lattice does not hit and a 0.8 m door no segment between two lattice points
+passes through, so a team never leaves its start room. Here every lattice square (the ``spacing``
+x ``spacing`` cells of a lattice point) has up to two node slots, filled by a breadth-first search
+from the start:
 
-1. **Clearance.** The free cell of the square farthest from walls, with the clearance capped at
-   ``cap_m`` (0.8 m: any cell that far from a wall is as good as another), ties to the cell nearest
-   the lattice point. On open floor the node stays on its lattice point, as in the paper; in a
-   corridor it sits on the centre line; a square whose lattice point is in a wall still gets a node
-   where it has free space.
-2. **Connection.** Starting from the start's square, squares join the team's graph through
-   collision-free segments to stencil neighbours already joined (breadth-first). When that stalls,
-   a square that has free space reachable from the start but no segment to the joined graph moves
-   its node to the best-clearance cell of it that has one (a node in or just behind a doorway, at a
-   corridor's mouth), and the search goes on. Nodes already joined never move, so a square keeps its
-   pass-1 place wherever that place already connects.
+1. **Join.** A node joins when a collision-free segment links it to a joined node of its 24-square
+   stencil. First nodes start on their lattice points, so on the paper's maps (5 m blocks) the
+   search joins exactly the paper's graph and adds nothing.
+2. **Place where it stalls.** When no more nodes join, every square near the joined graph that
+   still has free cells no joined node in or around it (the 3 x 3 squares) sees gets a node: its
+   first slot if that one has not joined, else its second (a corridor beside a room in one square).
+   The node stands on the square's free cell that sees the most of those unseen cells, then the
+   one clearest of walls (capped at ``cap_m``), then the one nearest the lattice point, among the
+   cells that a robot standing on a joined node of the stencil would *see*, with the world's own
+   sensor, together with every cell of the straight way to it: an edge the team can find, not just
+   one that exists (a door seen at a grazing angle from far away shows a streak of floor, not the
+   line to a node behind it). The search then goes on from the new node.
 
-The placement is a property of the map (computed once by the world from the true map, like the
-lattice's size) and is handed to every robot with its first scan: a robot uses a node only once its
-own scans show the node's cell free and edges only where it knows the segment free, so the place of
-a node tells it nothing it could plan with before seeing it. Node ids, the 24-slot stencil and the
-features are the paper's, so the learned policy reads the same observation.
+Nodes that joined never move. The placement is a property of the map, computed once by the world
+from the true map (like the lattice's size) and handed to every robot with its first scan. A robot
+uses a node only once its own scans show the node's cell free, and an edge only where it knows the
+segment free, so where a node stands tells it nothing it could plan with before seeing it; that
+the nodes exist where the true map needs them is the part a robot with a SLAM map alone would
+have to compute from its map as it grows. Node ids, the 24-slot stencil (slots nearest first) and
+the features are the paper's, so the learned policy reads the observation it was trained on.
 """
 
 from __future__ import annotations

@@ -74,8 +74,7 @@ class UnknownPlannerError(ValueError):
     """A planner name that is not registered."""
 
 
-class CheckpointError(ValueError):
-    """A checkpoint file that is missing or not a policy checkpoint."""
+from agent.checkpoint import CheckpointError  # noqa: E402,F401  (re-exported: the planners' user error)
 
 
 LEARNED = ("learned", "learned-global")

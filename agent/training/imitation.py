@@ -30,6 +30,7 @@ from tqdm import tqdm
 from agent.graph import POS_SCALE_M, team_positions
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
+from agent.checkpoint import read_checkpoint
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
@@ -373,7 +374,7 @@ class ImitationTrainer:
         self.t_start = time.time()
         self.wall_before = 0.0
         if cfg.init and not (self.out / "ckpt.pt").exists():
-            blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
+            blob = read_checkpoint(cfg.init)
             missing, unexpected = self.net.load_state_dict(blob["policy"], strict=False)
             if unexpected or any(not k.startswith(("intent.", "coverage.", "msg_pos.", "reader.")) for k in missing):
                 raise ValueError(f"{cfg.init}: policy does not fit this network (missing {missing}, unexpected {unexpected})")
@@ -389,7 +390,7 @@ class ImitationTrainer:
     def _resume(self) -> None:
         ck = self.out / "ckpt.pt"
         if ck.exists():
-            blob = torch.load(ck, map_location="cpu", weights_only=False)
+            blob = read_checkpoint(ck, "run checkpoint")
             check_same_run(self.out, blob.get("config", {}), self.cfg, FIXED_ON_RESUME)
             self.net.load_state_dict(blob["policy"])
             self.opt.load_state_dict(blob["optimizer"])

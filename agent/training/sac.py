@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from agent.checkpoint import read_checkpoint
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 from agent.training.metrics import append_metrics_row
@@ -208,7 +209,7 @@ class SACLearner:
         c = NetConfig(**cfg.net)
         self.actor = PolicyNet(c)
         if cfg.init:
-            blob = torch.load(cfg.init, map_location="cpu", weights_only=False)
+            blob = read_checkpoint(cfg.init)
             self.actor.load_state_dict(blob["policy"])
         self.q1, self.q2 = QNet(c), QNet(c)
         if cfg.init and cfg.critic_from_actor:
@@ -338,12 +339,12 @@ def train_sac(cfg: SACConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     cfg = with_resolved_maps(cfg)
     ck = out / "ckpt.pt"
-    blob = torch.load(ck, map_location="cpu", weights_only=False) if ck.exists() else None
+    blob = read_checkpoint(ck, "run checkpoint") if ck.exists() else None
     if blob is not None:  # resumed: the run's own network and weights; --init is not read again
         check_same_run(out, blob.get("config", {}), cfg, FIXED_ON_RESUME)
         cfg = replace(cfg, net=dict(blob.get("config", {}).get("net") or cfg.net))
     elif cfg.init:  # the actor is the policy it starts from: its architecture, not the defaults
-        net = torch.load(cfg.init, map_location="cpu", weights_only=False).get("net_config")
+        net = read_checkpoint(cfg.init).get("net_config")
         if net:
             cfg = replace(cfg, net=dict(net))
     torch.manual_seed(cfg.seed)

@@ -1,0 +1,50 @@
+"""A checkpoint cannot run code: files are read with the tensors-only loader (issue 30)."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from agent.checkpoint import CheckpointError, read_checkpoint
+from agent.planners import make_planner
+
+
+class _Hostile:
+    """Pickles as a call to open(target, 'w'): a file appears if the loader runs the pickle."""
+
+    def __init__(self, target):
+        self.target = str(target)
+
+    def __reduce__(self):
+        return (open, (self.target, "w"))
+
+
+def hostile_checkpoint(tmp_path):
+    target = tmp_path / "pwned.txt"
+    p = tmp_path / "evil.pt"
+    torch.save({"policy": _Hostile(target), "net_config": {}}, p)
+    return p, target
+
+
+def test_a_hostile_pickle_runs_nothing_and_is_a_one_line_error(tmp_path):
+    p, target = hostile_checkpoint(tmp_path)
+    with pytest.raises(CheckpointError, match="refused") as e:
+        make_planner("learned", str(p))
+    assert not target.exists()
+    assert "\n" not in str(e.value) and str(p) in str(e.value)
+
+
+def test_the_cli_refuses_a_hostile_checkpoint_before_running(tmp_path):
+    p, target = hostile_checkpoint(tmp_path)
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--robots", "2", "--planner",
+                        "learned", "--checkpoint", str(p), "--max-steps", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "refused" in r.stderr and "Traceback" not in r.stderr
+    assert not target.exists()
+
+
+def test_the_shipped_policy_loads_with_the_tensors_only_loader():
+    from agent.planners import DEFAULT_CHECKPOINT
+
+    blob = read_checkpoint(DEFAULT_CHECKPOINT)
+    assert {"policy", "net_config"} <= set(blob)
