@@ -54,7 +54,8 @@ class ExplorationEnv(ParallelEnv):
         self.agents: list[str] = []
         self._seed = 0
         probe = gmap or generate_dungeon(0)
-        self.max_nodes = Lattice(probe.shape, probe.cell_size, self.config.world.node_spacing_m).n_nodes + n_robots
+        # up to two nodes a lattice square (``world.placement``: buildings), plus team mates outside the graph
+        self.max_nodes = 2 * Lattice(probe.shape, probe.cell_size, self.config.world.node_spacing_m).n_squares + n_robots
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:

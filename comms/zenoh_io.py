@@ -49,13 +49,31 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def port_in_use(port: int) -> bool:
-    with socket.socket() as s:
+def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
         try:
-            s.bind(("127.0.0.1", port))
+            s.bind((host, port))
         except OSError:
             return True
     return False
+
+
+def endpoint_clash(endpoint: str) -> str | None:
+    """Why a listen endpoint (``tcp/HOST:PORT``, ``tls/...``, ``udp/...``) cannot be listened on now,
+    or None: checked before the router starts, since a router whose port is taken starts, says
+    nothing and listens nowhere."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    host = host.strip("[]")
+    if proto not in ("tcp", "tls", "udp", "quic") or not port.isdigit() or not host:
+        return f"{endpoint}: not a PROTOCOL/HOST:PORT endpoint (e.g. tcp/127.0.0.1:7447)"
+    if proto in ("tcp", "tls") and int(port) != 0:
+        try:
+            if port_in_use(int(port), host):
+                return f"{endpoint}: port {port} is in use on {host} (another world or router?); pick another port"
+        except socket.gaierror:
+            return f"{endpoint}: {host} is not an address of this machine"
+    return None
 
 
 def make_config(mode: str, listen: list[str] | None = None, connect: list[str] | None = None,

@@ -585,6 +585,11 @@ def world(
     if users is None and not insecure:
         raise UsageError(f"bwexplore world is secure by default: give --users FILE ({USERS_FORMAT}, "
                          f"I = 0..{s.team.robots - 1}; chmod 600), or --insecure for no authentication (debugging only)")
+    from comms.zenoh_io import endpoint_clash
+
+    clash = endpoint_clash(listen)
+    if clash:
+        raise UsageError(f"--listen {clash}")
     if users is not None:
         try:
             check_users_file(users, s.team.robots)

@@ -32,7 +32,8 @@ from scipy import stats
 
 
 def run_bench(ck: Path, out: Path, a, seed: int, ablation: bool) -> dict[tuple[str, int], dict]:
-    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", str(a.generate), "--seed", str(seed),
+    where = ["--maps", str(seed)] if a.maps else ["--generate", str(a.generate), "--seed", str(seed)]
+    cmd = [sys.executable, "-m", "launch.cli", "bench", *where,
            "--robots", *map(str, a.robots), "--planners", "learned", "--checkpoint", str(ck), "--workers",
            str(a.workers), "--out", str(out), "--no-oracle"] + (["--message-ablation", "zero"] if ablation else [])
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
@@ -80,6 +81,8 @@ def main() -> None:
     ap.add_argument("--generate", type=int, default=50, help="number of generated maps (default 50)")
     ap.add_argument("--seed", type=int, nargs="+", default=[5000],
                     help="first map seed of each map set (maps seed..seed+generate-1; several pool their sets; default 5000)")
+    ap.add_argument("--maps", type=Path, nargs="+", help="instead of --generate/--seed: map folders (e.g. generated "
+                    "buildings, `bwexplore maps generate --style office`), pooled; every map of each")
     ap.add_argument("--robots", type=int, nargs="+", default=[4, 8], help="team sizes (default 4 8)")
     ap.add_argument("--workers", type=int, default=2, help="episode processes (default 2)")
     ap.add_argument("--out", type=Path, default=Path("runs/select"), help="folder for records and tables (reused)")
@@ -102,8 +105,8 @@ def main() -> None:
         name = f"{k:02d}_{ck.parent.parent.name}_{ck.stem}" if ck.parent.name == "policies" else f"{k:02d}_{ck.stem}"
         print(f"[{k + 1}/{len(a.checkpoints)}] {ck}", file=sys.stderr)
         results[ck] = {False: {}, True: {}}
-        for seed in a.seed:
-            tag = "" if len(a.seed) == 1 else f"_s{seed}"  # one set: the folders earlier runs wrote
+        for seed in (a.maps or a.seed):
+            tag = (f"_{Path(seed).name}" if a.maps else "") if len(a.maps or a.seed) > 1 else ""  # one set: the folders earlier runs wrote
             results[ck][False] |= run_bench(ck, a.out / f"{name}{tag}", a, seed, False)
             if a.ablation:
                 results[ck][True] |= run_bench(ck, a.out / f"{name}{tag}_zero", a, seed, True)

@@ -1,4 +1,4 @@
-"""A checkpoint cannot run code: files are read with the tensors-only loader (issue 30)."""
+"""Hardening (issue 30): a checkpoint cannot run code; a world on a taken port says so."""
 
 import subprocess
 import sys
@@ -48,3 +48,19 @@ def test_the_shipped_policy_loads_with_the_tensors_only_loader():
 
     blob = read_checkpoint(DEFAULT_CHECKPOINT)
     assert {"policy", "net_config"} <= set(blob)
+
+
+def test_a_world_on_a_port_in_use_fails_in_one_line():
+    """A second `bwexplore world` on a taken port used to start, print nothing and listen nowhere."""
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "world", "--listen", f"tcp/127.0.0.1:{port}",
+                            "--insecure", "--generate", "1", "--robots", "2"], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and f"port {port} is in use" in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 30
