@@ -93,17 +93,59 @@ def make_config(mode: str, listen: list[str] | None = None, connect: list[str] |
     return conf
 
 
+class ConnectError(ConnectionError):
+    """A session that could not be opened, with what failed in one line."""
+
+
+AUTH_GRACE_S = 3.0  # a router that accepts TCP but refuses the session is up: no use waiting longer
+
+
+def _tcp_accepts(endpoint: str) -> bool | None:
+    """Does something accept TCP at a tcp/tls endpoint? None for other protocols."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def _connect_failure(endpoints: list[str], accepted: bool) -> str:
+    up = [e for e in endpoints if _tcp_accepts(e)] or (endpoints if accepted else [])
+    if up:
+        return (f"the router at {', '.join(up)} accepted the connection but refused the session: its "
+                "authentication (BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD) or transport settings do not match")
+    return f"nothing is listening at {', '.join(endpoints) or 'the configured endpoints'} (wrong endpoint, or the world is not running)"
+
+
 @contextmanager
 def open_session(conf: zenoh.Config, retry_s: float = 30.0) -> Iterator[zenoh.Session]:
-    """Open a session; a client retries for ``retry_s`` while its router is still starting."""
-    t_end = time.monotonic() + retry_s
+    """Open a session; a client retries for ``retry_s`` while its router is still starting. When it
+    cannot, a ConnectError says what failed: nothing listening, or a router that refused the
+    session (authentication), the latter within AUTH_GRACE_S of the first refusal."""
+    t0 = time.monotonic()
+    t_end = t0 + retry_s
+    try:
+        endpoints = json.loads(conf.get_json("connect/endpoints")) or []
+    except Exception:  # noqa: BLE001 -- a config without connect endpoints (a router, a peer)
+        endpoints = []
+    refused_since = None
     while True:
         try:
             session = zenoh.open(conf)
             break
         except zenoh.ZError:
-            if time.monotonic() > t_end:
-                raise
+            now = time.monotonic()
+            if endpoints and refused_since is None and any(_tcp_accepts(e) for e in endpoints):
+                refused_since = now  # the router is up and said no: give it a moment (still binding keys), then stop
+            if now > t_end or (refused_since is not None and now - refused_since > AUTH_GRACE_S):
+                if not endpoints:
+                    raise
+                failure = _connect_failure(endpoints, refused_since is not None)
+                raise ConnectError(f"could not open a Zenoh session: {failure}") from None
             time.sleep(0.02)  # a refused connect fails in about a millisecond: poll the router briskly
     try:
         yield session

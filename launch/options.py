@@ -113,4 +113,6 @@ MessageFormatOpt = typer.Option("f32", "--message-format", help="Learned planner
 QuietOpt = typer.Option(False, "--quiet", help="No live progress line (it is also off when stderr is not a terminal).")
 DeadlineOpt = typer.Option(10.0, "--deadline", help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
 
-USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError)
+from comms.zenoh_io import ConnectError  # noqa: E402
+
+USER_ERRORS = (UsageError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, ConnectError)

@@ -173,7 +173,7 @@ def test_rogue_session_is_refused_by_a_secure_run(tmp_path):
     p, port, out = rogue_run(tmp_path, secure=True)
     try:
         wait_for(lambda: Z.port_in_use(port), 60, "the world's router to listen")  # refused, not absent
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(Z.ConnectError, match="accepted the connection but refused the session"):
             with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"]), retry_s=3):
                 pass
         _, err = p.communicate(timeout=240)
@@ -183,6 +183,30 @@ def test_rogue_session_is_refused_by_a_secure_run(tmp_path):
     assert p.returncode == 0, err
     s = json.loads(out.read_text())
     assert s["lost_robots"] == [] and s["steps"] > 0  # the run went on undisturbed
+
+
+def test_a_robot_with_a_wrong_password_says_why_in_one_line(tmp_path):
+    """It used to wait 33 s and print a ZError traceback that did not name authentication."""
+    from comms.security import make_credentials
+
+    users, _ = make_credentials(2, tmp_path)
+    port = Z.free_port()
+    world = subprocess.Popen([sys.executable, "-m", "launch.cli", "world", "--users", str(users), "--robots", "2",
+                              "--generate", "5", "--listen", f"tcp/127.0.0.1:{port}"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_for(lambda: Z.port_in_use(port), 60, "the world's router to listen")
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "robot", "--id", "0", "--robots", "2", "--connect",
+                            f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "BWEXPLORE_ZENOH_USER": "robot0", "BWEXPLORE_ZENOH_PASSWORD": "wrong"})
+        took = time.monotonic() - t0
+    finally:
+        world.kill()
+        world.wait()
+    assert r.returncode == 2 and "refused the session" in r.stderr and "authentication" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert took < 20  # start-up plus the few seconds' grace, not the 30 s retry
 
 
 def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
