@@ -94,6 +94,9 @@ def recorder_config(record: Optional[Path], viewer: Optional[str], recording_id:
             raise UsageError(f"--viewer {viewer}: the web viewer is hosted by `bwexplore sim` and `bwexplore run`; "
                              "a world or robot process takes the viewer's gRPC url (rerun+http://HOST:PORT/proxy)")
         raise UsageError(f"--viewer {viewer}: give 'web[:PORT]', 'spawn' or a gRPC url rerun+http://HOST:PORT/proxy")
+    from world.viz import explicit_over_environment
+
+    explicit_over_environment()  # once here, before any process is forked: RERUN=off loses to the flag
     spawn = viewer == "spawn"
     return RecorderConfig(path=str(record) if record else None, viewer_url=None if spawn else viewer, spawn=spawn,
                           recording_id=recording_id)

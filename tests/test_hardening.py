@@ -64,3 +64,19 @@ def test_a_world_on_a_port_in_use_fails_in_one_line():
                             "--insecure", "--generate", "1", "--robots", "2"], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and f"port {port} is in use" in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 30
+
+
+def test_an_explicit_record_beats_rerun_off_in_the_environment(tmp_path):
+    """RERUN=off (Rerun's documented switch) used to crash the recording with "No application id found"."""
+    import os
+
+    from launch.recording import verify
+
+    rrd = tmp_path / "r.rrd"
+    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--robots", "2", "--max-steps", "3",
+                        "--record", str(rrd), "--quiet"], capture_output=True, text=True, timeout=180,
+                       env={**os.environ, "RERUN": "off"})
+    assert r.returncode == 0, r.stderr
+    assert "RERUN=off in the environment ignored" in r.stderr
+    ok, out = verify(rrd)  # a complete recording, read back
+    assert ok, out

@@ -97,6 +97,22 @@ def blueprint(n: int) -> rrb.Blueprint:
 
 
 
+RERUN_ENV = "RERUN"  # Rerun's documented switch: RERUN=off disables every recording stream of the process
+
+
+def explicit_over_environment() -> None:
+    """An explicit --record / --viewer beats RERUN=off in the environment (which would otherwise make
+    the stream a silent no-op and the blueprint fail): the variable is dropped for this process, and
+    one line says so."""
+    import os
+    import sys
+
+    if os.environ.get(RERUN_ENV, "").strip().lower() in ("0", "off", "false", "no"):
+        del os.environ[RERUN_ENV]
+        print(f"note: {RERUN_ENV}={'off'} in the environment ignored: a recording or viewer was asked for explicitly",
+              file=sys.stderr)
+
+
 class _Rows:
     """The rows of one entity since the last send, kept as arrays: sent as one column per field
     (``send_columns``), so an entity costs one SDK call per send instead of one per step. Rerun's
@@ -156,6 +172,7 @@ class Recorder:
         """``send_blueprint``: this process sends the layout (one process of a distributed run
         does); ``blueprint_now``: send it at once even to a file (a recorder process that is idle
         while the simulation starts), else a file gets it when it closes."""
+        explicit_over_environment()
         self.rec = rr.RecordingStream(APP_ID, recording_id=cfg.recording_id)
         sinks = []
         url = cfg.viewer_url
