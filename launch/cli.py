@@ -202,9 +202,14 @@ def print_summary(summary: dict) -> None:
     if any(any(e.values()) for e in events):
         console.print("planner rule overrides per robot: " + "; ".join(
             f"{i}: " + ", ".join(f"{k} {v}" for k, v in e.items()) for i, e in enumerate(events)))
-    if any(missed):
-        console.print(f"[yellow]warning:[/] {sum(missed)} missed deadlines (robots held position): D depends on this "
-                      "machine's load; a longer --deadline or fewer robots per core avoids it")
+    for f in summary.get("faults") or []:
+        extra = f" for {f['seconds']:g} s" if f["fault"] == "stall" else ""
+        fired = "never fired" if f["fired_step"] is None else f"fired at step {f['fired_step']}"
+        console.print(f"fault: {f['fault']} robot {f['robot']} at step {f['at_step']}{extra}: {fired}; {f['effect']}")
+    from_load = summary.get("missed_deadlines_from_load", missed)
+    if any(from_load):
+        console.print(f"[yellow]warning:[/] {sum(from_load)} missed deadlines (robots held position) not caused by an "
+                      "injected fault: D depends on this machine's load; a longer --deadline or fewer robots per core avoids it")
     status = "[green]success[/]" if summary["success"] else "[red]not reached[/]"
     why = {"theta": "", "nothing_left": ", ended: nothing the team can reach is left",
            "max_steps": ", ended: --max-steps", "all_lost": ", ended: every robot lost"}.get(summary.get("done_reason"), "")
@@ -514,7 +519,7 @@ def sweep(
                   "pareto.png, loss.png, bandwidth.png)")
 
 
-def _faults(kill: list[str], stall: list[str], n: int):
+def _faults(kill: list[str], stall: list[str], n: int, max_steps: int | None = None):
     from launch.run import Faults
 
     f = Faults()
@@ -534,6 +539,10 @@ def _faults(kill: list[str], stall: list[str], n: int):
     neg = [k for k in kill + stall if int(k.split("@")[1].split(":")[0]) < 0]
     if neg or any(secs <= 0 for _, secs in f.stall.values()):
         raise UsageError(f"fault steps must be >= 0 and stall seconds > 0, got {' '.join(neg) or stall}")
+    late = [k for k in kill + stall if max_steps is not None and int(k.split("@")[1].split(":")[0]) >= max_steps]
+    if late:
+        raise UsageError(f"fault(s) {' '.join(late)} can never fire: the episode has at most --max-steps {max_steps} "
+                         f"steps (0..{max_steps - 1})")
     return f
 
 
@@ -686,7 +695,7 @@ def run(
     check_planner(s.team.planner, s.team.checkpoint, load=True, message_ablation=s.team.message_ablation,
                   message_format=s.team.message_format)
     gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
-    faults = _faults(kill, stall, s.team.robots)
+    faults = _faults(kill, stall, s.team.robots, s.world.max_steps)
     check_memory(s.team.planner, s.team.robots)
     if port is None:
         port = free_port()

@@ -35,6 +35,38 @@ class Faults:
     stall: dict[int, tuple[int, float]] = field(default_factory=dict)  # robot -> (step, seconds)
 
 
+def fault_report(faults: Faults, fired: dict[tuple[str, int], int], summary: dict) -> dict:
+    """The injected faults as data for the summary: each with when it was asked for, when it fired
+    (None: the episode ended first) and what it did; and per robot the missed deadlines a stall
+    explains (the run of missed steps from the step the stall fired), so the rest, if any, are
+    the ones this machine's load caused."""
+    missed_steps = summary.get("missed_steps") or [[] for _ in range(summary.get("robots", 0))]
+    lost = set(summary.get("lost_robots") or [])
+    rows, by_fault = [], [0] * len(missed_steps)
+    for i, at in sorted(faults.kill.items()):
+        f = fired.get(("kill", i))
+        rows.append({"fault": "kill", "robot": i, "at_step": at, "fired_step": f,
+                     "effect": "robot lost" if i in lost else ("not fired: the episode ended first" if f is None else "killed")})
+    for i, (at, secs) in sorted(faults.stall.items()):
+        f = fired.get(("stall", i))
+        run = 0
+        if f is not None:  # the stall's unbroken run of missed steps, from the step it fired (or the next)
+            steps = set(missed_steps[i])
+            start = f if f in steps else f + 1
+            end = start
+            while end in steps:
+                end += 1
+            run = sum(1 for x in missed_steps[i] if start <= x < end)  # a step may miss both phases
+        by_fault[i] += run
+        rows.append({"fault": "stall", "robot": i, "at_step": at, "seconds": secs, "fired_step": f,
+                     "missed_deadlines": run, "effect": "not fired: the episode ended first" if f is None else
+                     (f"missed {run} deadline(s) in {len({x for x in missed_steps[i] if x >= f})} step(s), holding"
+                      if run else "no deadline missed")})
+    total = summary.get("missed_deadlines") or [0] * len(missed_steps)
+    return {"faults": rows, "missed_deadlines_from_faults": by_fault,
+            "missed_deadlines_from_load": [max(0, t - b) for t, b in zip(total, by_fault)]}
+
+
 class ForkedChild:
     """A child OS process forked from this (already imported) launcher, running one function.
 
@@ -265,6 +297,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         if tl is not None:
             tl.mark("robots_exit")
         summary = json.loads(summary_path.read_text())
+        summary.update(fault_report(faults, watcher.fired if watcher else {}, summary))
     except BaseException as exc:
         # a failed or interrupted run still keeps what was recorded: merge the parts that exist
         group.stop()
@@ -355,6 +388,7 @@ class _FaultWatcher:
         conf = client_auth(Z.make_config("client", connect=[endpoint]), OPERATOR if password else None, password)
         self.session = self._stack.enter_context(Z.open_session(conf))
         self.done: set[tuple[str, int]] = set()
+        self.fired: dict[tuple[str, int], int] = {}  # (kind, robot) -> the step it fired at
         self.timers: list[threading.Timer] = []
         self._warned = False
         self.sub = self.session.declare_subscriber(Z.KEY_CONTROL, self._on_control)  # last: it may fire at once
@@ -387,10 +421,12 @@ class _FaultWatcher:
         for i, at in self.faults.kill.items():
             if step >= at and ("kill", i) not in self.done:
                 self.done.add(("kill", i))
+                self.fired[("kill", i)] = step
                 _signal_group(self.robots[i].pid, signal.SIGKILL)
         for i, (at, secs) in self.faults.stall.items():
             if step >= at and ("stall", i) not in self.done:
                 self.done.add(("stall", i))
+                self.fired[("stall", i)] = step
                 _signal_group(self.robots[i].pid, signal.SIGSTOP)
                 timer = threading.Timer(secs, _signal_group, (self.robots[i].pid, signal.SIGCONT))
                 timer.daemon = True  # never keeps the launcher alive

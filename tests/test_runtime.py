@@ -124,6 +124,7 @@ def test_heavy_loss_still_finishes_and_kill_is_reported(tmp_path):
     assert r.returncode == 0, r.stderr
     s = json.loads(out.read_text())
     assert s["success"] and s["lost_robots"] == [2]
+    assert s["faults"] == [{"fault": "kill", "robot": 2, "at_step": 5, "fired_step": 5, "effect": "robot lost"}]
     assert s["messages"]["dropped"]["loss"] > 0
     traj = s["trajectories"][2]
     assert len(set(traj[6:])) <= 1  # the dead robot never moves again
@@ -143,7 +144,23 @@ def test_stalled_robot_holds_then_resumes(tmp_path):
     assert holds >= 1 and s["lost_robots"] == []
     assert len(set(t[6:])) > 1  # it moves again after the stall
     assert s["missed_deadlines"][1] >= 1 and s["missed_deadlines"][0] == 0  # counted, for the stalled robot only
-    assert "missed deadlines" in r.stdout + r.stderr  # and the user is warned
+    # the summary lists the fault, and the deadlines it made the robot miss are the stall's, not the machine's load
+    (f,) = s["faults"]
+    assert f["fault"] == "stall" and f["robot"] == 1 and f["fired_step"] in (3, 4) and f["missed_deadlines"] >= 1
+    assert s["missed_deadlines_from_faults"][1] == s["missed_deadlines"][1]
+    assert s["missed_deadlines_from_load"] == [0, 0]
+    assert "fault: stall robot 1 at step 3" in r.stdout and "machine's load" not in r.stdout
+
+
+def test_a_fault_that_cannot_fire_is_refused_before_the_run():
+    from launch.cli import _faults
+    from launch.settings import UsageError
+
+    with pytest.raises(UsageError, match="can never fire"):
+        _faults(["1@500"], [], 3, max_steps=40)
+    with pytest.raises(UsageError, match="can never fire"):
+        _faults([], ["2@40:1"], 3, max_steps=40)
+    assert _faults(["1@39"], [], 3, max_steps=40).kill == {1: 39}
 
 
 def test_bad_run_values_are_one_line_errors():

@@ -73,6 +73,7 @@ class WorldServer:
         self.planner_events: list[dict[str, int]] = [{} for _ in range(n)]
         self._placement_sent: set[int] = set()  # robots whose first scan (with the node placement) went out
         self.missed = [0] * n  # phases (message or action) a live robot missed its deadline in
+        self.missed_steps: list[list[int]] = [[] for _ in range(n)]  # the step of each (faults are matched to them)
         self.outages = [0] * n  # times a robot was lost (liveliness lapsed) and came back
         self._scanned_at: dict[int, int] = {}  # robot -> step of the last scan it was sent
         self.lost: list[int] = []
@@ -127,7 +128,7 @@ class WorldServer:
             tl.mark("closed")
         if self.viz is not None:
             self.viz.rec.close()
-        summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed,
+        summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed, missed_steps=self.missed_steps,
                             outages=self.outages)
         if any(self.missed):
             self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
@@ -246,6 +247,7 @@ class WorldServer:
             if left <= 0:
                 for i in want - set(got):
                     self.missed[i] += 1
+                    self.missed_steps[i].append(self.world.step_count)
                 if tl is not None:
                     tl.mark(f"{phase}_all", self.world.step_count)
                 return got
