@@ -1050,7 +1050,11 @@ def _join_list_flags(argv: list[str]) -> list[str]:
 
 
 def main() -> None:  # console-script entry point
-    app(args=_join_list_flags(sys.argv[1:]), prog_name="bwexplore")
+    try:
+        app(args=_join_list_flags(sys.argv[1:]), prog_name="bwexplore", standalone_mode=True)
+    except KeyboardInterrupt:  # Ctrl-C before a command's own handler is in place (imports, map loading)
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -306,6 +306,9 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             if isinstance(exc, (RuntimeError, TimeoutError)):
                 raise RuntimeError(f"{exc}; {note}") from None
             print(note, file=sys.stderr, flush=True)
+        if not isinstance(exc, (RuntimeError, TimeoutError)) and workdir is None:
+            shutil.rmtree(tmp, ignore_errors=True)  # interrupted: nothing failed, nothing to keep (a failure's
+            # error names its logs folder, kept on purpose)
         raise
     finally:
         if watcher is not None:

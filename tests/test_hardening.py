@@ -80,3 +80,19 @@ def test_an_explicit_record_beats_rerun_off_in_the_environment(tmp_path):
     assert "RERUN=off in the environment ignored" in r.stderr
     ok, out = verify(rrd)  # a complete recording, read back
     assert ok, out
+
+
+def test_ctrl_c_during_start_up_is_one_line_not_a_traceback():
+    """The console script (launch.entry) catches an interrupt that lands while the command modules
+    are still importing (the first second of every command)."""
+    import signal
+    import time
+
+    code = "import sys; sys.argv = ['bwexplore', 'run', '--generate', '1', '--robots', '2']; " \
+           "from launch.entry import main; main()"
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(0.2)  # inside the imports (they take well over a second here)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("interrupted")
