@@ -229,7 +229,7 @@ def print_summary(summary: dict) -> None:
 def sim(
     ctx: typer.Context,
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, mtsp-delta, learned, learned-global."),
+    planner: str = O.PlannerOpt,
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,
@@ -616,7 +616,7 @@ def world(
 def robot(
     id: int = typer.Option(..., "--id", help="This robot's index, 0..N-1."),
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("greedy", "--planner", help="Planner: greedy, frontier, mtsp, mtsp-delta, learned, learned-global."),
+    planner: str = O.PlannerOpt,
     seed: int = O.SeedOpt,
     connect: str = typer.Option("tcp/127.0.0.1:7447", "--connect", help="Zenoh endpoint of the world's router (or a zenohd)."),
     record: Optional[Path] = O.RecordOpt,
@@ -647,7 +647,7 @@ def robot(
 def run(
     ctx: typer.Context,
     robots: int = O.RobotsOpt,
-    planner: str = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), learned-global, mtsp, mtsp-delta, frontier, greedy."),
+    planner: str = O.PlannerOpt,
     map_file: Optional[Path] = O.MapOpt,
     generate: Optional[int] = O.GenerateOpt,
     cell_size: Optional[float] = O.CellSizeOpt,

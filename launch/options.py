@@ -24,6 +24,9 @@ CellSizeOpt = typer.Option(None, "--cell-size", help="Metres per cell: of a plai
 StartOpt = typer.Option(None, "--start", help="X,Y in metres in the map's frame (ROS: x right, y up from the YAML's origin; "
                         "the lower-left corner of other maps): the team starts in a 5 m square around it, instead of "
                         "the map's start region (a YAML's bwexplore_start, else its most open point).")
+PlannerOpt = typer.Option("learned", "--planner", help="Planner for every robot: learned (the shipped checkpoint), "
+                          "learned-global, mtsp, mtsp-delta, frontier, greedy (the same default for sim, run and robot, "
+                          "so sim and run give the same run for the same seed).")
 RobotsOpt = typer.Option(4, "--robots", "-n", help="Number of robots N (>= 1).")
 SeedOpt = typer.Option(0, "--seed", help="Episode seed: start nodes, channel randomness, stochastic planners.")
 ThresholdOpt = typer.Option(0.95, "--threshold", help="Explored rate theta in (0, 1] at which the episode succeeds.")

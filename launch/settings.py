@@ -45,7 +45,7 @@ class MapSettings:
 @dataclass(frozen=True)
 class TeamSettings:
     robots: int = 4
-    planner: str = "greedy"
+    planner: str = "learned"
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
     message_ablation: str | None = None  # learned planners: 'zero' or 'shuffle' the received vectors
     message_format: str = "f32"  # learned planner: f32, or quantised f16 / q8 / q4 (compact wire format)
@@ -200,7 +200,7 @@ def settings_from(p: dict) -> RunSettings:
     return RunSettings(
         map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size"),
                         _start(p.get("start"))),
-        team=TeamSettings(robots, p.get("planner", "greedy"), str(ck) if ck else None, ablation, fmt),
+        team=TeamSettings(robots, p.get("planner", "learned"), str(ck) if ck else None, ablation, fmt),
         world=WorldConfig(threshold=threshold, max_steps=max_steps),
         link=link_from(p),
         seed=p.get("seed", 0),

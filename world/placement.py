@@ -88,55 +88,35 @@ def _served(grid, r, c, v, cells, neighbours, joined, nsq) -> bool:
 
 
 @nb.njit(cache=True, nogil=True)
-def _segment_seen(stamp, tag, w, r0, c0, r1, c1) -> bool:
-    """Are all cells of the segment r0,c0 - r1,c1 (the cells ``segment_free`` walks) stamped ``tag``?"""
-    if r0 > r1 or (r0 == r1 and c0 > c1):
-        r0, c0, r1, c1 = r1, c1, r0, c0
-    dr = abs(r1 - r0)
-    dc = abs(c1 - c0)
-    sr = 1 if r1 > r0 else -1
-    sc = 1 if c1 > c0 else -1
-    err = dc - dr
-    r, c = r0, c0
-    while True:
-        if stamp[r * w + c] != tag:
-            return False
-        if r == r1 and c == c1:
-            return True
-        e2 = 2 * err
-        if e2 > -dr:
-            err -= dr
-            c += sc
-        if e2 < dc:
-            err += dc
-            r += sr
-
-
-@nb.njit(cache=True, nogil=True)
-def _observable(occupied, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, tags, ok):
+def _observable(occupied, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, seen, ok):
     """ok[r - r0, c - c0] = a robot standing on some joined node near square v sees cell (r, c)
     and every cell of the segment to it with the world's own sensor (rays, range): an edge the
     team can find, not only one that exists (a door seen at a grazing angle from far away shows a
-    streak of floor, not the straight line to a node behind it)."""
+    streak of floor, not the straight line to a node behind it). ``seen`` is an all-ones int8 grid
+    of the map's shape: the cells a node sees are set to 0 (free, to ``segment_free``) while its
+    segments are tested, then back to 1."""
     h, w = occupied.shape
     ok[:, :] = False
+    flat = seen.reshape(-1)
     for k in range(-1, neighbours.shape[1]):
         j = v if k < 0 else neighbours[v, k]
         if j < 0 or not joined[j]:
             continue
-        tags[0] += 1
-        tag = tags[0]
-        visible_cells_from(occupied, cells[j, 0], cells[j, 1], offsets, lengths, stamp, tag, buf)
+        n = visible_cells_from(occupied, cells[j, 0], cells[j, 1], offsets, lengths, stamp, j, buf)
+        for t in range(n):
+            flat[buf[t]] = 0
         for r in range(r0, r1):
             for c in range(c0, c1):
-                if not ok[r - r0, c - c0] and stamp[r * w + c] == tag and \
-                        _segment_seen(stamp, tag, w, cells[j, 0], cells[j, 1], r, c):
+                if not ok[r - r0, c - c0] and seen[r, c] == 0 and segment_free(seen, cells[j, 0], cells[j, 1], r, c):
                     ok[r - r0, c - c0] = True
+        for t in range(n):
+            flat[buf[t]] = 1
+            stamp[buf[t]] = -1  # unmarked again: the next call (maybe for this node, same tag) starts clean
 
 
 @nb.njit(cache=True, nogil=True)
 def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbours, cells, joined,
-                  offsets, lengths, stamp, buf, tags):
+                  offsets, lengths, stamp, buf, seen):
     """Best cell of square v for a new node: it must see a joined node; it should see as many of the
     square's unserved free cells (seen from no joined node near it) as it can, then stand clear of
     walls, then near the lattice point. (-1, -1) when no cell is unserved or none sees a joined node."""
@@ -154,7 +134,7 @@ def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbou
         return -1, -1
     lr, lc = points[v, 0], points[v, 1]
     ok = np.zeros((r1 - r0, c1 - c0), np.bool_)
-    _observable(grid != 0, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, tags, ok)
+    _observable(grid != 0, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, seen, ok)
     best_n, best_c, best_d2, br, bc = 0, -1.0, 1 << 30, -1, -1
     for r in range(r0, r1):
         for c in range(c0, c1):
@@ -189,7 +169,7 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
     dirty = np.ones(nsq, np.bool_)  # squares whose neighbourhood gained a joined node since last looked at
     stamp = np.full(h * w, -1, np.int64)
     buf = np.empty(h * w, np.int64)
-    tags = np.zeros(1, np.int64)
+    seen = np.ones((h, w), np.int8)
     queue = np.empty(n, np.int64)
     head, tail = 0, 0
     joined[start] = True
@@ -226,7 +206,7 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
             if not near:
                 continue
             br, bc = _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbours, cells, joined,
-                                   offsets, lengths, stamp, buf, tags)
+                                   offsets, lengths, stamp, buf, seen)
             if br >= 0:
                 node = v if not joined[v] else v + nsq  # the square's first node, else its second
                 cells[node, 0], cells[node, 1] = br, bc
