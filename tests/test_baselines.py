@@ -105,7 +105,7 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
 
 @pytest.mark.parametrize("args,needle", [
     (["--generate", "1", "--planners", "nope"], "unknown planner"),
-    (["--maps", "EMPTY"], "no .png"),
+    (["--maps", "EMPTY"], "no maps in it"),
     (["--generate", "1", "--threshold", "1.2"], "--threshold"),
     (["--generate", "1", "--threshold", "0"], "--threshold"),
 ])

@@ -153,8 +153,8 @@ def test_world_and_robots_on_two_network_stacks(two_hosts, tmp_path):
         wait_for(joined, 90, "robot 0 to connect over the veth", poll_s=0.1)
 
         # While the world holds robot 0 and waits for robot 1, two impostors try to be robot 1: a
-        # wrong password, and no credentials at all. Each retries for its 30 s start-up window and
-        # must then fail, with the world still up and still waiting.
+        # wrong password, and no credentials at all. Each is refused (it gives up a few seconds after
+        # the router, plainly up, said no) and must fail, with the world still up and still waiting.
         bad = {"wrong-password": procs.start("wrong-password", robot_ns, [*robot, "--id", "1"], ("robot1", "0" * 32)),
                "no-credentials": procs.start("no-credentials", robot_ns, [*robot, "--id", "1"])}
         for name, p in bad.items():
@@ -164,7 +164,7 @@ def test_world_and_robots_on_two_network_stacks(two_hosts, tmp_path):
                 raise AssertionError(f"{name}: not refused (still connected as robot 1 after 75 s)\n"
                                      f"{procs.logs()}") from None
             assert rc != 0, f"{name}: a robot without valid credentials was let in (exit {rc})\n{procs.logs()}"
-            assert "Unable to connect" in procs.log(name, 1000), procs.log(name)
+            assert "refused the session" in procs.log(name, 1000), procs.log(name)  # says why (authentication)
         # robot 0 is still there after its own 30 s retry window: its session was accepted, so the
         # world was up and authenticating all along (the impostors were refused, not unanswered)
         assert world.poll() is None and r0.poll() is None, f"the world or robot 0 died meanwhile\n{procs.logs()}"
@@ -230,6 +230,7 @@ def test_fault_injector_ignores_malformed_control_messages():
         w = object.__new__(_FaultWatcher)  # the callback alone: no session needed
         logged: list[str] = []
         w.robots, w.faults, w.log, w.done, w._warned = [victim], Faults(kill={0: 3}), logged.append, set(), False
+        w.fired = {}
         w.progress, w.timers = None, []
         step1 = msgpack.packb(["step", 1])
         for data in (step1 + b"\x00", step1 + step1, b"\xc1", b"", b"\x92", msgpack.packb(5), msgpack.packb(["step"]),

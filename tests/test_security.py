@@ -3,7 +3,6 @@
 
 import pytest
 from waiting import wait_for
-import zenoh
 
 from comms import zenoh_io as Z
 from comms.security import client_auth, make_credentials, secure_router
@@ -47,6 +46,6 @@ def test_robot_can_only_use_its_own_keys(tmp_path):
         assert got[Z.key_outbox(1)] == [b"own"]
         assert heard["own"] == 1 and heard["spy"] == 0  # robot 1 cannot read robot 0's inbox
         for user, password in (("robot0", "wrong"), (None, None), ("intruder", "x")):
-            with pytest.raises(zenoh.ZError):
+            with pytest.raises(Z.ConnectError, match="refused the session"):
                 with client(user, password):
                     pass

@@ -6,18 +6,18 @@ passes through, so a team never leaves its start room. Here every lattice square
 x ``spacing`` cells of a lattice point) has up to two node slots, filled by a breadth-first search
 from the start:
 
-1. **Join.** A node joins when a collision-free segment links it to a joined node of its 24-square
-   stencil. First nodes start on their lattice points, so on the paper's maps (5 m blocks) the
-   search joins exactly the paper's graph and adds nothing.
+1. **Join.** A node joins when a joined node of its 24-square stencil sees it and the straight way
+   to it with the world's own sensor (rays, range; so the segment is collision-free): an edge the
+   team can find, not only one that exists (a door seen at a grazing angle from far away shows a
+   streak of floor, not the line to a node behind it). First nodes start on their lattice points,
+   so on the paper's maps (5 m blocks) the search joins the paper's graph and adds nothing.
 2. **Place where it stalls.** When no more nodes join, every square near the joined graph that
    still has free cells no joined node in or around it (the 3 x 3 squares) sees gets a node: its
    first slot if that one has not joined, else its second (a corridor beside a room in one square).
    The node stands on the square's free cell that sees the most of those unseen cells, then the
    one clearest of walls (capped at ``cap_m``), then the one nearest the lattice point, among the
-   cells that a robot standing on a joined node of the stencil would *see*, with the world's own
-   sensor, together with every cell of the straight way to it: an edge the team can find, not just
-   one that exists (a door seen at a grazing angle from far away shows a streak of floor, not the
-   line to a node behind it). The search then goes on from the new node.
+   cells that a robot standing on a joined node of the stencil would see, with the way to it, as in
+   1. The search then goes on from the new node.
 
 Nodes that joined never move. The placement is a property of the map, computed once by the world
 from the true map (like the lattice's size) and handed to every robot with its first scan. A robot
@@ -170,6 +170,8 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
     stamp = np.full(h * w, -1, np.int64)
     buf = np.empty(h * w, np.int64)
     seen = np.ones((h, w), np.int8)
+    flat_seen = seen.reshape(-1)
+    occ = grid != 0
     queue = np.empty(n, np.int64)
     head, tail = 0, 0
     joined[start] = True
@@ -179,13 +181,20 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
         while head < tail:
             u = queue[head]
             head += 1
+            # what a robot on u sees (the sensor's rays): u's edges must be ones the team can find
+            nvis = visible_cells_from(occ, cells[u, 0], cells[u, 1], offsets, lengths, stamp, u, buf)
+            for t in range(nvis):
+                flat_seen[buf[t]] = 0
             for k in range(neighbours.shape[1]):
                 v = neighbours[u, k]
-                if v >= 0 and not joined[v] and cells[v, 0] >= 0 and free[cells[v, 0], cells[v, 1]] and \
-                        segment_free(grid, cells[u, 0], cells[u, 1], cells[v, 0], cells[v, 1]):
+                if v >= 0 and not joined[v] and cells[v, 0] >= 0 and seen[cells[v, 0], cells[v, 1]] == 0 and \
+                        segment_free(seen, cells[u, 0], cells[u, 1], cells[v, 0], cells[v, 1]):
                     joined[v] = True
                     queue[tail] = v
                     tail += 1
+            for t in range(nvis):
+                flat_seen[buf[t]] = 1
+                stamp[buf[t]] = -1
             sq = u % nsq
             dirty[sq] = True
             for k in range(24):

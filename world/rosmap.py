@@ -182,7 +182,7 @@ def _classify(counts: np.ndarray) -> np.ndarray:
     return cells
 
 
-JAMB_COVERAGE = 0.3  # a wall cell less than this much wall, at the end of a wall, is a door's jamb
+JAMB_COVERAGE = 0.5  # a wall cell less than half wall, at the end of a wall, is a door's jamb
 
 
 def open_jambs(wall: np.ndarray, coverage: np.ndarray) -> np.ndarray:

@@ -18,7 +18,8 @@ from world.placement import place_nodes
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
 
-WORLD_VERSION = 2  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end
+WORLD_VERSION = 3  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end;
+# 3: only edges the sensor can see join the graph, door jambs under half wall given back
 IDLE_STEPS_DONE = 3  # steps in which every live robot chose to stay and nothing new was seen: the team is done
 
 
