@@ -254,7 +254,9 @@ class InformativeGraph:
         self.team_seen = np.zeros(lattice.shape, bool)  # cells a team mate presumably saw (``presume_seen``)
         self.presumes = False  # True once ``presume_seen`` ran: ``utility`` then leaves team_seen out
         self.radius_cells = utility_radius_m / lattice.cell_size
-        self._reach = 3 * lattice.spacing_cells  # an edge spans at most this many cells per axis (placed nodes: up to 3 squares)
+        # an edge spans at most this many cells per axis: two squares' lattice offset plus a node's place in
+        # its square (the map's last row and column of squares are up to half a square larger)
+        self._reach = 3 * lattice.spacing_cells + lattice.spacing_cells // 2 + 1
         self.version = 0  # bumped on every change, so cached structures know they are stale
         self._structure: GraphStructure | None = None
         self._structure_key: tuple[int, int] | None = None

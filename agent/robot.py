@@ -108,8 +108,9 @@ class RobotAgent:
         for m in inbox:
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
+        exists = self.lattice.node_exists()
         for s, m in latest.items():
-            if 0 <= m.node < self.lattice.n_nodes:
+            if 0 <= m.node < self.lattice.n_nodes and exists[m.node]:
                 self.others[s] = m.node
                 self.visited[m.node] = True
         if self.presumes_team_sight:
@@ -131,8 +132,9 @@ class RobotAgent:
         still tells where its sender stood). Nodes this robot sensed from itself or presumed from
         before are skipped."""
         fresh = []
+        exists = self.lattice.node_exists()
         for m in inbox:
-            if 0 <= m.node < self.lattice.n_nodes and not self.presumed_from[m.node]:
+            if 0 <= m.node < self.lattice.n_nodes and exists[m.node] and not self.presumed_from[m.node]:
                 self.presumed_from[m.node] = True
                 fresh.append(m.node)
         if fresh:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 2  # 2: scan messages carry the lattice spec
+SCHEMA_VERSION = 3  # 2: scan messages carry the lattice spec; 3: and, in a robot's first scan, the node placement
 LEARNED_DIM = 64  # the learned planner's message: one 1 x 64 float32 vector
 LEARNED_BYTES = LEARNED_DIM * 4  # one 1x64 float32 vector
 

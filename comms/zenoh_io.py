@@ -63,16 +63,26 @@ def endpoint_clash(endpoint: str) -> str | None:
     or None: checked before the router starts, since a router whose port is taken starts, says
     nothing and listens nowhere."""
     proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
+    host, _, port = addr.split("#", 1)[0].rpartition(":")  # an endpoint may carry #config
     host = host.strip("[]")
     if proto not in ("tcp", "tls", "udp", "quic") or not port.isdigit() or not host:
         return f"{endpoint}: not a PROTOCOL/HOST:PORT endpoint (e.g. tcp/127.0.0.1:7447)"
     if proto in ("tcp", "tls") and int(port) != 0:
+        import errno
+
         try:
-            if port_in_use(int(port), host):
-                return f"{endpoint}: port {port} is in use on {host} (another world or router?); pick another port"
+            socket.getaddrinfo(host, int(port))
         except socket.gaierror:
-            return f"{endpoint}: {host} is not an address of this machine"
+            return f"{endpoint}: {host} is not a host name or address"
+        fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+        with socket.socket(fam) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a port in TIME_WAIT is free to listen on
+            try:
+                s.bind((host, int(port)))
+            except OSError as exc:
+                if exc.errno == errno.EADDRNOTAVAIL:
+                    return f"{endpoint}: {host} is not an address of this machine"
+                return f"{endpoint}: port {port} is in use on {host} (another world or router?); pick another port"
     return None
 
 

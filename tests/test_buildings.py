@@ -219,3 +219,18 @@ def test_distributed_run_on_a_building_equals_in_process(tmp_path):
     s = Episode(m, lambda i: make_planner("learned"), cfg).run()
     assert d["trajectories"] == s["trajectories"] and d["upload_bytes"] == s["upload_bytes"]
     assert d["done_reason"] == s["done_reason"] and d["explorable_area_m2"] == s["explorable_area_m2"]
+
+
+@pytest.mark.parametrize("offset_px", [0, 3, 5])
+def test_pillars_and_desks_survive_the_resampling(offset_px):
+    """Door jambs are given back only at the end of a wall that goes on: a 0.5 m pillar, each of
+    whose cells is under half wall, stays an obstacle wherever it falls between cells."""
+    img = np.zeros((160, 160), np.int8)  # 8 m at 0.05 m, free
+    img[[0, -1], :] = 1
+    img[:, [0, -1]] = 1
+    r0 = 60 + offset_px
+    img[r0:r0 + 10, r0:r0 + 10] = 1  # 0.5 m pillar
+    img[100:102, 30:50] = 1  # a 1 m x 0.1 m shelf board
+    cells = resample(img, 0.05, 0.4)
+    assert (cells[7:11, 7:11] == 1).any()  # the pillar
+    assert (cells[12:14, 3:7] == 1).any()  # the board

@@ -97,7 +97,7 @@ class WorldStep:
         report = w.move(targets)
         scans = self.scans()
         new_cells = int(w.explored.sum()) - before
-        w.note_sensed(new_cells)
+        w.note_sensed(new_cells, self.channel.in_flight())
         rec = StepRecord(w.step_count, list(w.nodes), report, w.explored_rate, new_cells,
                          w.node_xy[w.nodes] - start, self.channel.drain_events())
         return rec, scans

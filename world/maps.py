@@ -151,13 +151,17 @@ def start_region(gm: GridMap, xy: tuple[float, float], size_m: float, source: st
         what = "unknown space" if gm.unknown is not None and gm.unknown[r, c] else "a wall"
         raise MapError(f"{source}: start ({x:g}, {y:g}) m lies in {what}; nearest free point: ({nx:.2f}, {ny:.2f})")
     occupied = gm.occupied.copy()
+    unknown = gm.unknown
     if drop_unreachable:
-        occupied |= ~free_component(~occupied, (r, c))
+        dropped = ~occupied & ~free_component(~occupied, (r, c))
+        occupied |= dropped
+        if unknown is not None:
+            unknown = unknown | dropped  # free space no robot reaches: written back as unknown, not as walls
     half = max(0, int(round(size_m / gm.cell_size / 2)))
     square = np.zeros_like(occupied)
     square[max(0, r - half): r + half + 1, max(0, c - half): c + half + 1] = True
     start = free_component(square & ~occupied, (r, c))
-    return _validate(GridMap(occupied, start, gm.cell_size, gm.name, gm.origin_xy, gm.unknown), source)
+    return _validate(GridMap(occupied, start, gm.cell_size, gm.name, gm.origin_xy, unknown), source)
 
 
 def _read_gray(path: Path) -> np.ndarray:

@@ -55,19 +55,6 @@ def _block_bounds(b: int, n_rows: int, n_cols: int, s: int, h: int, w: int):
 
 
 @nb.njit(cache=True, nogil=True)
-def _sees(grid, r, c, v, cells, neighbours, joined, include_self) -> bool:
-    """Is cell (r, c) in line of sight of a joined node among square v's candidates (its stencil's
-    nodes and its other node; ``include_self``: v's first node too)?"""
-    if include_self and joined[v] and segment_free(grid, r, c, cells[v, 0], cells[v, 1]):
-        return True
-    for k in range(neighbours.shape[1]):
-        j = neighbours[v, k]
-        if j >= 0 and joined[j] and segment_free(grid, r, c, cells[j, 0], cells[j, 1]):
-            return True
-    return False
-
-
-@nb.njit(cache=True, nogil=True)
 def _served(grid, r, c, v, cells, neighbours, joined, nsq) -> bool:
     """Is cell (r, c) of square v in line of sight of a joined node of v or of the 8 squares around it?
     (Nearer than the 24-square stencil a candidate may link to, so a corridor seen only from two
@@ -140,14 +127,14 @@ def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbou
         for c in range(c0, c1):
             if not free[r, c] or not ok[r - r0, c - c0]:
                 continue
-            seen = 0
+            n_seen = 0
             for t in range(nu):
                 if segment_free(grid, r, c, ur[t], uc[t]):
-                    seen += 1
+                    n_seen += 1
             cl = min(clear[r, c], cap)
             d2 = (r - lr) * (r - lr) + (c - lc) * (c - lc)
-            if seen > best_n or (seen == best_n and seen > 0 and _better(cl, d2, best_c, best_d2)):
-                best_n, best_c, best_d2, br, bc = seen, cl, d2, r, c
+            if n_seen > best_n or (n_seen == best_n and n_seen > 0 and _better(cl, d2, best_c, best_d2)):
+                best_n, best_c, best_d2, br, bc = n_seen, cl, d2, r, c
     return br, bc
 
 

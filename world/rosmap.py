@@ -2,11 +2,13 @@
 
 Read as map_server defines them (nav2_map_server's map_io): ``image`` (relative to the YAML),
 ``resolution`` (m per pixel), ``origin`` [x, y, yaw] = the map-frame pose of the image's lower-left
-pixel (x right, y up; image row 0 is the top), ``negate``, ``occupied_thresh``, ``free_thresh`` and
-``mode``: occupancy p = (255 - v) / 255 (v / 255 when negated; colour averaged, an alpha channel
-below 255 is unknown in trinary and scale modes); p > occupied_thresh is a wall, p < free_thresh
-free, anything else unknown. ``raw`` takes v as the OccupancyGrid value itself (0..100, anything
-above unknown) with the same thresholds in percent.
+pixel (x right, y up; image row 0 is the top; a yaw is warned about and ignored, as most of ROS
+does), ``negate``, ``occupied_thresh``, ``free_thresh`` and ``mode``: occupancy p = (255 - v) / 255
+(v / 255 when negated; colour averaged); p > occupied_thresh is a wall, p < free_thresh free. Where
+bwexplore must decide what map_server leaves graded: ``scale``'s in-between pixels (map_server:
+occupancy 1..99) and transparent pixels are unknown here, and ``raw`` (the pixel is the
+OccupancyGrid value, 0..100, above that unknown) is thresholded in percent, because exploration
+needs each cell free, wall or unknown.
 
 Unknown cells are neither free nor walls to see through: they block motion and sight (as walls do)
 and never count as space to explore. Resampling to the planning cells (0.4 m default) is
@@ -75,7 +77,7 @@ def read_meta(path: str | os.PathLike) -> RosMapMeta:
     if res <= 0:
         raise MapError(f"{path}: 'resolution' must be positive (metres per pixel), got {res}")
     origin = doc["origin"]
-    if not (isinstance(origin, (list, tuple)) and len(origin) in (2, 3)
+    if not (isinstance(origin, (list, tuple)) and len(origin) == 3
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in origin)):
         raise MapError(f"{path}: 'origin' must be [x, y, yaw] in metres and radians, got {origin!r}")
     occ, free = number("occupied_thresh", 0.65), number("free_thresh", 0.196)
@@ -94,7 +96,12 @@ def read_meta(path: str | os.PathLike) -> RosMapMeta:
     image = Path(str(doc["image"]))
     if not image.is_absolute():
         image = path.parent / image
-    o = [float(v) for v in origin] + [0.0] * (3 - len(origin))
+    o = [float(v) for v in origin]
+    if o[2] != 0.0:
+        import sys
+
+        print(f"warning: {path}: origin yaw {o[2]:g} rad is ignored (as most of ROS does): the map is used unrotated",
+              file=sys.stderr)
     return RosMapMeta(image, res, (o[0], o[1], o[2]), bool(negate), occ, free, mode,
                       None if start is None else (float(start[0]), float(start[1])))
 
@@ -125,7 +132,7 @@ def classify_pixels(meta: RosMapMeta) -> np.ndarray:
     p = value / 255.0 if meta.negate else (255.0 - value) / 255.0
     out[p > meta.occupied_thresh] = WALL
     out[p < meta.free_thresh] = FREE
-    if alpha is not None:
+    if alpha is not None and meta.mode == "scale":  # map_server: scale mode reads transparency as unknown
         out[alpha < 255] = UNKNOWN
     return out
 
@@ -187,8 +194,9 @@ JAMB_COVERAGE = 0.5  # a wall cell less than half wall, at the end of a wall, is
 
 def open_jambs(wall: np.ndarray, coverage: np.ndarray) -> np.ndarray:
     """Give doors back the cells their jambs took: a wall cell with less than JAMB_COVERAGE of its
-    area wall becomes free when that joins nothing that was apart: the open cells around it form one
-    8-connected group (the end of a wall, with the door on one side). Without this a 0.8 m door,
+    area wall becomes free when that joins nothing that was apart (the open cells around it form one
+    run: the end of a wall, with the door on one side) and the wall it ends goes on beside it (a
+    wall cell that is no candidate itself, so pillars and furniture made of thin cells stay). Without this a 0.8 m door,
     wherever it falls between 0.4 m cells, keeps a single free cell in most placements, and a range
     sensor sees through a one-cell gap only straight on. A wall's middle cells (open on two sides, or
     between two wall cells) and corners stay walls, so no wall is ever opened, only shortened at a free end; cells are
@@ -216,9 +224,7 @@ def _one_open_group(wall, r, c) -> bool:
     for k in range(8):
         if opened[k] and not opened[k - 1]:  # k - 1 = -1 wraps to the last ring cell
             runs += 1
-    if runs == 0:
-        return opened[0]  # all open (an isolated speck): nothing to join
-    return runs == 1
+    return runs == 1  # all open (runs == 0) is a speck of its own: an obstacle, never a jamb
 
 
 @nb.njit(cache=True, nogil=True)
@@ -235,7 +241,14 @@ def _open_jambs(wall, coverage, limit):
             cand[r, c] = wall[r, c] and coverage[r, c] < limit and not inside and _one_open_group(wall, r, c)
     for r in range(h):
         for c in range(w):
-            if cand[r, c] and _one_open_group(wall, r, c):  # still safe beside the ones freed before
+            if not cand[r, c] or not _one_open_group(wall, r, c):  # still safe beside the ones freed before
+                continue
+            anchored = False  # the wall it ends goes on (a side neighbour that is no candidate): a pillar or
+            for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1)):  # a desk, all of whose cells are thin, stays
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < h and 0 <= cc < w and wall[rr, cc] and not cand[rr, cc]:
+                    anchored = True
+            if anchored:
                 wall[r, c] = False
 
 

@@ -190,6 +190,7 @@ class WorldServer:
                 continue
             if not alive and self.world.alive[i]:
                 self.core.lose(i)
+                self._placement_sent.discard(i)  # a robot that comes back may be a restarted process: resend it
                 self.lost.append(i)
                 self.log(f"world: robot {i} lost at step {self.world.step_count}")
             elif alive and not self.world.alive[i] and i in self.lost:
@@ -209,7 +210,7 @@ class WorldServer:
         for i, sc in scans.items():
             self._scanned_at[i] = w.step_count
             if w.alive[i]:
-                first = i not in self._placement_sent  # the node placement travels once, with the first scan
+                first = i not in self._placement_sent  # the node placement: with a robot's first scan (and after a loss)
                 self._placement_sent.add(i)
                 data = encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window, g.shape, g.cell_size,
                                    spacing_m=self.spec.spacing_m, utility_radius_m=self.spec.utility_radius_m,

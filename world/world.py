@@ -18,8 +18,10 @@ from world.placement import place_nodes
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
 
-WORLD_VERSION = 3  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end;
-# 3: only edges the sensor can see join the graph, door jambs under half wall given back
+WORLD_VERSION = 4  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end;
+# 3: only edges the sensor can see join the graph, door jambs under half wall given back;
+# 4: jambs only beside a wall that stays (pillars kept), the team seeded from the start square's node
+MAX_NODE_ID = 65535  # messages carry a node id as u16
 IDLE_STEPS_DONE = 3  # steps in which every live robot chose to stay and nothing new was seen: the team is done
 
 
@@ -39,7 +41,10 @@ class WorldConfig:
 
 def placed_lattice(gmap: GridMap, spacing_m: float, sensor_range_m: float) -> Lattice:
     """The map's lattice with its nodes placed on free cells (``world.placement``), cached per map."""
-    key = (spacing_m, sensor_range_m)
+    import hashlib
+
+    content = hashlib.sha1(np.packbits(gmap.occupied).tobytes() + np.packbits(gmap.start_mask).tobytes()).hexdigest()
+    key = (spacing_m, sensor_range_m, content)  # a map edited in place is placed anew
     cache = gmap.__dict__.setdefault("_placed_lattices", {})
     if key not in cache:
         plain = Lattice(gmap.shape, gmap.cell_size, spacing_m)
@@ -70,6 +75,10 @@ class World:
         if self.n_robots < 1:
             raise ValueError("need at least one robot")
         self.lattice = placed_lattice(self.gmap, self.config.node_spacing_m, self.config.sensor_range_m)
+        if self.lattice.n_nodes > MAX_NODE_ID + 1:
+            raise MapError(f"{self.gmap.name}: {self.lattice.n_nodes} waypoints exceed the message format's "
+                           f"{MAX_NODE_ID + 1} node ids (a map over about 700 m a side at 4 m spacing): "
+                           "use a larger node spacing or split the map")
         self.sensor = RangeSensor(self.config.sensor_range_m, self.gmap.cell_size)
         self.node_cells = self.lattice.node_cells()
         self.node_xy = self.lattice.node_xy()
@@ -103,7 +112,11 @@ class World:
         d = np.linalg.norm(self.node_cells - centre, axis=1)
         if not free.any():
             raise MapError(f"{self.gmap.name}: no free waypoint on the map")
-        seed_node = int(np.argmin(np.where(free, d, np.inf)))
+        # the start square's node: ``place_nodes`` joined the graph from it, and it sees the start cell
+        s, lat = self.lattice.spacing_cells, self.lattice
+        r, c = self.gmap.start_free_cell()
+        square = min(r // s, lat.n_rows - 1) * lat.n_cols + min(c // s, lat.n_cols - 1)
+        seed_node = square if free[square] else int(np.argmin(np.where(free, d, np.inf)))
         ok = free & self.truth.component(seed_node)
         order = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
         if len(order) < self.n_robots:
@@ -259,10 +272,12 @@ class World:
         self._idle_pending = stayed  # settled by ``note_sensed`` once the new scans are in
         return MoveReport(req, granted, reason, dist, step_time)
 
-    def note_sensed(self, new_cells: int) -> None:
-        """After a step's scans: count the step as idle when every live robot chose to stay and the
-        scans added nothing (such a team is done: nothing it can still reach is left to see)."""
-        self.idle_steps = self.idle_steps + 1 if getattr(self, "_idle_pending", False) and new_cells == 0 else 0
+    def note_sensed(self, new_cells: int, in_flight: int = 0) -> None:
+        """After a step's scans: count the step as idle when every live robot chose to stay, the
+        scans added nothing and no message is still on its way (a map in a queue may yet show a
+        robot somewhere to go); such a team is done: nothing it can still reach is left to see."""
+        idle = getattr(self, "_idle_pending", False) and new_cells == 0 and in_flight == 0
+        self.idle_steps = self.idle_steps + 1 if idle else 0
         self._idle_pending = False
 
     def _stencil_nodes(self, node: int) -> list[int]:
