@@ -198,14 +198,16 @@ def test_hostile_bytes_raise_only_message_errors():
 
     from comms.schema import decode_inbox
 
-    head = [2, "m", 1, 0, 0.0, 0.0, 0]
+    from comms.schema import SCHEMA_VERSION
+
+    head = [SCHEMA_VERSION, "m", 1, 0, 0.0, 0.0, 0]
     bad = [msgpack.packb(head + ["learned_q8", b"", [0, 0]]), msgpack.packb(head + ["learned_f16", b"abc", [0, 0]]),
            msgpack.packb(head + ["map_z", b"garbage", [2, 2]]), msgpack.packb(head + ["map", b"abc", [2, 2]]),
            msgpack.packb(head + ["map_z", zlib.compress(bytes(10_000)), [2, 2]]), 5, None, b"\xc1", b"\xc1\x07" + bytes(20)]
     for data in bad:
         with pytest.raises(MessageError):
             decode_message(data)
-    for data in (msgpack.packb([2, "i", 0, [1, 2]]), msgpack.packb([2, "i", "x", []]), b"\x00"):
+    for data in (msgpack.packb([SCHEMA_VERSION, "i", 0, [1, 2]]), msgpack.packb([SCHEMA_VERSION, "i", "x", []]), b"\x00"):
         with pytest.raises(MessageError):
             decode_inbox(data)
     ok = decode_message(msgpack.packb(head + ["map_z", zlib.compress(bytes(4)), [2, 2]]))
