@@ -221,7 +221,7 @@ def test_distributed_run_on_a_building_equals_in_process(tmp_path):
     assert d["done_reason"] == s["done_reason"] and d["explorable_area_m2"] == s["explorable_area_m2"]
 
 
-@pytest.mark.parametrize("offset_px", [0, 3, 5])
+@pytest.mark.parametrize("offset_px", [-1, 0, 3])  # -1: 5 + 5 px over two cells, every cell under half wall
 def test_pillars_and_desks_survive_the_resampling(offset_px):
     """Door jambs are given back only at the end of a wall that goes on: a 0.5 m pillar, each of
     whose cells is under half wall, stays an obstacle wherever it falls between cells."""
