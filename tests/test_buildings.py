@@ -139,7 +139,7 @@ def test_summary_reports_areas_and_why_it_ended():
 
 
 @pytest.mark.parametrize("case,needle", [
-    ("missing_image", "image file is not found"),
+    ("missing_image", "image file .*nope.pgm is not found"),
     ("bad_threshold", "thresholds must satisfy"),
     ("no_free", "no free space"),
     ("bad_mode", "'mode' must be one of"),

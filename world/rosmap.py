@@ -106,10 +106,10 @@ def read_meta(path: str | os.PathLike) -> RosMapMeta:
                       None if start is None else (float(start[0]), float(start[1])))
 
 
-def classify_pixels(meta: RosMapMeta) -> np.ndarray:
+def classify_pixels(meta: RosMapMeta, source: str = "") -> np.ndarray:
     """(H, W) int8 per image pixel: 1 wall, 0 free, -1 unknown (image row 0 = the top)."""
     if not meta.image.exists():
-        raise MapError(f"{meta.image}: the map's image file is not found")
+        raise MapError(f"{source or meta.image}: the map's image file {meta.image} is not found")
     raw = cv2.imread(str(meta.image), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise MapError(f"{meta.image}: not a readable image (PGM or PNG expected)")
@@ -277,7 +277,7 @@ def load_ros_map(path: str | os.PathLike, cell_size: float = 0.4, start_xy: tupl
     meta = read_meta(path)
     if not (isinstance(cell_size, (int, float)) and math.isfinite(cell_size) and cell_size > 0):
         raise MapError(f"{path}: the planning cell size must be a positive number of metres, got {cell_size!r}")
-    pixels = classify_pixels(meta)
+    pixels = classify_pixels(meta, str(path))
     return grid_from_pixels(pixels, meta.resolution, meta.origin[:2], cell_size,
                             start_xy if start_xy is not None else meta.start, path.stem, str(path), start_size_m)
 

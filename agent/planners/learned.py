@@ -34,6 +34,8 @@ def load_policy(path: str | Path | None = None) -> NumpyPolicy:
         raise CheckpointError(f"{path}: no policy checkpoint (train one with `bwexplore train` or pass --checkpoint)")
     try:
         return NumpyPolicy.load(path)
+    except CheckpointError:
+        raise  # already one line that names the file and the problem
     except Exception as exc:  # torch / numpy raise many types for foreign files
         raise CheckpointError(f"{path}: not a bwexplore policy checkpoint ({exc})") from None
 
