@@ -73,6 +73,12 @@ class LinkConfig:
     queue: int | None = None  # max messages in flight per directed link
 
     def validate(self) -> "LinkConfig":
+        import math
+
+        for name, v in (("bandwidth", self.bandwidth_bps), ("burst", self.burst_bytes), ("latency", self.latency_s),
+                        ("jitter", self.jitter_s), ("loss", self.loss), ("range", self.range_m)):
+            if v is not None and not math.isfinite(v):
+                raise ChannelConfigError(f"{name} must be a finite number, got {v}")  # nan passes every comparison
         if self.bandwidth_bps is not None and not self.bandwidth_bps > 0:
             raise ChannelConfigError(f"bandwidth must be positive bits/s, got {self.bandwidth_bps}")
         if self.burst_bytes < 0:

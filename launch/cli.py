@@ -688,6 +688,8 @@ def run(
     By default every process gets its own credentials and the world's router lets robot i publish
     only on its own outbox/action keys and subscribe only to its own scan/inbox keys."""
     s = settings_from(locals())
+    if not 0 < timeout < float("inf"):  # nan and inf too
+        raise UsageError(f"--timeout must be a positive, finite number of seconds, got {timeout}")
     from agent.planners import check_planner
     from comms.zenoh_io import free_port, port_in_use
     from launch.run import launch

@@ -189,10 +189,10 @@ def settings_from(p: dict) -> RunSettings:
     if p.get("map_file") is not None and p.get("generate") is not None:
         raise UsageError("give either --map or --generate, not both")
     deadline = p.get("deadline", 10.0)
-    if not deadline > 0:
+    if not (deadline > 0 and deadline != float("inf")):
         raise UsageError(f"--deadline must be > 0 seconds, got {deadline}")
     lease = p.get("lease")
-    if lease is not None and not lease > 0:
+    if lease is not None and not (lease > 0 and lease != float("inf")):
         raise UsageError(f"--lease must be > 0 seconds, got {lease}")
     ck = p.get("checkpoint")
     ablation = p.get("message_ablation")
