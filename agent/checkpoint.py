@@ -48,9 +48,12 @@ def read_checkpoint(path: str | Path, what: str = "policy checkpoint") -> dict:
         with torch.serialization.safe_globals(_numpy_data_globals()):
             blob = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        text = str(exc)
+        asks = [ln.strip() for ln in text.splitlines() if "global" in ln.lower()]  # the restricted unpickler's refusal
+        if not asks:  # not a pickle of anything: random bytes, a truncated file
+            raise CheckpointError(f"{path}: not a bwexplore {what} (not a readable checkpoint file)") from None
         raise CheckpointError(f"{path}: refused: this {what} holds more than tensors and plain data, which could "
-                              f"run code on loading ({first[:160]}); only load files you trust with other tools") from None
+                              f"run code on loading ({asks[0][:160]}); only load files you trust with other tools") from None
     except Exception as exc:  # noqa: BLE001 -- zip, EOF, runtime errors: a damaged or foreign file
         raise CheckpointError(f"{path}: not a bwexplore {what} ({type(exc).__name__}: {str(exc)[:160]})") from None
     if not isinstance(blob, dict):
