@@ -92,7 +92,8 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                         break
                     if agent is None:
                         if m.node_cells is None:
-                            raise MessageError("the first scan carries no node placement (a world of another version?)")
+                            # only the world writes scans: a robot that cannot build its graph fails its run at once
+                            raise RuntimeError("the first scan carries no node placement (a world of another version?)")
                         lat = Lattice.placed(m.map_shape, m.cell_size, m.spacing_m, m.node_cells)
                         agent = RobotAgent(robot, n, lat, planner, LatticeSpec(m.spacing_m, m.utility_radius_m),
                                            seed=seeds_for(cfg.seed, n).robot(robot))
