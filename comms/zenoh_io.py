@@ -58,13 +58,18 @@ def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
     return False
 
 
+def _split_endpoint(endpoint: str) -> tuple[str, str, str]:
+    """``PROTO/HOST:PORT[#config]`` -> (proto, host, port); host without IPv6 brackets."""
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("#", 1)[0].rpartition(":")
+    return proto, host.strip("[]"), port
+
+
 def endpoint_clash(endpoint: str) -> str | None:
     """Why a listen endpoint (``tcp/HOST:PORT``, ``tls/...``, ``udp/...``) cannot be listened on now,
     or None: checked before the router starts, since a router whose port is taken starts, says
     nothing and listens nowhere."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.split("#", 1)[0].rpartition(":")  # an endpoint may carry #config
-    host = host.strip("[]")
+    proto, host, port = _split_endpoint(endpoint)
     if proto not in ("tcp", "tls", "udp", "quic") or not port.isdigit() or not host:
         return f"{endpoint}: not a PROTOCOL/HOST:PORT endpoint (e.g. tcp/127.0.0.1:7447)"
     if proto in ("tcp", "tls") and int(port) != 0:
@@ -112,12 +117,11 @@ AUTH_GRACE_S = 3.0  # a router that accepts TCP but refuses the session is up: n
 
 def _tcp_accepts(endpoint: str) -> bool | None:
     """Does something accept TCP at a tcp/tls endpoint? None for other protocols."""
-    proto, _, addr = endpoint.partition("/")
-    host, _, port = addr.rpartition(":")
+    proto, host, port = _split_endpoint(endpoint)
     if proto not in ("tcp", "tls") or not port.isdigit():
         return None
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=1.0):
+        with socket.create_connection((host, int(port)), timeout=1.0):
             return True
     except OSError:
         return False

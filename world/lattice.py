@@ -160,8 +160,11 @@ class Lattice:
         second_rows = np.concatenate([stencil, own[:, None], second], 1)
         return _frozen(np.concatenate([first_rows, second_rows], 0).astype(np.int32))
 
-    def square_of(self, node: int) -> int:
-        return int(node) % self.n_squares
+    def square_at(self, cell: tuple[int, int]) -> int:
+        """The lattice square holding a cell (square b covers rows s*i .. s*i + s - 1; the last row and
+        column of squares also take the map's remaining cells)."""
+        s = self.spacing_cells
+        return min(int(cell[0]) // s, self.n_rows - 1) * self.n_cols + min(int(cell[1]) // s, self.n_cols - 1)
 
     def nearest_node(self, cell: tuple[int, int]) -> int:
         s, o = self.spacing_cells, self.offset_cells

@@ -235,7 +235,7 @@ def place_nodes(occupied: np.ndarray, start_cell: tuple[int, int], lattice: Latt
     if not free[sr, sc]:
         raise ValueError(f"start cell {start_cell} is not free")
     s = base.spacing_cells
-    start = min(sr // s, base.n_rows - 1) * base.n_cols + min(sc // s, base.n_cols - 1)
+    start = base.square_at((sr, sc))
     lr, lc = (int(v) for v in cells[start])
     if not (free[lr, lc] and segment_free(grid, lr, lc, sr, sc)):
         cells[start] = (sr, sc)  # the start square's node stands where the team starts

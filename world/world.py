@@ -100,6 +100,7 @@ class World:
         self.step_count = 0
         self.clock_s = 0.0
         self.idle_steps = 0  # consecutive steps in which every live robot chose to stay and nothing new was seen
+        self._idle_pending = False  # this step's robots all chose to stay (``move``), settled by ``note_sensed``
 
     def start_nodes(self, seed: int) -> list[int]:
         """Distinct free lattice nodes nearest the start region, connected on the true map.
@@ -113,9 +114,7 @@ class World:
         if not free.any():
             raise MapError(f"{self.gmap.name}: no free waypoint on the map")
         # the start square's node: ``place_nodes`` joined the graph from it, and it sees the start cell
-        s, lat = self.lattice.spacing_cells, self.lattice
-        r, c = self.gmap.start_free_cell()
-        square = min(r // s, lat.n_rows - 1) * lat.n_cols + min(c // s, lat.n_cols - 1)
+        square = self.lattice.square_at(self.gmap.start_free_cell())
         seed_node = square if free[square] else int(np.argmin(np.where(free, d, np.inf)))
         ok = free & self.truth.component(seed_node)
         order = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
@@ -158,7 +157,7 @@ class World:
         if self._explorable is None:
             t = self.truth
             reach = np.zeros(self.lattice.n_nodes, bool)
-            for n in self.trajectories_start:
+            for n in {traj[0] for traj in self.trajectories}:  # the start nodes (one component)
                 reach |= t.component(n)
             offsets, lengths = ray_table(float(self.sensor.range_cells))
             h, w = self.gmap.shape
@@ -177,10 +176,6 @@ class World:
     def explorable_count(self) -> int:
         self.explorable  # noqa: B018  (computes it once)
         return self._explorable_count
-
-    @property
-    def trajectories_start(self) -> list[int]:
-        return [t[0] for t in self.trajectories]
 
     @property
     def explored_rate(self) -> float:
@@ -276,7 +271,7 @@ class World:
         """After a step's scans: count the step as idle when every live robot chose to stay, the
         scans added nothing and no message is still on its way (a map in a queue may yet show a
         robot somewhere to go); such a team is done: nothing it can still reach is left to see."""
-        idle = getattr(self, "_idle_pending", False) and new_cells == 0 and in_flight == 0
+        idle = self._idle_pending and new_cells == 0 and in_flight == 0
         self.idle_steps = self.idle_steps + 1 if idle else 0
         self._idle_pending = False
 
