@@ -73,7 +73,7 @@ class Episode:
         groups: dict = {}
         for i in alive:
             p = self.robots[i].planner
-            if getattr(p, "prepare_team", None) is not None:
+            if p.batches_team:
                 groups.setdefault(type(p), []).append(i)
         for cls, idx in groups.items():
             cls.prepare_team([self.robots[i].planner for i in idx], [self.robots[i].observe() for i in idx])
@@ -108,4 +108,4 @@ class Episode:
 
     def summary(self) -> dict:
         return summarize(self.core, [r.mean_planning_time_s() for r in self.robots],
-                         [r.planner_events() for r in self.robots], planner=getattr(self.robots[0].planner, "name", "?"))
+                         [r.planner_events() for r in self.robots], planner=self.robots[0].planner.name)

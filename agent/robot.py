@@ -162,9 +162,7 @@ class RobotAgent:
         sees the step's observation, so what it sends next (the learned planner's last state vector)
         is what it would send had it decided."""
         self.decided_obs = self.observe()
-        note = getattr(self.planner, "note_observation", None)
-        if note is not None:
-            note(self.decided_obs)
+        self.planner.note_observation(self.decided_obs)
         return int(target)
 
     def mean_planning_time_s(self) -> float:
@@ -172,8 +170,7 @@ class RobotAgent:
 
     def planner_events(self) -> dict[str, int]:
         """The planner's event counts so far (``Planner.events``; none for planners without)."""
-        events = getattr(self.planner, "events", None)
-        out = dict(events()) if events is not None else {}
+        out = dict(self.planner.events())
         if self.stops:
             out["stopped_nothing_left"] = self.stops
         return out

@@ -32,7 +32,7 @@ def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
         frame["edges"] = (rows[keep], dst[keep])
     if agent.presumes_team_sight:  # every step: hearing team mates grows it without a scan
         frame["frontier_presumed_seen"] = agent.graph.frontier & agent.graph.team_seen
-    goal = getattr(agent.planner, "goal", None)
+    goal = agent.planner.goal
     if isinstance(goal, (int, np.integer)):  # planners that keep a goal (a lattice node id, -1 for none)
         frame["goal_px"] = agent.node_xy[goal] / cs if 0 <= goal < len(agent.node_xy) else None
     return frame

@@ -24,11 +24,12 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from comms.schema import MessageError, RobotMessage, decode_message
+from comms.spec import SpecError, check_fields, opt
 
 DROP_CAUSES = ("size", "malformed", "range", "burst", "loss", "queue", "receiver_lost")
 
 
-class ChannelConfigError(ValueError):
+class ChannelConfigError(SpecError):
     """A link setting that cannot be used (the message says which and what is allowed)."""
 
 
@@ -40,8 +41,8 @@ def parse_rate(text: str | float | int | None) -> float | None:
     if text is None:
         return None
     if isinstance(text, (int, float)):
-        if text <= 0:
-            raise ChannelConfigError(f"bandwidth must be positive, got {text}")
+        if not (text > 0 and math.isfinite(text)):
+            raise ChannelConfigError(f"--bandwidth must be positive, finite bits/s, got {text}")
         return float(text)
     t = text.strip()
     if t.lower() in ("", "none", "inf", "unlimited"):
@@ -54,48 +55,73 @@ def parse_rate(text: str | float | int | None) -> float | None:
     if unit in ("Bps", "B/s"):
         value *= 8
     if value <= 0:
-        raise ChannelConfigError(f"bandwidth must be positive, got {text!r}")
+        raise ChannelConfigError(f"--bandwidth must be positive, got {text!r}")
     return value
+
+
+def parse_gilbert(text) -> tuple[float, float] | None:
+    """'P_GB,P_BG' -> (p good->bad, p bad->good); 'none'/'off'/None -> no burst loss."""
+    if text is None or (isinstance(text, (tuple, list)) and not text):
+        return None
+    if isinstance(text, (tuple, list)):
+        return tuple(float(v) for v in text)
+    if str(text).strip().lower() in ("", "none", "off"):
+        return None
+    try:
+        a, b = (float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ChannelConfigError(f"--gilbert takes two probabilities 'P_GB,P_BG', got {text!r}") from None
+    return a, b
+
+
+def _ms(ms):
+    return None if ms is None else float(ms) / 1e3
+
+
+def _to_ms(s):
+    return s * 1e3
+
+
+def _rate_text(bps):
+    return f"{bps:g}bps"
 
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """Per-link radio settings; every time is simulated seconds, every size bytes."""
+    """Per-link radio settings; every time is simulated seconds, every size bytes. Each field
+    declares its flag (``comms.spec.opt``): adding a link setting here adds it to every episode
+    command, to scenario files and to the finiteness checks."""
 
-    bandwidth_bps: float | None = None  # None = unlimited
-    burst_bytes: int = 0
-    latency_s: float = 0.0
-    jitter_s: float = 0.0
-    loss: float = 0.0
-    gilbert: tuple[float, float] | None = None  # (p good->bad, p bad->good) per message
-    range_m: float | None = None
-    max_message_bytes: int | None = None
-    queue: int | None = None  # max messages in flight per directed link
+    bandwidth_bps: float | None = opt(None, flag="--bandwidth", unit="bit/s", cli_type=str, parse=parse_rate,
+                                      show=_rate_text, lo=0, lo_open=True,
+                                      help="Link rate in bits/s per sender, e.g. 9.6kbps, 100kbps, 2Mbps (default unlimited).")
+    burst_bytes: int = opt(0, flag="--burst", unit="B", lo=0,
+                           help="Token-bucket allowance in bytes sent at once before the rate applies.")
+    latency_s: float = opt(0.0, flag="--latency", unit="ms", parse=_ms, show=_to_ms, lo=0,
+                           help="One-way link latency in milliseconds (simulated time).")
+    jitter_s: float = opt(0.0, flag="--jitter", unit="ms", parse=_ms, show=_to_ms, lo=0,
+                          help="Uniform latency jitter +/- in milliseconds.")
+    loss: float = opt(0.0, flag="--loss", lo=0, hi=1, help="Independent loss probability per message and link, in [0, 1].")
+    gilbert: tuple[float, float] | None = opt(None, flag="--gilbert", cli_type=str, parse=parse_gilbert,
+                                              show=lambda g: ",".join(f"{p:g}" for p in g), lo=0, hi=1,
+                                              help="Bursty loss: 'P_GB,P_BG', Gilbert-Elliott good->bad and bad->good "
+                                                   "probabilities per message.")
+    range_m: float | None = opt(None, flag="--range", unit="m", lo=0, lo_open=True,
+                                help="Communication range in metres (no link beyond it; default unlimited).")
+    max_message_bytes: int | None = opt(None, flag="--max-message-bytes", unit="B", lo=1,
+                                        help="Size cap per message in bytes; larger ones are dropped and counted (default: none).")
+    queue: int | None = opt(None, flag="--queue", lo=1,
+                            help="Messages in flight per directed link before tail drop (default unbounded).")
+
+    def __post_init__(self) -> None:
+        if self.gilbert is not None:
+            object.__setattr__(self, "gilbert", tuple(self.gilbert))
+            if len(self.gilbert) != 2:
+                raise ChannelConfigError(f"--gilbert needs two probabilities P_GB,P_BG in [0, 1], got {self.gilbert}")
+        check_fields(self, ChannelConfigError)
 
     def validate(self) -> "LinkConfig":
-        import math
-
-        for name, v in (("bandwidth", self.bandwidth_bps), ("burst", self.burst_bytes), ("latency", self.latency_s),
-                        ("jitter", self.jitter_s), ("loss", self.loss), ("range", self.range_m)):
-            if v is not None and not math.isfinite(v):
-                raise ChannelConfigError(f"{name} must be a finite number, got {v}")  # nan passes every comparison
-        if self.bandwidth_bps is not None and not self.bandwidth_bps > 0:
-            raise ChannelConfigError(f"bandwidth must be positive bits/s, got {self.bandwidth_bps}")
-        if self.burst_bytes < 0:
-            raise ChannelConfigError(f"burst must be >= 0 bytes, got {self.burst_bytes}")
-        if self.latency_s < 0 or self.jitter_s < 0:
-            raise ChannelConfigError("latency and jitter must be >= 0 ms")
-        if not 0.0 <= self.loss <= 1.0:
-            raise ChannelConfigError(f"loss must be a probability in [0, 1], got {self.loss}")
-        if self.gilbert is not None:
-            if len(self.gilbert) != 2 or not all(0.0 <= p <= 1.0 for p in self.gilbert):
-                raise ChannelConfigError(f"gilbert needs two probabilities P_GB,P_BG in [0, 1], got {self.gilbert}")
-        if self.range_m is not None and not self.range_m > 0:
-            raise ChannelConfigError(f"range must be positive metres, got {self.range_m}")
-        if self.max_message_bytes is not None and self.max_message_bytes < 1:
-            raise ChannelConfigError(f"max message size must be >= 1 byte, got {self.max_message_bytes}")
-        if self.queue is not None and self.queue < 1:
-            raise ChannelConfigError(f"queue must hold >= 1 message, got {self.queue}")
+        """Checked on construction (``__post_init__``); kept so callers can chain it."""
         return self
 
     def describe(self) -> dict:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from agent.planners import LEARNED
+from agent.planners import LEARNED, PLANNERS
 from comms.link import LinkConfig
 
 # DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
@@ -37,6 +37,11 @@ PAPER = {
     ("learned", 4): {"D": (205.7, 64.6), "UV": 5.7, "DV": 17.2},
     ("learned", 8): {"D": (168.9, 84.5), "UV": 4.5, "DV": 32.0},
 }
+def format_of(planner: str, message_format: str) -> str:
+    """The message format a planner of a bench runs with: the bench's where the planner takes it."""
+    return message_format if message_format in PLANNERS[planner].message_formats else "f32"
+
+
 PAPER_NAMES = {"mtsp": "mtsp_based", "learned-global": "global_map", "learned": "ours"}
 CSV_FIELDS = ["map", "planner", "robots", "seed", "success", "done_reason", "explored_rate", "free_area_m2",
               "explorable_area_m2", "explored_area_m2", "steps", "D_m", "worst_robot",
@@ -89,7 +94,7 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
             "message_ablation": spec.message_ablation if planner in LEARNED else None,
-            "message_format": spec.message_format if planner == "learned" else "f32"}
+            "message_format": format_of(planner, spec.message_format)}
 
 
 def _map_digest(map_name: str) -> str | None:
@@ -177,7 +182,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
 
     t0 = time.perf_counter()
     ablation = spec.message_ablation if planner in LEARNED else None
-    fmt = spec.message_format if planner == "learned" else "f32"
+    fmt = format_of(planner, spec.message_format)
     ep = Episode(gmap, lambda i: make_planner(planner, spec.checkpoint, ablation, fmt), cfg, on_step=count_compressed)
     shares_map = ep.robots[0].planner.shares_map
     s = ep.run()
@@ -345,7 +350,7 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         T = np.mean([r["T_ms"] for r in rs])
         succ = np.mean([r["success"] for r in rs]) * 100
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED else p
-        name += f" [{spec.message_format}]" if spec.message_format != "f32" and p == "learned" else ""
+        name += f" [{spec.message_format}]" if format_of(p, spec.message_format) != "f32" else ""
         half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
         dor = [r["D_oracle_m"] for r in rs if r.get("D_oracle_m") is not None]
         ratio = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]

@@ -1,5 +1,7 @@
-"""The run's settings: one frozen tree, built once from the flags and the ``--scenario`` file,
-validated once (one-line errors), and handed whole to every process of a run.
+"""The run's settings: one frozen tree, each field declared once with its flag (``comms.spec.opt``),
+validated on construction (one-line errors, the same for a Python caller as for the CLI), and
+handed whole to every process of a run. The episode commands' options are derived from it
+(``launch.spec.takes``).
 
 Precedence: a flag given on the command line wins over the scenario file, which wins over the
 flag's default. "Given on the command line" comes from the CLI framework's parameter source
@@ -10,26 +12,72 @@ behave alike. Scenario values are converted by the same parameter types as the f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import typer
 
-from comms.link import ChannelConfigError, LinkConfig, parse_rate
+from agent.planners import LEARNED, MESSAGE_ABLATIONS, MESSAGE_FORMATS, PLANNERS, planner_help, planner_names
+from comms.link import LinkConfig
+from comms.spec import SpecError, check_fields, opt
 from world.maps import GridMap, generate_dungeon, load_map, start_region
 from world.world import WorldConfig
 
 
-class UsageError(ValueError):
+class UsageError(SpecError):
     """A bad command-line value; printed as one line, exit code 2."""
+
+
+def parse_start(text) -> tuple[float, float] | None:
+    """--start X,Y (metres, finite) -> (x, y); None when not given."""
+    if text is None:
+        return None
+    if isinstance(text, (tuple, list)):
+        parts = list(text)
+    else:
+        parts = str(text).split(",")
+    try:
+        x, y = (float(v) for v in parts)
+    except ValueError:
+        raise UsageError(f"--start must be X,Y in metres, e.g. 3.5,-2; got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise UsageError(f"--start must be finite metres, got {text!r}")
+    return x, y
+
+
+def _path(v) -> Path | None:
+    return None if v is None else Path(v)
+
+
+def _text(v) -> str | None:
+    return None if v is None else str(v)
 
 
 @dataclass(frozen=True)
 class MapSettings:
-    file: Path | None = None
-    generate: int | None = None
-    cell_size: float | None = None
-    start: tuple[float, float] | None = None  # map frame, metres: where the team starts (None: the map's own start)
+    file: Path | None = opt(None, flag="--map", parse=_path,
+                            help="Map file: a ROS map_server YAML (PGM/PNG image; resampled to 0.4 m cells, unknown space "
+                                 "neither explored nor seen through), the paper's PNG (127/195/208, 0.4 m cells after 2x2 "
+                                 "min-pool), or a plain occupancy PNG/NPY with --cell-size.")
+    generate: int | None = opt(None, flag="--generate",
+                               help="Generate a 100 m x 100 m dungeon map from this seed instead of --map.")
+    cell_size: float | None = opt(None, flag="--cell-size", unit="m", lo=0, lo_open=True,
+                                  help="Metres per cell: of a plain occupancy map (required there), or the planning cells "
+                                       "a map_server YAML is resampled to (default 0.4; not for the paper's PNG).")
+    start: tuple[float, float] | None = opt(None, flag="--start", unit="m", cli_type=str, parse=parse_start,
+                                            show=lambda xy: f"{xy[0]:g},{xy[1]:g}",
+                                            help="X,Y in metres in the map's frame (ROS: x right, y up from the YAML's "
+                                                 "origin; the lower-left corner of other maps): the team starts in a 5 m "
+                                                 "square around it, instead of the map's start region (a YAML's "
+                                                 "bwexplore_start, else its most open point).")
+
+    def __post_init__(self) -> None:
+        if self.file is not None and self.generate is not None:
+            raise UsageError("give either --map or --generate, not both")
+        if self.start is not None:
+            object.__setattr__(self, "start", parse_start(self.start))
+        check_fields(self, UsageError)
 
     @property
     def name(self) -> str:
@@ -44,17 +92,39 @@ class MapSettings:
 
 @dataclass(frozen=True)
 class TeamSettings:
-    robots: int = 4
-    planner: str = "learned"
-    checkpoint: str | None = None  # policy of the learned planners (None = shipped)
-    message_ablation: str | None = None  # learned planners: 'zero' or 'shuffle' the received vectors
-    message_format: str = "f32"  # learned planner: f32, or quantised f16 / q8 / q4 (compact wire format)
+    robots: int = opt(4, flag="--robots", short="-n", lo=1, help="Number of robots N (>= 1).")
+    planner: str = opt("learned", flag="--planner", choices=tuple(planner_names()),
+                       help=f"Planner for every robot: {planner_help()}. The same default for sim, run and robot, "
+                            "so sim and run give the same run for the same seed.")
+    checkpoint: str | None = opt(None, flag="--checkpoint", cli_type=Path, parse=_text,
+                                 help="Policy checkpoint for the learned planners (default: the shipped "
+                                      "agent/checkpoints/learned.pt).")
+    message_ablation: str | None = opt(None, flag="--message-ablation", choices=MESSAGE_ABLATIONS,
+                                       help="Learned planners only: 'zero' hears every team mate's 64-float vector as "
+                                            "zeros, 'shuffle' as another sender's (positions are kept): the test of "
+                                            "whether the messages carry what the policy uses.")
+    message_format: str = opt("f32", flag="--message-format", choices=MESSAGE_FORMATS,
+                              help="Learned planner: how its 64-float vector travels: f32 (297 B message), f16 (139 B), "
+                                   "q8 (77 B: int8 + scale) or q4 (45 B: 4-bit + scale, one 51-byte LoRa frame); "
+                                   "quantised formats use a compact header.")
+
+    def __post_init__(self) -> None:
+        check_fields(self, UsageError)
+        if self.message_ablation is not None and self.planner not in LEARNED:
+            raise UsageError(f"--message-ablation applies to the learned planners, not {self.planner!r}")
+        if self.message_format not in PLANNERS[self.planner].message_formats:
+            raise UsageError(f"--message-format {self.message_format} applies to the learned planner, not {self.planner!r}")
 
 
 @dataclass(frozen=True)
 class RecordSettings:
-    record: Path | None = None  # .rrd file
-    viewer: str | None = None  # 'spawn', or a Rerun gRPC url
+    record: Path | None = opt(None, flag="--record", parse=_path, scenario=False,
+                              help="Write a Rerun recording (.rrd) of the run here.")
+    viewer: str | None = opt(None, flag="--viewer", scenario=False,
+                             help="Watch the run in Rerun: 'web' or 'web:PORT' (sim, run) hosts the web viewer here and "
+                                  "prints the address to open (PORT default 9090, its gRPC proxy on PORT+1; loopback "
+                                  "unless --viewer-host); 'spawn' starts a native viewer; or give a viewer's gRPC url "
+                                  "(e.g. rerun+http://HOST:9876/proxy).")
 
 
 @dataclass(frozen=True)
@@ -63,10 +133,16 @@ class RunSettings:
     team: TeamSettings = field(default_factory=TeamSettings)
     world: WorldConfig = field(default_factory=WorldConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
-    seed: int = 0
-    deadline_s: float = 10.0  # distributed runs: wall seconds per phase before a robot holds
-    lease_s: float | None = None  # distributed runs: silence after which a robot counts as lost (Zenoh lease)
+    seed: int = opt(0, flag="--seed", help="Episode seed: start nodes, channel randomness, stochastic planners.")
+    deadline_s: float = opt(10.0, flag="--deadline", unit="s", lo=0, lo_open=True,
+                            help="Wall-clock seconds a robot has per phase of a step before it holds (> 0).")
+    lease_s: float | None = opt(None, flag="--lease", unit="s", lo=0, lo_open=True,
+                                help="Seconds of silence after which a robot counts as lost (Zenoh's liveliness lease; "
+                                     "default 10). A robot heard again rejoins where it stood, and the outage is counted.")
     recording: RecordSettings = field(default_factory=RecordSettings)
+
+    def __post_init__(self) -> None:
+        check_fields(self, UsageError)
 
     def describe(self) -> dict:
         """Flat, JSON-friendly view (recordings' settings document, run headers)."""
@@ -77,11 +153,15 @@ class RunSettings:
 
 # ---------------------------------------------------------------- scenario files
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
-# TOML keys (the flags' names without dashes) -> command parameter names
-SCENARIO_KEYS = {"bandwidth": "bandwidth", "burst": "burst", "latency": "latency", "jitter": "jitter", "loss": "loss",
-                 "gilbert": "gilbert", "range": "range_m", "max-message-bytes": "max_message_bytes", "queue": "queue",
-                 "robots": "robots", "planner": "planner", "threshold": "threshold", "max-steps": "max_steps",
-                 "seed": "seed", "generate": "generate", "map": "map_file", "deadline": "deadline", "start": "start"}
+
+def _scenario_keys() -> dict[str, str]:
+    from launch.spec import scenario_keys
+
+    return scenario_keys(RunSettings)
+
+
+# TOML keys (the flags' names without dashes) -> command parameter names, from the declarations
+SCENARIO_KEYS = _scenario_keys()
 
 
 def scenario_path(name: str) -> Path:
@@ -143,68 +223,15 @@ def apply_scenario(params: dict, ctx: typer.Context) -> dict:
 
 
 # ---------------------------------------------------------------- flags -> settings
-def parse_gilbert(text: str | None) -> tuple[float, float] | None:
-    if text is None or str(text).strip().lower() in ("", "none", "off"):
-        return None
-    try:
-        a, b = (float(v) for v in str(text).split(","))
-    except ValueError:
-        raise UsageError(f"--gilbert takes two probabilities 'P_GB,P_BG', got {text!r}") from None
-    return a, b
+def settings_from(p: dict) -> RunSettings:
+    """The settings tree from flag values keyed by parameter name (missing ones keep their defaults)."""
+    from launch.spec import build
+
+    return build(RunSettings, p)
 
 
 def link_from(p: dict) -> LinkConfig:
-    """The link settings of a command's parameters (every episode command takes the same link flags)."""
-    try:
-        return LinkConfig(
-            bandwidth_bps=parse_rate(p.get("bandwidth")), burst_bytes=p.get("burst", 0),
-            latency_s=p.get("latency", 0.0) / 1e3, jitter_s=p.get("jitter", 0.0) / 1e3, loss=p.get("loss", 0.0),
-            gilbert=parse_gilbert(p.get("gilbert")), range_m=p.get("range_m"),
-            max_message_bytes=p.get("max_message_bytes"), queue=p.get("queue"),
-        ).validate()
-    except ChannelConfigError as exc:
-        raise UsageError(str(exc)) from None
+    """The link settings of flag values keyed by parameter name."""
+    from launch.spec import build
 
-
-def check_episode(robots: int, threshold: float, max_steps: int) -> None:
-    if robots < 1:
-        raise UsageError(f"--robots must be >= 1, got {robots}")
-    if not 0.0 < threshold <= 1.0:
-        raise UsageError(f"--threshold must be in (0, 1], got {threshold}")
-    if max_steps < 1:
-        raise UsageError(f"--max-steps must be >= 1, got {max_steps}")
-
-
-def _start(text) -> tuple[float, float] | None:
-    from launch.options import parse_start
-
-    return parse_start(text)
-
-
-def settings_from(p: dict) -> RunSettings:
-    """One validated settings tree from a command's (scenario-applied) parameters."""
-    robots = p.get("robots", 4)
-    threshold, max_steps = p.get("threshold", 0.95), p.get("max_steps", 128)
-    check_episode(robots, threshold, max_steps)
-    if p.get("map_file") is not None and p.get("generate") is not None:
-        raise UsageError("give either --map or --generate, not both")
-    deadline = p.get("deadline", 10.0)
-    if not (deadline > 0 and deadline != float("inf")):
-        raise UsageError(f"--deadline must be > 0 seconds, got {deadline}")
-    lease = p.get("lease")
-    if lease is not None and not (lease > 0 and lease != float("inf")):
-        raise UsageError(f"--lease must be > 0 seconds, got {lease}")
-    ck = p.get("checkpoint")
-    ablation = p.get("message_ablation")
-    fmt = p.get("message_format") or "f32"  # (values and combinations: agent.planners.check_options)
-    return RunSettings(
-        map=MapSettings(Path(p["map_file"]) if p.get("map_file") else None, p.get("generate"), p.get("cell_size"),
-                        _start(p.get("start"))),
-        team=TeamSettings(robots, p.get("planner", "learned"), str(ck) if ck else None, ablation, fmt),
-        world=WorldConfig(threshold=threshold, max_steps=max_steps),
-        link=link_from(p),
-        seed=p.get("seed", 0),
-        deadline_s=deadline,
-        lease_s=lease,
-        recording=RecordSettings(p.get("record"), p.get("viewer")),
-    )
+    return build(LinkConfig, p)

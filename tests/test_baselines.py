@@ -126,5 +126,7 @@ def test_a_planner_whose_logic_changed_is_benchmarked_again(monkeypatch):
     learned = episode_settings(spec, 0, "generated:1", "learned", 4, "abc")
     mtsp = episode_settings(spec, 0, "generated:1", "mtsp", 4, None)
     assert learned["planner_version"] == planners.planner_version("learned") >= 2 and "planner_version" not in mtsp
-    monkeypatch.setitem(planners.PLANNER_VERSIONS, "learned", 99)
+    import dataclasses
+
+    monkeypatch.setitem(planners.PLANNERS, "learned", dataclasses.replace(planners.PLANNERS["learned"], version=99))
     assert episode_key(episode_settings(spec, 0, "generated:1", "learned", 4, "abc")) != episode_key(learned)

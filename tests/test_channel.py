@@ -88,7 +88,7 @@ def test_scenarios_load_and_flags_override(tmp_path):
     assert {"acoustic-modem", "subt-radio", "wifi"} <= set(names)
     for n, note, settings in list_scenarios():
         assert "Source" in note and settings
-    assert load_scenario("subt-radio")["range_m"] == 40.0
+    assert load_scenario("subt-radio")["range"] == 40.0
     out = tmp_path / "s.json"
     r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--max-steps", "5", "--scenario",
                         "subt-radio", "--loss", "0.5", "--summary-json", str(out)], capture_output=True, text=True, timeout=120)

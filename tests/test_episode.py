@@ -68,16 +68,21 @@ def test_sim_cli_writes_summary(tmp_path):
 
 @pytest.mark.parametrize("args,needle", [
     (["--robots", "0"], "--robots"), (["--threshold", "1.5"], "--threshold"), (["--loss", "-0.1"], "loss"),
-    (["--planner", "nope"], "unknown planner"), (["--map", "/no/such.png"], "not found"),
+    (["--planner", "nope"], "--planner must be one of"), (["--map", "/no/such.png"], "not found"),
     (["--gilbert", "0.1"], "gilbert"),
     (["--record", "/no/such/dir/x.rrd"], "does not exist"), (["--image", "/no/such/dir/x.png"], "does not exist"),
     (["--planner", "greedy", "--message-ablation", "zero"], "learned planners"),
-    (["--message-ablation", "half"], "zero or shuffle"),
+    (["--message-ablation", "half"], "--message-ablation must be one of zero, shuffle"),
 ])
 def test_sim_cli_bad_values_one_line(args, needle):
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", *args], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2
-    assert needle in r.stderr and "Traceback" not in r.stderr
+    """In process (the CLI the settings build): exit 2, one line, nothing run."""
+    from typer.testing import CliRunner
+
+    from launch.cli import app
+
+    r = CliRunner().invoke(app, ["sim", *args])
+    assert r.exit_code == 2, r.output
+    assert needle in r.output and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1, r.output
 
 
 def test_parallel_env_seed():

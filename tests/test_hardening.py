@@ -98,22 +98,3 @@ def test_ctrl_c_during_start_up_is_one_line_not_a_traceback():
     assert err.strip().splitlines()[-1].startswith("interrupted")
 
 
-@pytest.mark.parametrize("field,value", [("latency_s", float("nan")), ("latency_s", float("inf")), ("jitter_s", float("nan")),
-                                         ("loss", float("nan")), ("range_m", float("nan")), ("bandwidth_bps", float("inf")),
-                                         ("burst_bytes", float("nan"))])
-def test_link_settings_refuse_nan_and_inf(field, value):
-    """nan passes every comparison, so it used to be accepted (and inf wrote Infinity into summary JSON)."""
-    from comms.link import ChannelConfigError, LinkConfig
-
-    with pytest.raises(ChannelConfigError, match="finite"):
-        LinkConfig(**{field: value}).validate()
-
-
-@pytest.mark.parametrize("args", [["--latency", "nan"], ["--jitter", "inf"], ["--deadline", "nan"], ["--deadline", "inf"],
-                                  ["--lease", "nan"], ["--threshold", "nan"]])
-def test_episode_flags_refuse_nan_and_inf(args):
-    from launch.settings import UsageError, settings_from
-
-    key = args[0].lstrip("-")
-    with pytest.raises(UsageError):
-        settings_from({key: float(args[1])})

@@ -74,12 +74,19 @@ def test_router_client_delivery_and_liveliness():
 @pytest.mark.parametrize("planner,steps", [("greedy", 40), ("frontier", 40), ("mtsp", 12), ("learned", 40)])
 def test_distributed_equals_in_process(tmp_path, planner, steps):
     out = tmp_path / "d.json"
-    r = bw("run", "--robots", "3", "--planner", planner, "--generate", "4", "--seed", "2", "--max-steps", str(steps),
-           "--loss", "0.1", "--latency", "50", "--summary-json", str(out))
+    chosen = [] if planner == "learned" else ["--planner", planner]  # learned: run's and sim's default, as typed
+    args = ["--robots", "3", *chosen, "--generate", "4", "--seed", "2", "--max-steps", str(steps), "--loss", "0.1",
+            "--latency", "50"]
+    r = bw("run", *args, "--summary-json", str(out))
     assert r.returncode == 0, r.stderr + r.stdout
     d = json.loads(out.read_text())
-    cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=steps), link=LinkConfig(loss=0.1, latency_s=0.05))
-    s = Episode(generate_dungeon(4), lambda i: make_planner(planner), cfg).run()
+    if planner == "learned":  # the commands as a newcomer types them: sim and run give the same run
+        r = bw("sim", *args, "--summary-json", str(tmp_path / "s.json"), "--quiet")
+        assert r.returncode == 0, r.stderr + r.stdout
+        s = json.loads((tmp_path / "s.json").read_text())
+    else:
+        cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=steps), link=LinkConfig(loss=0.1, latency_s=0.05))
+        s = Episode(generate_dungeon(4), lambda i: make_planner(planner), cfg).run()
     assert d["trajectories"] == s["trajectories"]
     assert d["upload_bytes"] == s["upload_bytes"] and d["download_bytes"] == s["download_bytes"]
     assert d["messages"] == s["messages"] and d["messages_per_robot"] == s["messages_per_robot"]
@@ -153,7 +160,7 @@ def test_stalled_robot_holds_then_resumes(tmp_path):
 
 
 def test_a_fault_that_cannot_fire_is_refused_before_the_run():
-    from launch.cli import _faults
+    from launch.cmd_episode import _faults
     from launch.settings import UsageError
 
     with pytest.raises(UsageError, match="can never fire"):

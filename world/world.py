@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from comms.spec import check_fields, opt
 from world.geometry import ray_table, segment_free, visible_cells_from
 from world.lattice import Lattice, LatticeSpec, node_free_mask
 from world.maps import GridMap, MapError
@@ -31,8 +32,12 @@ class WorldConfig:
     node_spacing_m: float = 4.0
     utility_radius_m: float = 16.0  # 0.8 x sensor range
     speed_mps: float = 1.0  # travel speed for the simulated clock
-    threshold: float = 0.95
-    max_steps: int = 128
+    threshold: float = opt(0.95, flag="--threshold", lo=0, lo_open=True, hi=1,
+                           help="Explored rate theta in (0, 1] (of the explorable area) at which the episode succeeds.")
+    max_steps: int = opt(128, flag="--max-steps", lo=1, help="Decision steps before the episode is cut off (>= 1).")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
     @property
     def lattice_spec(self) -> LatticeSpec:

@@ -1,7 +1,9 @@
-"""Planner registry: names usable on the command line map to factories."""
+"""Planner registry: each planner declared once (``PLANNERS``), with everything the CLI, the
+benchmarks and the launcher need to know about it."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -46,28 +48,94 @@ def _learned_global(**kw: object) -> Planner:
     return LearnedPlanner(share_map=True, **kw)
 
 
-REGISTRY: dict[str, Callable[..., Planner]] = {"greedy": _greedy, "frontier": _frontier, "mtsp": _mtsp,
-                                               "mtsp-delta": _mtsp_delta, "learned": _learned,
-                                               "learned-global": _learned_global}
+def _no_payload(shape, fmt, belief, known):
+    from comms.schema import Payload
+
+    return Payload()
 
 
-# The version of each planner's decision logic: a change that alters its decisions on the same
-# inputs bumps it, so benchmark records made before are not reused (launch.bench keys episodes by
-# it). Version 1 is implicit (not written into a record's settings).
-# learned 2: a two-node cycle is broken towards the nearest utility (LearnedPlanner._break_cycle);
-# 3: a longer loop without a new cell is left for the nearest utility (LearnedPlanner._unstall).
-# learned 4, greedy and frontier 2 (the planners that do not share maps): their utilities leave out
-# frontiers presumably seen by team mates (agent.robot, InformativeGraph.presume_seen); learned 5,
-# greedy and frontier 3: from every position in the inbox, not only each sender's newest.
-PLANNER_VERSIONS: dict[str, int] = {"learned": 5, "learned-global": 3, "greedy": 3, "frontier": 3}
+def _vector(shape, fmt, belief, known):
+    import numpy as np
+
+    from comms.schema import Payload
+
+    return Payload.vector(np.zeros(64), fmt)
+
+
+def _map_and_vector(shape, fmt, belief, known):
+    import numpy as np
+
+    from comms.schema import Payload
+
+    return Payload.map_and_vector(belief, np.zeros(64))
+
+
+def _map(shape, fmt, belief, known):
+    from comms.schema import Payload
+
+    return Payload.map(belief)
+
+
+def _goal(shape, fmt, belief, known):
+    from comms.schema import Payload
+
+    return Payload.goal(0)
+
+
+def _key_frame(shape, fmt, belief, known):
+    from comms.schema import Payload
+
+    # its largest messages are key frames of a well-explored belief: with the true map given,
+    # the key frame of that map fully known (not of an empty map)
+    return Payload.map_delta(known)
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    """Everything the rest of the system needs to know about a planner, declared once: adding a
+    planner is one entry in ``PLANNERS`` (and its module)."""
+
+    name: str
+    factory: Callable[..., Planner]
+    summary: str  # one phrase for --help
+    version: int = 1  # of its decision logic: bumped when decisions change (bench records keyed by it)
+    learned: bool = False  # runs a policy checkpoint (takes --checkpoint and --message-ablation)
+    message_formats: tuple[str, ...] = ("f32",)  # the --message-format values it takes
+    process_mb: int = 110  # resident size (PSS) of one robot process running it, measured
+    typical_message: Callable = _no_payload  # (map shape, format, empty belief, known map) -> a typical Payload
+
+
+# Versions (1 is implicit: not written into a record's settings). learned 2: a two-node cycle is
+# broken towards the nearest utility (LearnedPlanner._break_cycle); 3: a longer loop without a new
+# cell is left for the nearest utility (LearnedPlanner._unstall). learned 4, greedy and frontier 2
+# (the planners that do not share maps): their utilities leave out frontiers presumably seen by
+# team mates (agent.robot, InformativeGraph.presume_seen); learned 5, greedy and frontier 3: from
+# every position in the inbox, not only each sender's newest.
+PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
+    PlannerSpec("learned", _learned, "the shipped checkpoint", version=5, learned=True,
+                message_formats=("f32", "f16", "q8", "q4"), process_mb=50, typical_message=_vector),
+    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=3,
+                learned=True, process_mb=55, typical_message=_map_and_vector),
+    PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", process_mb=80, typical_message=_map),
+    PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", process_mb=80,
+                typical_message=_key_frame),
+    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=3, process_mb=35,
+                typical_message=_goal),
+    PlannerSpec("greedy", _greedy, "nearest utility, position only", version=3, process_mb=35),
+)}
+
 
 
 def planner_version(name: str) -> int:
-    return PLANNER_VERSIONS.get(name, 1)
+    return PLANNERS[name].version if name in PLANNERS else 1
 
 
 def planner_names() -> list[str]:
-    return sorted(REGISTRY)
+    return sorted(PLANNERS)
+
+
+def planner_help() -> str:
+    return "; ".join(f"{name} ({spec.summary})" for name, spec in PLANNERS.items())
 
 
 class UnknownPlannerError(ValueError):
@@ -77,14 +145,14 @@ class UnknownPlannerError(ValueError):
 from agent.checkpoint import CheckpointError  # noqa: E402,F401  (re-exported: the planners' user error)
 
 
-LEARNED = ("learned", "learned-global")
+LEARNED = tuple(name for name, spec in PLANNERS.items() if spec.learned)
 MESSAGE_ABLATIONS = ("zero", "shuffle")  # what learned receivers hear of team mates' vectors
 MESSAGE_FORMATS = ("f32", "f16", "q8", "q4")  # how the learned planner's vector travels (comms.schema)
 
 
 def check_options(name: str, message_ablation: str | None = None, message_format: str = "f32") -> None:
     """The one check of a planner's name and of the options only the learned planners take."""
-    if name not in REGISTRY:
+    if name not in PLANNERS:
         raise UnknownPlannerError(f"unknown planner {name!r}; choose one of: {', '.join(planner_names())}")
     if message_ablation is not None:
         if message_ablation not in MESSAGE_ABLATIONS:
@@ -93,8 +161,10 @@ def check_options(name: str, message_ablation: str | None = None, message_format
             raise UnknownPlannerError(f"--message-ablation applies to the learned planners, not {name!r}")
     if message_format not in MESSAGE_FORMATS:
         raise UnknownPlannerError(f"--message-format must be f32, f16, q8 or q4, got {message_format!r}")
-    if message_format != "f32" and name != "learned":
-        raise UnknownPlannerError(f"--message-format applies to the learned planner, not {name!r}")
+    if message_format not in PLANNERS[name].message_formats:
+        raise UnknownPlannerError(f"--message-format {message_format} applies to "
+                                  f"{', '.join(n for n, p in PLANNERS.items() if message_format in p.message_formats)}, "
+                                  f"not {name!r}")
 
 
 def make_planner(name: str, checkpoint: str | None = None, message_ablation: str | None = None,
@@ -108,7 +178,7 @@ def make_planner(name: str, checkpoint: str | None = None, message_ablation: str
         options["message_ablation"] = message_ablation
     if message_format != "f32":
         options["message_format"] = message_format
-    return REGISTRY[name](**options)
+    return PLANNERS[name].factory(**options)
 
 
 def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "f32", truth=None) -> int:
@@ -117,21 +187,13 @@ def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "
     sizes mtsp-delta's key frames as those of the whole map known (its largest messages)."""
     import numpy as np
 
-    from comms.schema import Payload, RobotMessage
-
+    from comms.schema import RobotMessage
     from world.geometry import FREE, OCCUPIED, UNKNOWN
 
     belief = np.zeros(map_shape, np.int8)
     known = np.full(map_shape, UNKNOWN, np.int8) if truth is None else np.where(truth, OCCUPIED, FREE).astype(np.int8)
-    # mtsp-delta: its first message, a key frame of an empty belief; later key frames grow with the
-    # explored map (about 0.5 kB on the 250 x 250 training maps) and deltas stay smaller
-    payload = {"learned": lambda: Payload.vector(np.zeros(64), message_format),
-               "learned-global": lambda: Payload.map_and_vector(belief, np.zeros(64)),
-               "mtsp": lambda: Payload.map(belief), "frontier": lambda: Payload.goal(0),
-               # its largest messages are key frames of a well-explored belief: with the true map
-               # given, estimate the key frame of that map fully known (not of an empty map)
-               "mtsp-delta": lambda: Payload.map_delta(known),
-               }.get(name, Payload)()
+    spec = PLANNERS.get(name)
+    payload = (spec.typical_message if spec else _no_payload)(map_shape, message_format, belief, known)
     return len(RobotMessage.of(0, 127, 99.9, 99.9, 9999, payload).encode())
 
 

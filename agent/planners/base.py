@@ -50,14 +50,44 @@ class RobotView:
 class Planner(Protocol):
     name: str
     shares_map: bool  # True when the message payload is the belief map (map-sharing planners)
+    goal: int | None  # the lattice node it is heading for, when it keeps one (drawn by the viewer)
+    batches_team: bool  # True: ``prepare_team`` encodes a whole in-process team in one pass
 
     def reset(self, robot: int, n_robots: int, seed: int) -> None: ...
 
     def compose(self, view: RobotView) -> Payload: ...
 
-    # optional: ``events() -> dict[str, int]``, counts of what the planner did beyond its policy
-    # (the learned planner's loop rules); summaries report them per robot
-
     def decide(self, obs: "Observation", inbox: list[RobotMessage], view: RobotView) -> int:
         """Return the lattice node id of the next waypoint (one of ``obs.action_nodes()``)."""
         ...
+
+    def note_observation(self, obs: "Observation") -> None: ...
+
+    def events(self) -> dict[str, int]: ...
+
+
+class PlannerBase:
+    """The hooks every planner has, as no-ops: a planner overrides what it uses, and callers call
+    them without asking whether they exist."""
+
+    name = "?"
+    shares_map = False
+    goal: int | None = None
+    batches_team = False
+
+    def reset(self, robot: int, n_robots: int, seed: int) -> None:
+        self.robot = robot
+
+    def compose(self, view: RobotView) -> Payload:
+        return Payload()  # position only (the header)
+
+    def note_observation(self, obs: "Observation") -> None:
+        """Someone else chose this step's waypoint (an expert, a PettingZoo user); the planner saw it."""
+
+    def events(self) -> dict[str, int]:
+        """Counts of what the planner did beyond its policy (the learned planner's loop rules)."""
+        return {}
+
+    @classmethod
+    def prepare_team(cls, planners: list, observations: list) -> None:
+        """With ``batches_team``: one pass over a whole in-process team's observations of a step."""

@@ -11,9 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 from comms.schema import KIND_GOAL, Payload
+from agent.planners.base import PlannerBase
 
 
-class FrontierPlanner:
+class FrontierPlanner(PlannerBase):
     name = "frontier"
     shares_map = False
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from comms.schema import Payload
+from agent.planners.base import PlannerBase
 
 
-class GreedyPlanner:
+class GreedyPlanner(PlannerBase):
     """Head for the nearest node with utility > 0 along the graph; stay when nothing is left.
     (Visited nodes read utility 0 in the observation, so the robot never oscillates back.)"""
 

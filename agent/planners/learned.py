@@ -22,6 +22,7 @@ from agent.planners import DEFAULT_CHECKPOINT, MESSAGE_ABLATIONS, MESSAGE_FORMAT
 from comms.schema import LEARNED_DIM as MESSAGE_DIM
 from comms.schema import VECTOR_KINDS, Payload
 from world.geometry import UNKNOWN
+from agent.planners.base import PlannerBase
 
 STALL_STEPS = 6  # decisions without a new cell ...
 LOOP_MEMORY = 12  # ... and a return to a node of this many: a loop (LearnedPlanner._unstall)
@@ -69,9 +70,10 @@ def _numpy_of(net) -> NumpyPolicy:
     return hit[1]
 
 
-class LearnedPlanner:
+class LearnedPlanner(PlannerBase):
     name = "learned"
     shares_map = False
+    batches_team = True
 
     def __init__(self, net=None, checkpoint: str | Path | None = None, sample: bool = False,
                  share_map: bool = False, message_ablation: str | None = None, message_format: str = "f32"):

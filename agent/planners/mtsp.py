@@ -23,6 +23,7 @@ from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
 from comms.schema import Payload
 from world.geometry import segment_free
+from agent.planners.base import PlannerBase
 
 ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
 # The greedy descent stops at its local optimum; the wall-clock limit is only a safety net, set far
@@ -148,7 +149,7 @@ def plan_team(obs, belief: np.ndarray, graph, team: dict[int, int], max_viewpoin
     return TeamPlan(lat_routes, [int(obs.node_ids[v]) for v in vps], first)
 
 
-class MTSPPlanner:
+class MTSPPlanner(PlannerBase):
     name = "mtsp"
     shares_map = True
 

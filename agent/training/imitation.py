@@ -28,47 +28,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M, team_positions
+from agent.training.config import ImitationConfig  # noqa: F401  (re-exported: the run's settings)
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
 from agent.checkpoint import read_checkpoint
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
-
-
-@dataclass
-class ImitationConfig:
-    out: str = "runs/train"
-    maps: str | None = None  # folder of paper-format maps; None = generated dungeons
-    robots: int = 4  # robots per episode; with robots_max, the smallest of a range drawn per episode
-    robots_max: int | None = None  # e.g. 3..8: one policy for N = 4 and 8
-    intent_weight: float = 0.0  # > 0: auxiliary loss (the message predicts its sender's target direction)
-    intent_ahead: int = 0  # > 0: that target is where the sender stands this many steps later (hindsight), not the expert's
-    coverage_weight: float = 0.0  # > 0: auxiliary loss (the team context predicts team mates' coverage)
-    seed: int = 0
-    iterations: int = 4
-    episodes_per_iter: tuple[int, ...] = (120, 60, 60, 60)
-    betas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.0)  # probability the expert drives, per iteration
-    epochs_per_iter: int = 3
-    batches_per_iter: int | None = None  # cap on updates per iteration (data keeps growing)
-    batch_teams: int = 16  # team steps per batch (x robots graphs)
-    lr: float = 3e-4
-    detach_messages: bool = False
-    link_drop: float = 0.2  # training-time message loss
-    message_format: str = "f32"  # quantisation-aware training: receivers hear f16 / q8 / q4 decoded vectors
-    eval_maps: int = 6
-    max_steps: int = 128
-    workers: int = 2
-    ray_address: str | None = None
-    ship_to: str | None = None  # copy the best policy here (e.g. agent/checkpoints/learned.pt)
-    device: str = "cpu"  # the learner's device ("cuda" on a GPU machine); rollouts always run on CPUs
-    init: str | None = None  # start from this policy (then iteration 0 is already DAgger with it as the student)
-    prior_data: tuple[str, ...] = ()  # earlier run folders whose data/ shards join the aggregate (read only)
-    teacher: str | None = None  # a policy checkpoint run as learned-global on the union map labels the data (None: the mTSP expert);
-    # with a teacher the intent target is the node the teacher moves the robot to (one step), not an mTSP viewpoint
-    soft_weight: float = 0.0  # > 0 (with a teacher): also cross-entropy on the teacher's whole distribution, carried to the student's slots
-    ema: float = 0.0  # > 0: the policy rolled out, evaluated and saved is this exponential average of the weights
-    net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
 
 # settings a resumed run must share with the run it resumes (``agent.training.resume``): they decide

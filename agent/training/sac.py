@@ -26,37 +26,10 @@ from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sen
                             where_heard)
 from agent.training.metrics import append_metrics_row
 from agent.training.resume import check_same_run, with_resolved_maps
+from agent.training.config import SACConfig  # noqa: F401  (re-exported: the run's settings)
 
 UPDATE_STATS = ("loss_q", "loss_pi", "alpha", "entropy")  # what SACLearner.update returns: metrics.csv columns
 TRUTH_UTILITY_DIVISOR = 10.0  # truth utilities are visible-cell counts (hundreds): 30 x 10 keeps them O(1)
-
-
-@dataclass
-class SACConfig:
-    out: str = "runs/sac"
-    init: str | None = None  # a policy checkpoint to start from (e.g. the imitation best.pt)
-    maps: str | None = None
-    robots: int = 4
-    seed: int = 0
-    updates: int = 200
-    episodes_per_round: int = 4
-    updates_per_round: int = 20
-    batch_teams: int = 16
-    lr: float = 1e-5  # the paper's
-    critic_lr: float | None = None  # None: lr; a critic started from the actor's encoder learns its values faster than 1e-5 allows
-    gamma: float = 1.0  # the paper's (episodes are finite)
-    tau: float = 0.005
-    replay: int = 20000
-    start_after: int = 200  # team steps in replay before updates start
-    target_entropy_ratio: float = 0.3
-    init_alpha: float = 0.05  # fine-tuning a cloned policy: alpha = 1 (from scratch) drowned it in entropy
-    detach_messages: bool = False
-    critic_warmup: int = 0  # the first updates train the critics only (actor and alpha wait for a critic worth following)
-    critic_from_actor: bool = True  # with init: the critics' graph encoders and state decoders start as the actor's (same features, same lattice)
-    workers: int = 2
-    ray_address: str | None = None
-    max_steps: int = 128
-    net: dict = field(default_factory=lambda: NetConfig().to_dict())
 
 
 # settings a resumed run must share with the run it resumes (``agent.training.resume``): what its
