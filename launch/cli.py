@@ -8,12 +8,13 @@ import sys
 
 import typer
 
-from launch import cmd_bench, cmd_episode, cmd_tools, cmd_train
+from launch import cmd_bench, cmd_episode, cmd_ros2, cmd_tools, cmd_train
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Distributed multi-robot exploration under tight communication bandwidth.")
 maps_app = typer.Typer(no_args_is_help=True, help="Generate and inspect maps.")
 app.add_typer(maps_app, name="maps")
+app.add_typer(cmd_ros2.ros2_app, name="ros2")
 for command in (cmd_episode.sim, cmd_bench.bench, cmd_bench.sweep, cmd_episode.world, cmd_episode.robot,
                 cmd_episode.run, cmd_train.train, cmd_tools.scenarios, cmd_tools.render, cmd_tools.export,
                 cmd_tools.view):

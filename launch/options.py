@@ -69,5 +69,6 @@ McapOpt = typer.Option(None, "--mcap", help="Also write the run as MCAP with sta
                        "graphs, radio links; see `bwexplore export --help`), converted from its Rerun recording.")
 QuietOpt = typer.Option(False, "--quiet", help="No live progress line (it is also off when stderr is not a terminal).")
 from comms.zenoh_io import ConnectError  # noqa: E402
+from launch.ros2 import Ros2Missing  # noqa: E402
 
-USER_ERRORS = (SpecError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, ConnectError)
+USER_ERRORS = (SpecError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, ConnectError, Ros2Missing)

@@ -145,7 +145,11 @@ class World:
         return int(r), int(c)
 
     def sense(self, i: int) -> Scan:
-        scan = self.sensor.scan(self.gmap.occupied, self.cell_of(i))
+        return self.sense_cell(self.cell_of(i))
+
+    def sense_cell(self, cell: tuple[int, int]) -> Scan:
+        """A scan from any cell (continuous-time simulation: between nodes too), counted as explored."""
+        scan = self.sensor.scan(self.gmap.occupied, cell)
         sub, sl = scan.clipped(self.gmap.shape)
         region = self.explored[sl]
         new = (sub == 0) & ~region

@@ -1,0 +1,248 @@
+"""`bwexplore ros2 explore`: the exploration node of one real robot.
+
+It reads the robot's SLAM map (nav_msgs/OccupancyGrid) and pose, keeps bwexplore's belief and
+graph on a planning grid in the map frame, plans with any bwexplore planner, talks to its team
+mates only over Zenoh in the bwexplore message format (:mod:`launch.ros2.radio`), and publishes
+its goal as geometry_msgs/PoseStamped (Nav2's ``goal_pose``), its graph, frontiers and team as
+markers, and its status. Decisions are asynchronous, as on a real robot: a new goal when the
+robot reaches the current one, when the goal's utility is gone, or after a timeout.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agent.planners import make_planner
+from agent.robot import RobotAgent
+from comms.schema import RobotMessage
+from launch.ros2.settings import ExploreSettings, TopicSettings
+from world.core import seeds_for
+from world.geometry import FREE
+from world.lattice import Lattice
+from world.sensing import Scan
+from world.world import WorldConfig
+
+
+@dataclass(frozen=True)
+class TeamMember:
+    robot: int
+    robots: int
+    planner: str = "learned"
+    checkpoint: str | None = None
+    message_format: str = "f32"
+    seed: int = 0
+
+
+@dataclass
+class Decision:
+    goal_xy: tuple[float, float]  # map frame, metres
+    node: int
+    nothing_left: bool
+
+
+@dataclass
+class Explorer:
+    """The node's decision logic, apart from ROS and Zenoh: maps, poses and team messages in, goals
+    and messages out. ``frame`` is the planning grid in the map frame."""
+
+    team: TeamMember
+    settings: ExploreSettings
+    frame: object  # launch.ros2.msgs.PlanningFrame
+    agent: RobotAgent = field(init=False)
+    belief_in: np.ndarray | None = field(default=None, init=False)  # the latest resampled SLAM map
+    pose: tuple[float, float] | None = field(default=None, init=False)  # map frame
+    pending: list[RobotMessage] = field(default_factory=list, init=False)
+    goal: Decision | None = field(default=None, init=False)
+    goal_since: float = field(default=0.0, init=False)
+    goal_had_utility: bool = field(default=False, init=False)
+    step: int = field(default=0, init=False)
+    map_fresh: bool = field(default=False, init=False)  # a map came since the last decision
+
+    def __post_init__(self) -> None:
+        spec = WorldConfig().lattice_spec
+        lattice = Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m)
+        planner = make_planner(self.team.planner, self.team.checkpoint, None, self.team.message_format)
+        self.agent = RobotAgent(self.team.robot, self.team.robots, lattice, planner, spec,
+                                seed=seeds_for(self.team.seed, self.team.robots).robot(self.team.robot))
+        self.node_cells = lattice.node_cells()
+
+    # ---------------------------------------------------------------- inputs
+    def on_map(self, belief: np.ndarray) -> None:
+        self.belief_in = belief
+        self.map_fresh = True
+
+    def on_pose(self, x: float, y: float) -> None:
+        self.pose = (x, y)
+
+    def on_messages(self, msgs: list[RobotMessage]) -> None:
+        self.pending.extend(m for m in msgs if m.sender != self.team.robot)
+
+    @property
+    def ready(self) -> bool:
+        return self.belief_in is not None and self.pose is not None
+
+    # ---------------------------------------------------------------- decisions
+    def current_node(self) -> int:
+        """The lattice node the robot stands at: the nearest one known free (else the nearest)."""
+        r, c = self.frame.xy_to_cell(*self.pose)
+        d = np.hypot(self.node_cells[:, 0] - r, self.node_cells[:, 1] - c)
+        grid = self.agent.belief.grid
+        h, w = grid.shape
+        rr, cc = self.node_cells[:, 0].clip(0, h - 1), self.node_cells[:, 1].clip(0, w - 1)
+        free = grid[rr, cc] == FREE
+        return int(np.argmin(np.where(free, d, d + 1e6)))
+
+    def due(self, now: float) -> str | None:
+        """Why the node should decide now, or None."""
+        if not self.ready:
+            return None
+        if self.goal is None:
+            return "first"
+        if self.goal.nothing_left:
+            return "recheck" if (self.map_fresh or self.pending) and now - self.goal_since > 1.0 else None
+        gx, gy = self.goal.goal_xy
+        if math.hypot(self.pose[0] - gx, self.pose[1] - gy) <= self.settings.arrive_m:
+            return "arrived"
+        if self.goal_had_utility and self.agent.graph.utility[self.goal.node] == 0:
+            return "utility_gone"
+        if now - self.goal_since > self.settings.goal_timeout_s:
+            return "timeout"
+        return None
+
+    def decide(self, now: float) -> Decision:
+        self.step += 1
+        node = self.current_node()
+        window = self.belief_in
+        self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step)
+        self.map_fresh = False
+        latest = self.agent.receive(self.pending)
+        self.pending = []
+        stops = self.agent.stops
+        target = self.agent.decide(latest)
+        nothing_left = self.agent.stops > stops or (target == node and not self.agent.graph.utility.any())
+        self.goal = Decision(self.frame.to_map(self.agent.node_xy[target]), target, nothing_left)
+        self.goal_since = now
+        self.goal_had_utility = bool(self.agent.graph.utility[target] > 0)
+        return self.goal
+
+    def message(self) -> bytes:
+        """This robot's message now (the planner's last decision's; the header its current node)."""
+        return self.agent.compose().encode()
+
+    def status(self) -> dict:
+        g = self.goal
+        return {"robot": self.team.robot, "state": "waiting" if not self.ready else
+                ("nothing_left" if g is not None and g.nothing_left else "exploring"),
+                "step": self.step, "goal": list(g.goal_xy) if g else None, "decisions": self.agent.decisions,
+                "known_free_cells": int((self.agent.belief.grid == FREE).sum()),
+                "team_heard": sorted(int(k) for k in self.agent.others)}
+
+
+def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettings, radio_cfg,
+                log=print) -> dict:
+    """Spin the node until SIGINT or the simulator's end; returns its last status."""
+    from launch.ros2 import require_rclpy
+
+    rclpy = require_rclpy()
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from nav_msgs.msg import OccupancyGrid, Odometry
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from launch.ros2 import msgs as M
+    from launch.ros2.radio import Radio
+
+    topics = topics.resolved(team.robot)
+    rclpy.init()
+    node = rclpy.create_node(f"bwexplore_explore_{team.robot}")
+    latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+    goal_pub = node.create_publisher(PoseStamped, topics.topic(topics.goal_topic), 10)
+    marker_pub = node.create_publisher(MarkerArray, topics.topic("exploration/markers"), 1)
+    status_pub = node.create_publisher(String, topics.topic("exploration/status"), latched)
+    state: dict = {"explorer": None, "frame": None, "sent": None, "last_send": 0.0, "last_info": 0.0}
+
+    def on_map(msg: OccupancyGrid) -> None:
+        if state["frame"] is None:
+            e = settings.extent
+            state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
+                              else M.PlanningFrame.of_grid(msg, settings.cell_size))
+            state["explorer"] = Explorer(team, settings, state["frame"])
+            log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
+                f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g})")
+        state["explorer"].on_map(M.resample(msg, state["frame"]))
+
+    pose_type = {"pose": PoseStamped, "pose_cov": PoseWithCovarianceStamped, "odom": Odometry}[topics.pose_type]
+    poses: list = []
+    node.create_subscription(OccupancyGrid, topics.topic(topics.map_topic), on_map, latched)
+    node.create_subscription(pose_type, topics.topic(topics.pose_topic), lambda m: poses.append(M.pose_xy(m)), 10)
+
+    def publish_info(ex: Explorer, now: float) -> None:
+        st = ex.status()
+        status_pub.publish(String(data=json.dumps(st)))
+        fr = state["frame"]
+        xy = [fr.to_map(p) for p in ex.agent.node_xy[ex.agent.graph.node_free]] if hasattr(ex.agent.graph, "node_free") else []
+        front = np.argwhere(ex.agent.graph.frontier)
+        fxy = [fr.to_map(((c + 0.5) * fr.cell_size, (r + 0.5) * fr.cell_size)) for r, c in front[:: max(1, len(front) // 2000)]]
+        team_xy = [fr.to_map(ex.agent.node_xy[n]) for n in ex.agent.others.values()]
+        items = [M.marker("graph", 0, Marker.SPHERE_LIST, xy, topics.frame, now, 0.3, (0.3, 0.5, 1.0)),
+                 M.marker("frontier", 1, Marker.POINTS, fxy, topics.frame, now, 0.2, (1.0, 0.6, 0.0)),
+                 M.marker("team", 2, Marker.SPHERE_LIST, team_xy, topics.frame, now, 0.8, (0.1, 0.8, 0.2))]
+        if ex.goal is not None:
+            items.append(M.marker("goal", 3, Marker.SPHERE_LIST, [ex.goal.goal_xy], topics.frame, now, 0.6, (1.0, 0.1, 0.1)))
+        marker_pub.publish(M.markers(items))
+
+    with Radio(team.robot, team.robots, radio_cfg) as radio:
+        def tick() -> None:
+            now = time.monotonic()
+            ex: Explorer | None = state["explorer"]
+            msgs = radio.poll()
+            if ex is None:
+                return
+            ex.on_messages(msgs)
+            if poses:
+                ex.on_pose(*poses[-1])
+                poses.clear()
+            why = ex.due(now)
+            changed = False
+            if why is not None:
+                d = ex.decide(now)
+                goal_pub.publish(M.pose_stamped(*d.goal_xy, topics.frame, time.time()))
+                changed = True
+            if ex.ready and ex.step > 0 and (changed or now - state["last_send"] >= settings.send_period_s):
+                radio.send(ex.message())
+                state["last_send"] = now
+            radio.tick()
+            if now - state["last_info"] >= 1.0:
+                publish_info(ex, time.time())
+                state["last_info"] = now
+
+        node.create_timer(settings.decide_period_s, tick)
+        try:
+            while rclpy.ok() and not radio.done:
+                rclpy.spin_once(node, timeout_sec=0.2)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        final = state["explorer"].status() if state["explorer"] is not None else {"robot": team.robot, "state": "waiting"}
+        final["ended_by"] = "simulator" if radio.done else "signal"
+        final["messages"] = radio.counts()
+        with _suppress():
+            status_pub.publish(String(data=json.dumps(final)))
+    with _suppress():
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return final
+
+
+class _suppress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return exc[0] is not None and issubclass(exc[0], Exception)

@@ -1,0 +1,93 @@
+"""Settings of the ROS 2 commands, each field declared once with its flag (``comms.spec.opt``);
+no rclpy here, so ``--help`` and bad values work without the extra installed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from comms.spec import SpecError, check_fields, opt
+
+POSE_TYPES = ("pose", "pose_cov", "odom")  # geometry_msgs/PoseStamped, PoseWithCovarianceStamped (AMCL), nav_msgs/Odometry
+
+
+def _extent(text):
+    if text is None:
+        return None
+    parts = list(text) if isinstance(text, (tuple, list)) else str(text).split(",")
+    try:
+        x0, y0, x1, y1 = (float(v) for v in parts)
+    except ValueError:
+        raise SpecError(f"--extent must be X0,Y0,X1,Y1 in metres, e.g. -10,-10,50,40; got {text!r}") from None
+    if not (x1 > x0 and y1 > y0):
+        raise SpecError(f"--extent needs X1 > X0 and Y1 > Y0, got {text!r}")
+    return x0, y0, x1, y1
+
+
+@dataclass(frozen=True)
+class TopicSettings:
+    """Where one robot's ROS 2 topics are: ``{namespace}/{topic}`` (ROS-style defaults)."""
+
+    namespace: str = opt("", flag="--namespace",
+                         help="Topic namespace of this robot (default /robotI for robot I; '/' for none).")
+    map_topic: str = opt("map", flag="--map-topic", help="The robot's SLAM map (nav_msgs/OccupancyGrid, unknown = -1).")
+    pose_topic: str = opt("pose", flag="--pose-topic", help="The robot's pose in the map frame.")
+    pose_type: str = opt("pose", flag="--pose-type", choices=POSE_TYPES,
+                         help="Message type of --pose-topic: pose (geometry_msgs/PoseStamped), pose_cov "
+                              "(PoseWithCovarianceStamped, as AMCL publishes) or odom (nav_msgs/Odometry).")
+    goal_topic: str = opt("goal_pose", flag="--goal-topic",
+                          help="Where goals go (geometry_msgs/PoseStamped; Nav2's navigator listens on goal_pose).")
+    frame: str = opt("map", flag="--frame", help="The map frame goals and markers are stamped in.")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+    def resolved(self, robot: int) -> "TopicSettings":
+        from dataclasses import replace
+
+        return self if self.namespace else replace(self, namespace=f"/robot{robot}")
+
+    def topic(self, name: str) -> str:
+        ns = self.namespace.rstrip("/")
+        return f"{ns}/{name}" if ns else f"/{name}"
+
+
+@dataclass(frozen=True)
+class ExploreSettings:
+    """When the exploration node decides and talks (decisions are asynchronous, as on a real robot)."""
+
+    extent: tuple[float, float, float, float] | None = opt(
+        None, flag="--extent", unit="m", cli_type=str, parse=_extent, show=lambda e: ",".join(f"{v:g}" for v in e),
+        help="X0,Y0,X1,Y1 in metres in the map frame: the area the team explores (every robot of a team gives the same "
+             "one, so their graphs share node ids). Default: the first map's bounds (right when the map covers the "
+             "site, as a prior map or the simulator's does; a growing SLAM map needs it given).")
+    cell_size: float = opt(0.4, flag="--cell-size", unit="m", lo=0.05, hi=2.0,
+                           help="Planning cells the SLAM map is resampled to (any resolution in; a cell with a wall "
+                                "pixel is a wall).")
+    arrive_m: float = opt(0.6, flag="--arrive", unit="m", lo=0, lo_open=True,
+                          help="A goal counts as reached within this distance: the node decides its next one.")
+    goal_timeout_s: float = opt(60.0, flag="--goal-timeout", unit="s", lo=0, lo_open=True,
+                                help="Decide again after this long on one goal (a goal Nav2 cannot reach).")
+    send_period_s: float = opt(1.0, flag="--send-period", unit="s", lo=0, lo_open=True,
+                               help="Team messages go out on this period, and whenever the planner's message changes.")
+    decide_period_s: float = opt(0.1, flag="--tick", unit="s", lo=0.01, hi=5,
+                                 help="How often the node checks its triggers (map, pose, messages).")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """The bwexplore world as a ROS 2 simulator: continuous time, robots moving at a set speed."""
+
+    speed_mps: float = opt(1.0, flag="--speed", unit="m/s", lo=0, lo_open=True, help="Robot speed (simulated time).")
+    time_scale: float = opt(1.0, flag="--time-scale", lo=0, lo_open=True, hi=100,
+                            help="Simulated seconds per wall-clock second (8: eight times faster than real time).")
+    max_time_s: float = opt(1800.0, flag="--max-time", unit="s", lo=0, lo_open=True,
+                            help="Simulated seconds before the episode is cut off.")
+    scan_every_m: float = opt(0.8, flag="--scan-every", unit="m", lo=0, lo_open=True,
+                              help="A scan each time a robot has moved this far (and on arrival).")
+    publish_period_s: float = opt(0.5, flag="--publish-period", unit="s", lo=0.05,
+                                  help="Wall seconds between map publications (maps go out only when they changed).")
+    def __post_init__(self) -> None:
+        check_fields(self)
