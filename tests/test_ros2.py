@@ -1,0 +1,215 @@
+"""ROS 2, live: real rclpy over Fast DDS on this machine (localhost discovery, a private domain per
+test), real `bwexplore ros2` processes, real Zenoh between the nodes."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from comms import zenoh_io as Z
+from waiting import wait_for
+
+rclpy = pytest.importorskip("rclpy", reason="the [ros2] extra is not installed (`.ci/run` installs it)")
+
+ROOT = Path(__file__).resolve().parents[1]
+_domains = iter(range(61, 100))
+
+
+@pytest.fixture
+def ros_env(monkeypatch):
+    """A private ROS_DOMAIN_ID, discovery on this machine only, for this process and its children."""
+    env = {"ROS_DOMAIN_ID": str(next(_domains)), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "CI": "1"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    return os.environ.copy()
+
+
+class Listener:
+    """An rclpy node in the test process, spun on its own thread, with its own context."""
+
+    def __init__(self, name: str):
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        self.node = rclpy.create_node(name, context=self.ctx)
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.got: dict[str, list] = {}
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+
+    def _spin(self):
+        while self.ctx.ok():
+            try:
+                self.ex.spin_once(timeout_sec=0.1)
+            except Exception:  # noqa: BLE001 -- shutting down
+                return
+
+    def listen(self, msg_type, topic: str, qos=10):
+        self.got[topic] = []
+        self.node.create_subscription(msg_type, topic, lambda m: self.got[topic].append(m), qos)
+
+    def start(self):
+        self.thread.start()
+        return self
+
+    def close(self):
+        self.ctx.try_shutdown()
+        self.thread.join(5)
+
+
+def latched():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def bw(*args: str, env: dict) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "launch.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT, env=env)
+
+
+def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
+    """0.05 m resolution, origin (-12.3, 4.7), values 0 / 100 / -1 (no negate): a walled room whose
+    west half is known free, the rest unknown. The goal must be in the map frame and on a known
+    free pixel of that map."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import OccupancyGrid
+
+    res, ox, oy, w, h = 0.05, -12.3, 4.7, 400, 300  # 20 m x 15 m
+    data = np.full((h, w), -1, np.int8)  # row 0 at the origin (the bottom)
+    data[10:290, 10:200] = 0  # known free: x in [-11.8, -2.3], y in [5.2, 19.2]
+    data[5:10, 5:395] = 100
+    data[290:295, 5:395] = 100
+    data[5:295, 5:10] = 100
+    msg = OccupancyGrid()
+    msg.header.frame_id = "map"
+    msg.info.resolution, msg.info.width, msg.info.height = res, w, h
+    msg.info.origin.position.x, msg.info.origin.position.y = ox, oy
+    msg.info.origin.orientation.w = 1.0
+    msg.data = data.reshape(-1).tolist()
+    pose = PoseStamped()
+    pose.header.frame_id = "map"
+    pose.pose.position.x, pose.pose.position.y = -7.0, 12.0  # inside the known free half
+    pose.pose.orientation.w = 1.0
+
+    t = Listener("hand_made_map_test")
+    t.listen(PoseStamped, "/robot0/goal_pose")
+    map_pub = t.node.create_publisher(OccupancyGrid, "/robot0/map", latched())
+    pose_pub = t.node.create_publisher(PoseStamped, "/robot0/pose", 10)
+    t.start()
+    map_pub.publish(msg)
+    p = bw("ros2", "explore", "--robot", "0", "--robots", "1", "--peer", env=ros_env)
+    try:
+        def goal_came() -> bool:
+            pose_pub.publish(pose)
+            return bool(t.got["/robot0/goal_pose"])
+
+        wait_for(lambda: p.poll() is not None or goal_came(), 90, "a goal from the explore node", poll_s=0.2)
+        assert p.poll() is None, p.communicate()[1][-2000:]
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+        t.close()
+    assert p.returncode == 0, err[-2000:]
+    g = t.got["/robot0/goal_pose"][0]
+    assert g.header.frame_id == "map"
+    gx, gy = g.pose.position.x, g.pose.position.y
+    col, row = int(math.floor((gx - ox) / res)), int(math.floor((gy - oy) / res))
+    assert 0 <= row < h and 0 <= col < w and data[row, col] == 0, (gx, gy, row, col)
+    assert "ended by signal" in out  # stopped cleanly on SIGINT
+
+
+def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
+    """`ros2 sim` with 3 robots (secure, 9.6 kbps / 10 % loss) and 3 explore nodes (learned planner);
+    a listener checks every robot's goals and maps. With ``kill``: SIGKILL that node once it has
+    sent a few goals."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import OccupancyGrid
+    from std_msgs.msg import String
+
+    from comms.security import ENV_PASSWORD, ENV_USER, make_credentials
+
+    users, creds = make_credentials(3, tmp_path)
+    port = Z.free_port()
+    out = tmp_path / "sim.json"
+    t = Listener("team_test")
+    for i in range(3):
+        t.listen(PoseStamped, f"/robot{i}/goal_pose")
+        t.listen(OccupancyGrid, f"/robot{i}/map", latched())
+    t.listen(String, "/world/status", latched())
+    t.start()
+    sim = bw("ros2", "sim", "--robots", "3", "--generate", "7", "--seed", str(seed), "--users", str(users),
+             "--listen", f"tcp/127.0.0.1:{port}", "--bandwidth", "9.6kbps", "--loss", "0.1", "--time-scale", "10",
+             "--summary-json", str(out), env=env)
+    nodes = [bw("ros2", "explore", "--robot", str(i), "--robots", "3", "--seed", str(seed), "--connect",
+                f"tcp/127.0.0.1:{port}", env=env | {ENV_USER: f"robot{i}", ENV_PASSWORD: creds[f"robot{i}"]})
+             for i in range(3)]
+    try:
+        if kill is not None:
+            wait_for(lambda: len(t.got[f"/robot{kill}/goal_pose"]) >= 4 or sim.poll() is not None, 120,
+                     f"robot {kill}'s first goals")
+            nodes[kill].kill()
+        sim_out, sim_err = sim.communicate(timeout=400)
+        assert sim.returncode == 0, sim_err[-3000:]
+        for k, p in enumerate(nodes):
+            if k != kill:
+                _, err = p.communicate(timeout=60)
+                assert p.returncode == 0, err[-2000:]
+        for i in range(3):
+            assert t.got[f"/robot{i}/goal_pose"], f"robot {i} published no goal"
+            assert t.got[f"/robot{i}/map"], f"robot {i}'s map was never published"
+        wait_for(lambda: any('"done"' in m.data for m in t.got["/world/status"]), 10, "the world's done status")
+    finally:
+        for p in [sim, *nodes]:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+        t.close()
+    return json.loads(out.read_text())
+
+
+def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
+    """D within 15 % of the step-synchronous run on the same map, seed and link (`sim` here: it
+    gives the same episode as `run`, tests/test_runtime.py). They differ because here robots
+    decide asynchronously, each when it arrives, and scan along the way, not only at nodes."""
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners import make_planner
+    from comms.link import LinkConfig
+    from world.maps import generate_dungeon
+    from world.world import WorldConfig
+
+    s = _team(tmp_path, ros_env, seed=0)
+    assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
+    assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
+    ref = Episode(generate_dungeon(7), lambda i: make_planner("learned"),
+                  EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
+                                link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
+    assert ref["success"]
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.15 * ref["distance_max_m"], \
+        (s["distance_max_m"], ref["distance_max_m"])
+
+
+def test_killing_one_explore_node_the_others_finish(tmp_path, ros_env):
+    s = _team(tmp_path, ros_env, seed=1, kill=2)
+    assert s["lost_robots"] == [2]
+    assert s["success"] and s["done_reason"] == "theta"
+
+
+def test_without_the_extra_ros2_commands_say_what_to_install(tmp_path):
+    code = ("import sys\nfor m in ('rclpy', 'nav_msgs', 'nav_msgs.msg'):\n    sys.modules[m] = None\n"
+            "from launch.cli import main\nsys.argv = ['bwexplore'] + sys.argv[1:]\nmain()")
+    for args in (["ros2", "explore", "--robot", "0", "--robots", "1", "--peer"],
+                 ["ros2", "sim", "--insecure", "--generate", "1"]):
+        r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2 and "pip install -e '.[ros2]'" in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr

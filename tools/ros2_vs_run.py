@@ -1,0 +1,78 @@
+"""D of `bwexplore ros2 sim` + N `ros2 explore` nodes (asynchronous, continuous time) against the
+step-synchronous episode (`sim`, equal to `run`) on the same maps, seeds and link.
+
+    python tools/ros2_vs_run.py --maps 7 --seeds 0 1 2 3 --robots 3 --bandwidth 9.6kbps --loss 0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def ros2_episode(gen: int, seed: int, n: int, link: list[str], scale: float, domain: int) -> dict:
+    from comms.zenoh_io import free_port
+
+    env = os.environ | {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "CI": "1"}
+    port = free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "s.json"
+        cli = [sys.executable, "-m", "launch.cli", "ros2"]
+        sim = subprocess.Popen(cli + ["sim", "--robots", str(n), "--generate", str(gen), "--seed", str(seed), "--insecure",
+                                      "--listen", f"tcp/127.0.0.1:{port}", "--time-scale", str(scale), "--summary-json",
+                                      str(out), *link], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        nodes = [subprocess.Popen(cli + ["explore", "--robot", str(i), "--robots", str(n), "--seed", str(seed), "--connect",
+                                         f"tcp/127.0.0.1:{port}"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL) for i in range(n)]
+        _, err = sim.communicate(timeout=900)
+        for p in nodes:
+            p.wait(timeout=60)
+        if sim.returncode != 0:
+            raise RuntimeError(err[-2000:])
+        return json.loads(out.read_text())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", type=int, nargs="+", default=[7], help="generated map seeds")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--robots", type=int, default=3)
+    ap.add_argument("--bandwidth", default=None, help="e.g. 9.6kbps")
+    ap.add_argument("--loss", type=float, default=0.0)
+    ap.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second")
+    a = ap.parse_args()
+    from agent.episode import Episode, EpisodeConfig
+    from agent.planners import make_planner
+    from comms.link import LinkConfig, parse_rate
+    from world.maps import generate_dungeon
+    from world.world import WorldConfig
+
+    link_flags = (["--bandwidth", a.bandwidth] if a.bandwidth else []) + ["--loss", str(a.loss)]
+    link = LinkConfig(bandwidth_bps=parse_rate(a.bandwidth), loss=a.loss)
+    rows = []
+    for gen in a.maps:
+        for seed in a.seeds:
+            t0 = time.perf_counter()
+            ref = Episode(generate_dungeon(gen), lambda i: make_planner("learned"),
+                          EpisodeConfig(n_robots=a.robots, seed=seed, world=WorldConfig(), link=link)).run()
+            r = ros2_episode(gen, seed, a.robots, link_flags, a.time_scale, 60 + len(rows) % 30)
+            ratio = r["distance_max_m"] / ref["distance_max_m"]
+            rows.append(ratio)
+            print(f"map {gen} seed {seed}: run D {ref['distance_max_m']:.1f} m ({ref['success']}), ros2 D "
+                  f"{r['distance_max_m']:.1f} m ({r['done_reason']}, {r['sim_time_s']:.0f} sim s), ratio {ratio:.3f} "
+                  f"[{time.perf_counter() - t0:.0f} s]", flush=True)
+    import statistics as st
+
+    print(f"ratio ros2/run over {len(rows)} episodes: mean {st.mean(rows):.3f}, min {min(rows):.3f}, max {max(rows):.3f}")
+
+
+if __name__ == "__main__":
+    main()
