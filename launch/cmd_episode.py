@@ -36,6 +36,9 @@ def sim(
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     quiet: bool = O.QuietOpt,
+    ros2: bool = typer.Option(False, "--ros2", help="Publish the run live as ROS 2 topics (the MCAP export's, frame "
+                              "map; see docs/ros2.md): RViz2 or Foxglove on this network shows it as it happens. Needs "
+                              "the [ros2] extra."),
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     record, tmp_rrd = mcap_recording(s.recording.record, mcap)
@@ -54,6 +57,10 @@ def sim(
 
         check_planner(s.team.planner, s.team.checkpoint, message_ablation=s.team.message_ablation,
                       message_format=s.team.message_format)
+        if ros2:
+            from launch.ros2 import require_rclpy
+
+            require_rclpy()  # before the episode: one line when the extra is missing
         gmap = s.map.load()
         print_header("sim", s, gmap)
     except BaseException:
@@ -69,8 +76,19 @@ def sim(
         if recorder is not None:
             recorder.attach(ep, {"command": "sim", **s.describe()})
             attached = True
+        live = None
+        if ros2:
+            from launch.ros2.live import LiveTopics
+
+            live = LiveTopics(gmap, s.team.robots).attach(ep)
         line = progress_line(s.world.max_steps, quiet)
-        summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)
+        try:
+            summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)
+        finally:
+            if live is not None:
+                live.close()
+        if live is not None:
+            summary["ros2_steps_published"] = live.published
         if line:
             sys.stderr.write("\n")
     except BaseException:

@@ -179,9 +179,12 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
 
 
 def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
-    """D within 15 % of the step-synchronous run on the same map, seed and link (`sim` here: it
-    gives the same episode as `run`, tests/test_runtime.py). They differ because here robots
-    decide asynchronously, each when it arrives, and scan along the way, not only at nodes."""
+    """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
+    same episode as `run`, tests/test_runtime.py). They differ because here robots decide
+    asynchronously, each when it arrives, scan along the way, not only at nodes, and which
+    messages the 10 % loss takes depends on the order they reach the channel: one episode's D
+    ranges over 0.90-1.25x run's (tools/ros2_vs_run.py; mean 1.07x), so one episode is held to
+    30 %, not the 15 % a mean over episodes meets."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig
@@ -195,7 +198,7 @@ def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
                   EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
                                 link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
     assert ref["success"]
-    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.15 * ref["distance_max_m"], \
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.30 * ref["distance_max_m"], \
         (s["distance_max_m"], ref["distance_max_m"])
 
 
@@ -213,3 +216,32 @@ def test_without_the_extra_ros2_commands_say_what_to_install(tmp_path):
         r = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert r.returncode == 2 and "pip install -e '.[ros2]'" in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_sim_publishes_the_run_live(ros_env):
+    """`sim --ros2`: a separate rclpy subscriber gets the MCAP export's topics, in the map frame."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import OccupancyGrid, Path
+    from visualization_msgs.msg import MarkerArray
+
+    t = Listener("live_test")
+    topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/pose": PoseStamped,
+              "/robot_1/path": Path, "/robot_0/graph": MarkerArray, "/channel/links": MarkerArray}
+    for name, kind in topics.items():
+        t.listen(kind, name, latched())
+    t.start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--robots", "2", "--generate", "3", "--max-steps",
+                            "30", "--ros2", "--quiet"], capture_output=True, text=True,
+                           timeout=120, cwd=ROOT, env=ros_env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic (latched: the last of each)")
+    finally:
+        t.close()
+    m = t.got["/world/map"][-1]
+    assert m.header.frame_id == "map" and (m.info.width, m.info.height) == (250, 250)
+    vals = np.frombuffer(bytes(memoryview(m.data).cast("B")), np.int8)
+    assert set(np.unique(vals)) <= {0, 100} and (vals == 100).any()
+    belief = np.frombuffer(bytes(memoryview(t.got["/robot_0/belief"][-1].data).cast("B")), np.int8)
+    assert (belief == -1).any() and (belief == 0).any()  # explored in part
+    assert len(t.got["/robot_1/path"][-1].poses) >= 2  # the robot moved

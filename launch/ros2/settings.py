@@ -87,6 +87,10 @@ class SimSettings:
                             help="Simulated seconds before the episode is cut off.")
     scan_every_m: float = opt(0.8, flag="--scan-every", unit="m", lo=0, lo_open=True,
                               help="A scan each time a robot has moved this far (and on arrival).")
+    decision_wait_s: float = opt(2.0, flag="--decision-wait", unit="s", lo=0,
+                                 help="Wall seconds the simulated clock waits for a robot that has arrived to get its "
+                                      "next goal (its node deciding), so decision time on a loaded machine is not "
+                                      "simulated time; 0: the clock never waits, as on real robots.")
     publish_period_s: float = opt(0.5, flag="--publish-period", unit="s", lo=0.05,
                                   help="Wall seconds between map publications (maps go out only when they changed).")
     def __post_init__(self) -> None:

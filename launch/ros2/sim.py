@@ -50,6 +50,7 @@ class SimRobot:
     alive: bool = True
     joined: bool = False
     dirty: bool = True  # its map changed since it was last published
+    awaiting_since: float | None = None  # wall time it arrived and has had no new goal since
     status: dict = field(default_factory=dict)
 
 
@@ -151,10 +152,13 @@ class RosSim:
             if not r.alive or not r.path:
                 continue
             budget = self.sim.speed_mps * dt
+            moved_from = r.distance_m
             while budget > 1e-9 and r.path:
                 d = r.path[0] - r.xy
                 L = float(np.hypot(*d))
-                step = min(L, budget)
+                # never past the next scan point: scans fall every scan_every_m along the path, however
+                # coarse this tick was (a loaded machine gives longer ticks, not other scans)
+                step = min(L, budget, max(self.sim.scan_every_m - r.since_scan_m, 1e-6))
                 if L > 1e-9:
                     r.xy = r.xy + d * (step / L)
                 r.distance_m += step
@@ -166,6 +170,16 @@ class RosSim:
                     self.scan(i)
             if not r.path:
                 self.scan(i)  # on arrival
+                if r.distance_m > moved_from:  # a goal where it stood is no wait
+                    r.awaiting_since = time.perf_counter()
+
+    def deciding(self, wall_now: float) -> bool:
+        """The simulated clock waits while a robot that has arrived awaits its next goal (up to
+        ``decision_wait_s`` of wall time): the time a node takes to decide, on however loaded a
+        machine, is not simulated time in which its team mates move on (a real robot's clock would
+        not stop; ``--decision-wait 0`` runs it so)."""
+        return any(r.alive and r.awaiting_since is not None and r.status.get("state") != "nothing_left"
+                   and wall_now - r.awaiting_since < self.sim.decision_wait_s for r in self.robots)
 
     def done_reason(self, wall_now: float) -> str | None:
         if self.world.success:
@@ -213,6 +227,7 @@ class RosSim:
         def on_goal(i: int, msg) -> None:
             if self.robots[i].alive:
                 self.set_goal(i, frame.to_internal(*M.pose_xy(msg)))
+                self.robots[i].awaiting_since = None
 
         def on_status(i: int, msg) -> None:
             try:
@@ -267,11 +282,13 @@ class RosSim:
                 self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S)
                 self.log(f"ros2 sim: {self.n} robots up; exploring")
                 start = time.perf_counter()
+                for r in self.robots:
+                    r.awaiting_since = start  # the clock starts with the first goals
                 last_pub = last = start
                 while reason is None:
                     rclpy.spin_once(node, timeout_sec=0.02)
                     now = time.perf_counter()
-                    dt = (now - last) * self.sim.time_scale
+                    dt = 0.0 if self.deciding(now) else (now - last) * self.sim.time_scale
                     last = now
                     self.t_sim += dt
                     self._relay(s)
