@@ -37,8 +37,8 @@ def sim(
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
     quiet: bool = O.QuietOpt,
     ros2: bool = typer.Option(False, "--ros2", help="Publish the run live as ROS 2 topics (the MCAP export's, frame "
-                              "map; see docs/ros2.md): RViz2 or Foxglove on this network shows it as it happens. Needs "
-                              "the [ros2] extra."),
+                              "map; see docs/ros2.md): RViz2 or Foxglove on this network shows it as it happens (the run "
+                              "waits up to 3 s for one to be discovered). Needs the [ros2] extra."),
 ) -> None:
     """Run one episode in this process (no Zenoh): the simulation core with the channel's link model."""
     record, tmp_rrd = mcap_recording(s.recording.record, mcap)
@@ -80,7 +80,9 @@ def sim(
         if ros2:
             from launch.ros2.live import LiveTopics
 
-            live = LiveTopics(gmap, s.team.robots).attach(ep)
+            live = LiveTopics(gmap, s.team.robots)
+            live.wait_for_viewer(3.0)  # a viewer already running gets the run from its first step
+            live.attach(ep)
         line = progress_line(s.world.max_steps, quiet)
         try:
             summary = ep.run(progress=(lambda step: line(step, progress(ep.core))) if line else None)

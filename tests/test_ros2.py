@@ -80,14 +80,15 @@ def bw(*args: str, env: dict) -> subprocess.Popen:
 
 def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     """0.05 m resolution, origin (-12.3, 4.7), values 0 / 100 / -1 (no negate): a walled room whose
-    west half is known free, the rest unknown. The goal must be in the map frame and on a known
+    south-west quarter is known free, the rest unknown (checked to fail with the rows resampled
+    unflipped). The goal must be in the map frame and on a known
     free pixel of that map."""
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid
 
     res, ox, oy, w, h = 0.05, -12.3, 4.7, 400, 300  # 20 m x 15 m
     data = np.full((h, w), -1, np.int8)  # row 0 at the origin (the bottom)
-    data[10:290, 10:200] = 0  # known free: x in [-11.8, -2.3], y in [5.2, 19.2]
+    data[10:110, 10:120] = 0  # known free, a south-west corner: x in [-11.8, -6.3], y in [5.2, 10.2]
     data[5:10, 5:395] = 100
     data[290:295, 5:395] = 100
     data[5:295, 5:10] = 100
@@ -99,11 +100,14 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     msg.data = data.reshape(-1).tolist()
     pose = PoseStamped()
     pose.header.frame_id = "map"
-    pose.pose.position.x, pose.pose.position.y = -7.0, 12.0  # inside the known free half
+    pose.pose.position.x, pose.pose.position.y = -9.0, 7.0  # inside the known free corner
     pose.pose.orientation.w = 1.0
+
+    from visualization_msgs.msg import MarkerArray
 
     t = Listener("hand_made_map_test")
     t.listen(PoseStamped, "/robot0/goal_pose")
+    t.listen(MarkerArray, "/robot0/exploration/markers")
     map_pub = t.node.create_publisher(OccupancyGrid, "/robot0/map", latched())
     pose_pub = t.node.create_publisher(PoseStamped, "/robot0/pose", 10)
     t.start()
@@ -114,7 +118,8 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
             pose_pub.publish(pose)
             return bool(t.got["/robot0/goal_pose"])
 
-        wait_for(lambda: p.poll() is not None or goal_came(), 90, "a goal from the explore node", poll_s=0.2)
+        wait_for(lambda: p.poll() is not None or (goal_came() and t.got["/robot0/exploration/markers"]), 90,
+                 "a goal and markers from the explore node", poll_s=0.2)
         assert p.poll() is None, p.communicate()[1][-2000:]
     finally:
         p.send_signal(signal.SIGINT)
@@ -127,6 +132,9 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     col, row = int(math.floor((gx - ox) / res)), int(math.floor((gy - oy) / res))
     assert 0 <= row < h and 0 <= col < w and data[row, col] == 0, (gx, gy, row, col)
     assert "ended by signal" in out  # stopped cleanly on SIGINT
+    graph = next(m for m in t.got["/robot0/exploration/markers"][-1].markers if m.ns == "graph")
+    on_free = [data[int(math.floor((q.y - oy) / res)), int(math.floor((q.x - ox) / res))] == 0 for q in graph.points]
+    assert graph.points and all(on_free), on_free  # the nodes it knows free are free in the map's frame
 
 
 def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
@@ -231,11 +239,14 @@ def test_sim_publishes_the_run_live(ros_env):
         t.listen(kind, name, latched())
     t.start()
     try:
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--robots", "2", "--generate", "3", "--max-steps",
-                            "30", "--ros2", "--quiet"], capture_output=True, text=True,
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--robots", "2", "--generate", "3", "--ros2",
+                            "--quiet"], capture_output=True, text=True,
                            timeout=120, cwd=ROOT, env=ros_env)
         assert r.returncode == 0, r.stderr[-2000:]
-        wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic (latched: the last of each)")
+        try:
+            wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic")
+        except AssertionError:
+            raise AssertionError(f"live topics never received: {[k for k in topics if not t.got[k]]}") from None
     finally:
         t.close()
     m = t.got["/world/map"][-1]

@@ -44,6 +44,16 @@ class LiveTopics:
         self._Path = Path
         self.published = 0
 
+    def wait_for_viewer(self, timeout_s: float) -> bool:
+        """Up to ``timeout_s`` for a subscriber (a viewer already running) to be discovered, so a short
+        run is not over before DDS discovery has matched it; True when one was."""
+        import time
+
+        t_end = time.monotonic() + timeout_s
+        while self.world_map.get_subscription_count() == 0 and time.monotonic() < t_end:
+            time.sleep(0.05)
+        return self.world_map.get_subscription_count() > 0
+
     def attach(self, episode) -> "LiveTopics":
         from world.geometry import FREE, OCCUPIED
 
