@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -15,45 +16,58 @@ from launch.command import console, err_console, user_errors, with_scenario
 from launch.report import message_fit_warning
 from launch.settings import RunSettings, UsageError
 from launch.spec import takes
+from comms.spec import check_fields, opt
 
 
-def _episode_maps(maps: Optional[Path], count: Optional[int], generate: Optional[int], seed: int) -> list[str]:
-    """The maps of a bench or sweep: the first ``count`` of a folder, or ``generate`` seeded ones."""
-    from launch.bench import BenchError, list_maps
-
-    if (maps is None) == (generate is None):
-        raise UsageError("give exactly one of --maps DIR or --generate K")
-    if count is not None and count < 1:
-        raise UsageError(f"--count must be >= 1, got {count}")
-    if generate is not None and generate < 1:
-        raise UsageError(f"--generate must be >= 1, got {generate}")
+def _robot_counts(text) -> tuple[int, ...]:
     try:
-        return list_maps(maps, count) if maps is not None else [f"generated:{seed + k}" for k in range(generate)]
-    except BenchError as exc:
-        raise UsageError(str(exc)) from None
-
-
-def _int_list(text: str, flag: str) -> list[int]:
-    try:
-        vals = [int(v) for v in text.replace(",", " ").split()]
+        vals = tuple(int(v) for v in (text if isinstance(text, (tuple, list)) else str(text).replace(",", " ").split()))
     except ValueError:
-        raise UsageError(f"{flag} takes whole numbers, e.g. {flag} 4 8; got {text!r}") from None
+        raise UsageError(f"--robots takes whole numbers, e.g. --robots 4 8; got {text!r}") from None
     if not vals or min(vals) < 1:
-        raise UsageError(f"{flag} needs robot counts >= 1, got {text!r}")
+        raise UsageError(f"--robots needs robot counts >= 1, got {text!r}")
     return vals
+
+
+@dataclass(frozen=True)
+class MapSet:
+    """The maps and team sizes of a bench or sweep: the first ``count`` of a folder, or ``generate``
+    seeded ones; map k's episodes use seed + k."""
+
+    maps: Path | None = opt(None, flag="--maps", parse=lambda v: None if v is None else Path(v),
+                            help="Folder of map files: the paper's PNGs, plain NPYs or map_server YAMLs (0.4 m cells).")
+    count: int | None = opt(None, flag="--count", lo=1,
+                            help="Take the first K maps of --maps, in natural name order (1, 2, ..., 10, ...).")
+    generate: int | None = opt(None, flag="--generate", lo=1,
+                               help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ...")
+    seed: int = opt(0, flag="--seed", help="Base seed: map k's episodes use seed + k.")
+    robots: tuple[int, ...] = opt((4,), flag="--robots", cli_type=str, parse=_robot_counts,
+                                  show=lambda v: ",".join(map(str, v)),
+                                  help="Robot counts, space or comma separated: --robots 4 8.")
+
+    def __post_init__(self) -> None:
+        check_fields(self, UsageError)
+        if (self.maps is None) == (self.generate is None):
+            raise UsageError("give exactly one of --maps DIR or --generate K")
+
+    def names(self) -> list[str]:
+        from launch.bench import BenchError, list_maps
+
+        try:
+            return list_maps(self.maps, self.count) if self.maps is not None else \
+                [f"generated:{self.seed + k}" for k in range(self.generate)]
+        except BenchError as exc:
+            raise UsageError(str(exc)) from None
 
 
 @user_errors
 @with_scenario
 @takes(RunSettings, include=("world", "link", "team.checkpoint", "team.message_ablation", "team.message_format"))
+@takes(MapSet, into="ms")
 def bench(
     ctx: typer.Context,
     s: RunSettings,
-    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files: the paper's PNGs, plain NPYs or map_server YAMLs (0.4 m cells)."),
-    count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order (1, 2, ..., 10, ...)."),
-    generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
-    seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
-    robots: str = typer.Option("4", "--robots", help="Robot counts, space or comma separated: --robots 4 8."),
+    ms: MapSet,
     planners: str = typer.Option("mtsp frontier greedy", "--planners", help="Planners to compare, space or comma separated."),
     workers: int = typer.Option(max(1, (os.cpu_count() or 1)), "--workers", help="Parallel worker processes."),
     out: Path = typer.Option(Path("runs/bench"), "--out", help="Output folder (episodes/*.json, episodes.csv, table.md, plots)."),
@@ -65,8 +79,7 @@ def bench(
     from agent.planners import LEARNED, check_options, check_planner, planner_names
     from launch.bench import BenchSpec, run_bench
 
-    names = _episode_maps(maps, count, generate, seed)
-    ns = _int_list(robots, "--robots")
+    names, ns, seed = ms.names(), list(ms.robots), ms.seed
     link, threshold, max_steps = s.link, s.world.threshold, s.world.max_steps
     checkpoint, message_ablation, message_format = s.team.checkpoint, s.team.message_ablation, s.team.message_format
     ps = planners.replace(",", " ").split()
@@ -88,7 +101,7 @@ def bench(
             warn = message_fit_warning(p, link, first, message_format)
             if warn:
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
-    spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=maps is not None,
+    spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=ms.maps is not None,
                      checkpoint=checkpoint, message_ablation=message_ablation,
                      message_format=message_format, oracle=oracle)
     t0 = time.perf_counter()
@@ -114,13 +127,10 @@ def _sweep_values(text: str, flag: str, parse) -> list:
 @user_errors
 @takes(RunSettings, include=("world", "link.jitter_s", "link.burst_bytes", "link.max_message_bytes", "link.queue",
                              "team.checkpoint"))
+@takes(MapSet, into="ms")
 def sweep(
     s: RunSettings,
-    maps: Optional[Path] = typer.Option(None, "--maps", help="Folder of map files: the paper's PNGs, plain NPYs or map_server YAMLs (0.4 m cells)."),
-    count: Optional[int] = typer.Option(None, "--count", help="Take the first K maps of --maps, in natural name order."),
-    generate: Optional[int] = typer.Option(None, "--generate", help="Instead of --maps: this many generated maps, seeds --seed, --seed+1, ..."),
-    seed: int = typer.Option(0, "--seed", help="Base seed: map k's episodes use seed + k."),
-    robots: str = typer.Option("4", "--robots", help="Robot counts, space or comma separated."),
+    ms: MapSet,
     planners: str = typer.Option("learned mtsp frontier", "--planners",
                                  help="Planners, space or comma separated; learned:f16|q8|q4 adds a quantised message format as its own variant."),
     bandwidth: str = typer.Option("unlimited,100kbps,9.6kbps,1.2kbps", "--bandwidth",
@@ -142,8 +152,7 @@ def sweep(
     from comms.link import parse_gilbert
     from launch.sweep import SweepError, SweepSpec, Variant, link_grid, run_sweep
 
-    names = _episode_maps(maps, count, generate, seed)
-    ns = _int_list(robots, "--robots")
+    names, ns, seed = ms.names(), list(ms.robots), ms.seed
     threshold, max_steps, checkpoint, base = s.world.threshold, s.world.max_steps, s.team.checkpoint, s.link
     max_message_bytes = base.max_message_bytes
     variants = [Variant.parse(v) for v in planners.replace(",", " ").split()]
@@ -176,7 +185,7 @@ def sweep(
             if warn:
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = SweepSpec(names, variants, ns, links, threshold, max_steps, seed,
-                     checkpoint=checkpoint, paper_maps=maps is not None, oracle=oracle)
+                     checkpoint=checkpoint, paper_maps=ms.maps is not None, oracle=oracle)
     n_eps = len(spec.tasks())
     err_console.print(f"sweep: {len(links)} link cells x {len(variants)} planners x {len(ns)} team sizes x "
                       f"{len(names)} maps = {n_eps} episodes -> {out}/", highlight=False)

@@ -14,6 +14,7 @@ from typing import Optional
 import typer
 
 from launch import options as O
+from launch.options import check_router_access
 from launch.command import err_console, user_errors, with_scenario
 from launch.report import (check_memory, export_mcap_file, mcap_recording, print_header, print_outputs, print_summary,
                            progress_line, write_summary)
@@ -122,8 +123,6 @@ def sim(
             raise UsageError(str(exc)) from None
 
 
-
-
 def _faults(kill: list[str], stall: list[str], n: int, max_steps: int | None = None):
     from launch.run import Faults
 
@@ -151,8 +150,6 @@ def _faults(kill: list[str], stall: list[str], n: int, max_steps: int | None = N
     return f
 
 
-
-
 @user_errors
 @with_scenario
 @takes(RunSettings, exclude=("team.planner", "team.checkpoint", "team.message_ablation", "team.message_format"))
@@ -173,30 +170,9 @@ def world(
     robot with BWEXPLORE_ZENOH_USER=robotI and BWEXPLORE_ZENOH_PASSWORD=... in its environment."""
     from launch.run import serve_world
 
-    from comms.security import USERS_FORMAT, check_users_file
-
-    if users is not None and insecure:
-        raise UsageError("give either --users FILE or --insecure, not both")
-    if users is None and not insecure:
-        raise UsageError(f"bwexplore world is secure by default: give --users FILE ({USERS_FORMAT}, "
-                         f"I = 0..{s.team.robots - 1}; chmod 600), or --insecure for no authentication (debugging only)")
-    from comms.zenoh_io import endpoint_clash
-
-    clash = endpoint_clash(listen)
-    if clash:
-        raise UsageError(f"--listen {clash}")
-    if users is not None:
-        try:
-            check_users_file(users, s.team.robots)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        if users.stat().st_mode & 0o077:
-            err_console.print(f"[bold yellow]warning:[/] {users} is readable by other users (chmod 600 it)",
-                              highlight=False, soft_wrap=True)
+    check_router_access("world", listen, users, insecure, s.team.robots)
     serve_world(s, [listen], connect.split(",") if connect else None, users,
                 O.recorder_config(s.recording.record, s.recording.viewer, recording_id), summary_json)
-
-
 
 
 @user_errors
@@ -219,8 +195,6 @@ def robot(
     run_robot(RobotProcessConfig(id, t.robots, t.planner, s.seed, tuple(connect.split(",")), t.checkpoint,
                                  recorder=O.recorder_config(s.recording.record, s.recording.viewer, recording_id),
                                  message_ablation=t.message_ablation, message_format=t.message_format))
-
-
 
 
 @user_errors

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from launch import options as O
+from launch.options import check_router_access
 from launch.command import console, err_console, user_errors
 from launch.ros2.settings import ExploreSettings, SimSettings, TopicSettings
 from launch.settings import RunSettings, UsageError
@@ -78,23 +79,10 @@ def sim(
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """The bwexplore world as a ROS 2 simulator: per robot its SLAM-like map, pose and odometry; robots follow goal_pose."""
-    from comms.security import USERS_FORMAT, check_users_file
-    from comms.zenoh_io import endpoint_clash
     from launch.ros2 import require_rclpy
     from launch.ros2.sim import RosSim
 
-    if users is not None and insecure:
-        raise UsageError("give either --users FILE or --insecure, not both")
-    if users is None and not insecure:
-        raise UsageError(f"bwexplore ros2 sim is secure by default: give --users FILE ({USERS_FORMAT}), or --insecure")
-    if users is not None:
-        try:
-            check_users_file(users, s.team.robots)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-    clash = endpoint_clash(listen)
-    if clash:
-        raise UsageError(f"--listen {clash}")
+    check_router_access("ros2 sim", listen, users, insecure, s.team.robots)
     if summary_json is not None:
         O.check_output(summary_json, "--summary-json")
     require_rclpy()

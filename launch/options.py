@@ -72,3 +72,28 @@ from comms.zenoh_io import ConnectError  # noqa: E402
 from launch.ros2 import Ros2Missing  # noqa: E402
 
 USER_ERRORS = (SpecError, MapError, ChannelConfigError, UnknownPlannerError, CheckpointError, ConnectError, Ros2Missing)
+
+
+def check_router_access(command: str, listen: str, users: Optional[Path], insecure: bool, robots: int) -> None:
+    """A process that hosts the team's router (``world``, ``ros2 sim``) is secure by default: a checked
+    users file, or --insecure said out loud; and its --listen port must be free. Before it starts."""
+    from comms.security import USERS_FORMAT, check_users_file
+    from comms.zenoh_io import endpoint_clash
+
+    if users is not None and insecure:
+        raise UsageError("give either --users FILE or --insecure, not both")
+    if users is None and not insecure:
+        raise UsageError(f"bwexplore {command} is secure by default: give --users FILE ({USERS_FORMAT}, "
+                         f"I = 0..{robots - 1}; chmod 600), or --insecure for no authentication (debugging only)")
+    clash = endpoint_clash(listen)
+    if clash:
+        raise UsageError(f"--listen {clash}")
+    if users is not None:
+        try:
+            check_users_file(users, robots)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if users.stat().st_mode & 0o077:
+            import sys
+
+            print(f"warning: {users} is readable by other users (chmod 600 it)", file=sys.stderr)

@@ -97,7 +97,7 @@ def _float_options():
 
 
 REQUIRED = {("robot",): ["--id", "0"], ("export",): ["x.rrd", "--mcap", "x.mcap"], ("render",): ["x.rrd"],
-            ("view",): ["x.rrd"], ("maps", "show"): ["x.png"]}
+            ("view",): ["x.rrd"], ("maps", "show"): ["x.png"], ("ros2", "explore"): ["--robot", "0"]}
 
 
 @pytest.mark.parametrize("command,flag", _float_options(), ids=lambda v: " ".join(v) if isinstance(v, tuple) else v)

@@ -16,22 +16,19 @@ def _paper_net() -> dict:
     return NetConfig().to_dict()
 
 
-def _ints(text) -> tuple[int, ...]:
-    if isinstance(text, (tuple, list)):
-        return tuple(int(v) for v in text)
-    try:
-        return tuple(int(v) for v in str(text).split(","))
-    except ValueError:
-        raise SpecError(f"--episodes takes whole numbers, comma separated, e.g. 120,60; got {text!r}") from None
+def _list_of(kind: type, flag: str, example: str):
+    """A comma-separated flag value (or a sequence) -> a tuple of ``kind``; one line naming the flag."""
+    def parse(text) -> tuple:
+        items = text if isinstance(text, (tuple, list)) else str(text).split(",")
+        try:
+            return tuple(kind(v) for v in items)
+        except ValueError:
+            raise SpecError(f"{flag} takes {kind.__name__} values, comma separated, e.g. {example}; got {text!r}") from None
+    return parse
 
 
-def _floats(text) -> tuple[float, ...]:
-    if isinstance(text, (tuple, list)):
-        return tuple(float(v) for v in text)
-    try:
-        return tuple(float(v) for v in str(text).split(","))
-    except ValueError:
-        raise SpecError(f"--betas takes probabilities, comma separated, e.g. 1,0.5,0; got {text!r}") from None
+_ints = _list_of(int, "--episodes", "120,60")
+_floats = _list_of(float, "--betas", "1,0.5,0")
 
 
 def _names(text) -> tuple[str, ...]:
