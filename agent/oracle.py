@@ -44,10 +44,10 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
 from agent.graph import shortest_paths
-from agent.planners.mtsp import ROUTE_SCALE
+from agent.routing import RouteSearch
+from agent.routing import min_max_routes as solve_routes
 from world.core import seeds_for
 from world.lattice import pack_neighbours
 from world.maps import GridMap
@@ -165,38 +165,14 @@ def compact_graph(truth: TruthGraph, component: np.ndarray) -> tuple[np.ndarray,
 
 
 def min_max_routes(cost_m: np.ndarray, n_vehicles: int, search: OracleSearch) -> tuple[list[list[int]], bool]:
-    """Open min-max routes over ``cost_m`` (metres; rows/cols 0..V-1 are the vehicles' starts, the
-    rest places to visit once), modelled as ``agent.planners.mtsp.solve_min_max_routes`` does (a
-    free dummy end, a global span cost), but with the oracle's search bounded by a solution count
-    rather than the clock, and the costs as a matrix (no Python callback per arc). Returns (per vehicle the visited place indices, whether the
-    safety time limit stopped the search)."""
-    n = cost_m.shape[0]
-    end = n  # a dummy end reached for free: open routes
-    big = np.zeros((n + 1, n + 1), np.int64)
-    big[:n, :n] = np.round(np.minimum(cost_m, 1e6) * ROUTE_SCALE).astype(np.int64)
-    manager = pywrapcp.RoutingIndexManager(n + 1, n_vehicles, list(range(n_vehicles)), [end] * n_vehicles)
-    routing = pywrapcp.RoutingModel(manager)
-    cb = routing.RegisterTransitMatrix(big.tolist())  # evaluated in C++: no Python call per arc
-    routing.SetArcCostEvaluatorOfAllVehicles(cb)
-    routing.AddDimension(cb, 0, int(big.max()) * (n + 1) + 1, True, "distance")
-    routing.GetDimensionOrDie("distance").SetGlobalSpanCostCoefficient(search.span_coefficient)
-    params = pywrapcp.DefaultRoutingSearchParameters()
-    params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-    params.local_search_metaheuristic = getattr(routing_enums_pb2.LocalSearchMetaheuristic, search.metaheuristic)
-    params.solution_limit = search.solution_limit
-    params.time_limit.FromMilliseconds(int(search.time_limit_s * 1000))
-    t0 = time.perf_counter()
-    sol = routing.SolveWithParameters(params)
-    hit = time.perf_counter() - t0 >= 0.98 * search.time_limit_s
-    if sol is None:
+    """The one routing model (``agent.routing``), with the oracle's search bounded by a solution
+    count rather than the clock. Returns (per vehicle the visited place indices, whether the safety
+    time limit stopped the search)."""
+    r = solve_routes(cost_m, n_vehicles, RouteSearch(search.span_coefficient, search.metaheuristic,
+                                                      search.solution_limit, search.time_limit_s))
+    if not r.solved:
         raise RuntimeError("oracle: OR-tools found no route (this should not happen on open routes)")
-    routes: list[list[int]] = [[] for _ in range(n_vehicles)]
-    for v in range(n_vehicles):
-        idx = sol.Value(routing.NextVar(routing.Start(v)))
-        while not routing.IsEnd(idx):
-            routes[v].append(manager.IndexToNode(idx))
-            idx = sol.Value(routing.NextVar(idx))
-    return routes, hit
+    return r.routes, r.hit_time_limit
 
 
 class _Plan:

@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from agent.planners import LEARNED, PLANNERS
+from launch.stats import mean_ci
 from comms.link import LinkConfig
 
 # DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
@@ -351,7 +352,7 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         succ = np.mean([r["success"] for r in rs]) * 100
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED else p
         name += f" [{spec.message_format}]" if format_of(p, spec.message_format) != "f32" else ""
-        half = 1.96 * D.std(ddof=1) / np.sqrt(len(D)) if len(D) > 1 else float("nan")  # normal approx. of the mean
+        half = mean_ci(D)[1] if len(D) > 1 else float("nan")  # launch.stats: the one interval method
         dor = [r["D_oracle_m"] for r in rs if r.get("D_oracle_m") is not None]
         ratio = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]
         dor_s = f"{np.mean(dor):.1f}" if dor else "-"

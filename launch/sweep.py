@@ -192,25 +192,7 @@ def _row(rec: dict, settings: dict) -> dict:
 
 
 # ---------------------------------------------------------------- statistics
-def mean_ci(xs: list[float]) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % confidence interval (Student t; 0 for one value)."""
-    from scipy import stats
-
-    a = np.asarray(xs, float)
-    if len(a) < 2:
-        return float(a.mean()) if len(a) else math.nan, 0.0
-    return float(a.mean()), float(stats.t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a)))
-
-
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate k / n."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, c - h), min(1.0, c + h)
+from launch.stats import mean_ci, wilson  # noqa: E402,F401  (the one interval method)
 
 
 def summarize(rows: list[dict]) -> list[dict]:

@@ -28,7 +28,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 
 def run_bench(ck: Path, out: Path, a, seed: int, ablation: bool) -> dict[tuple[str, int], dict]:
@@ -41,11 +40,7 @@ def run_bench(ck: Path, out: Path, a, seed: int, ablation: bool) -> dict[tuple[s
     return {(r["map"], int(r["robots"])): r for r in rows if r["planner"] == "learned"}
 
 
-def interval(x: np.ndarray) -> tuple[float, float]:
-    if len(x) < 2:
-        return float("nan"), float("nan")
-    h = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x))
-    return float(x.mean() - h), float(x.mean() + h)
+from launch.stats import interval  # noqa: E402  (the one interval method)
 
 
 BOOTSTRAP_DRAWS = 5000

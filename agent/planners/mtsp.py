@@ -19,16 +19,12 @@ from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
-from ortools.constraint_solver import pywrapcp, routing_enums_pb2
+from agent.routing import SAFETY_LIMIT_S, RouteSearch, min_max_routes
 
 from comms.schema import Payload
 from world.geometry import segment_free
 from agent.planners.base import PlannerBase
 
-ROUTE_SCALE = 100  # OR-tools wants integer costs: centimetres
-# The greedy descent stops at its local optimum; the wall-clock limit is only a safety net, set far
-# above any solve seen (tens of ms), so a loaded machine never cuts a search short and changes a route.
-SAFETY_LIMIT_S = 30.0
 
 
 @nb.njit(cache=True, nogil=True)
@@ -85,38 +81,9 @@ def cover_viewpoints(belief: np.ndarray, frontier: np.ndarray, node_cells: np.nd
 
 
 def solve_min_max_routes(cost: np.ndarray, n_vehicles: int, time_limit_s: float = SAFETY_LIMIT_S) -> list[list[int]]:
-    """Open multi-vehicle routes over ``cost`` (metres): nodes 0..V-1 are the vehicles' starts,
-    the rest are places to visit; every place is visited once; the longest route is minimised.
-
-    Returns, per vehicle, the sequence of visited place indices (into ``cost``, excluding starts).
-    """
-    n = cost.shape[0]
-    end = n  # a dummy end node reached for free: open routes
-    big = np.zeros((n + 1, n + 1), np.int64)
-    big[:n, :n] = np.round(np.minimum(cost, 1e6) * ROUTE_SCALE).astype(np.int64)
-    big[:, end] = 0
-    big[end, :] = 0
-    manager = pywrapcp.RoutingIndexManager(n + 1, n_vehicles, list(range(n_vehicles)), [end] * n_vehicles)
-    routing = pywrapcp.RoutingModel(manager)
-    cb = routing.RegisterTransitMatrix(big.tolist())  # evaluated in C++: no Python call per arc
-    routing.SetArcCostEvaluatorOfAllVehicles(cb)
-    routing.AddDimension(cb, 0, int(big.max()) * (n + 1) + 1, True, "distance")
-    dim = routing.GetDimensionOrDie("distance")
-    dim.SetGlobalSpanCostCoefficient(100)  # min-max: the longest route dominates the objective
-    params = pywrapcp.DefaultRoutingSearchParameters()
-    params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
-    params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GREEDY_DESCENT
-    params.time_limit.FromMilliseconds(int(time_limit_s * 1000))
-    sol = routing.SolveWithParameters(params)
-    routes: list[list[int]] = [[] for _ in range(n_vehicles)]
-    if sol is None:
-        return routes
-    for v in range(n_vehicles):
-        idx = sol.Value(routing.NextVar(routing.Start(v)))
-        while not routing.IsEnd(idx):
-            routes[v].append(manager.IndexToNode(idx))
-            idx = sol.Value(routing.NextVar(idx))
-    return routes
+    """Open min-max routes over ``cost`` (metres; ``agent.routing``): per vehicle the visited place
+    indices (starts excluded); empty routes when OR-tools finds none."""
+    return min_max_routes(cost, n_vehicles, RouteSearch(time_limit_s=time_limit_s)).routes
 
 
 @dataclass

@@ -13,7 +13,6 @@ every node is lost, or every live node has nothing left; the summary names why.
 from __future__ import annotations
 
 import json
-import math
 import queue
 import time
 from collections import deque
