@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from agent.planners import LEARNED, PLANNERS
 from launch.stats import mean_ci
+from world.mapref import MapRef
 from comms.link import LinkConfig
 
 # DESIGN.md section 4: the paper's results (theta = 0.95, its 100 test maps), MB
@@ -99,34 +100,23 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
 
 
 def _map_digest(map_name: str) -> str | None:
-    """A map file's content (with a YAML's image): a map edited in place is a new map."""
-    if map_name.startswith("generated:"):
-        return None
-    p = Path(map_name)
-    h = hashlib.sha256(p.read_bytes())
-    if p.suffix.lower() in (".yaml", ".yml"):
-        from world.rosmap import read_meta
-
-        h.update(read_meta(p).image.read_bytes())
-    return h.hexdigest()[:16]
+    return MapRef(map_name).digest()
 
 
 def episode_key(settings: dict) -> str:
     m = settings["map"]
-    stem = m.replace("generated:", "gen") if m.startswith("generated:") else Path(m).stem
+    stem = MapRef(m).stem
     digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]
     return f"{stem}__{settings['planner']}__N{settings['robots']}__{digest}"
 
 
 def _load_map(map_name: str):
-    from world.maps import generate_dungeon, load_map
-
-    return generate_dungeon(int(map_name.split(":")[1])) if map_name.startswith("generated:") else load_map(map_name)
+    return MapRef(map_name).load()
 
 
 def _map_label(map_name: str) -> str:
     """The map's name in records and tables."""
-    return map_name if map_name.startswith("generated:") else Path(map_name).stem
+    return MapRef(map_name).label
 
 
 def oracle_settings(spec: BenchSpec, k: int, map_name: str, n: int) -> dict:

@@ -52,10 +52,11 @@ class MapSet:
 
     def names(self) -> list[str]:
         from launch.bench import BenchError, list_maps
+        from world.mapref import MapRef
 
         try:
             return list_maps(self.maps, self.count) if self.maps is not None else \
-                [f"generated:{self.seed + k}" for k in range(self.generate)]
+                [MapRef.generated(self.seed + k).text for k in range(self.generate)]
         except BenchError as exc:
             raise UsageError(str(exc)) from None
 
@@ -94,9 +95,9 @@ def bench(
         check_options(next((p for p in LEARNED if p in ps), ps[0]), message_ablation,
                       message_format)
     if link.max_message_bytes is not None:
-        from world.maps import generate_dungeon, load_map
+        from world.mapref import MapRef
 
-        first = generate_dungeon(int(names[0].split(":")[1])) if names[0].startswith("generated:") else load_map(names[0])
+        first = MapRef(names[0]).load()
         for p in ps:
             warn = message_fit_warning(p, link, first, message_format)
             if warn:
@@ -177,9 +178,9 @@ def sweep(
     if not os.access(out, os.W_OK):
         raise UsageError(f"--out {out}: not writable")
     if max_message_bytes is not None:
-        from world.maps import generate_dungeon, load_map
+        from world.mapref import MapRef
 
-        first = generate_dungeon(int(names[0].split(":")[1])) if names[0].startswith("generated:") else load_map(names[0])
+        first = MapRef(names[0]).load()
         for v in variants:
             warn = message_fit_warning(v.planner, base, first, v.message_format)
             if warn:

@@ -21,6 +21,7 @@ import typer
 from agent.planners import LEARNED, MESSAGE_ABLATIONS, MESSAGE_FORMATS, PLANNERS, planner_help, planner_names
 from comms.link import LinkConfig
 from comms.spec import SpecError, check_fields, opt
+from world.mapref import MapRef
 from world.maps import GridMap, generate_dungeon, load_map, start_region
 from world.world import WorldConfig
 
@@ -81,7 +82,7 @@ class MapSettings:
 
     @property
     def name(self) -> str:
-        return str(self.file) if self.file else f"generated:{self.generate or 0}"
+        return str(self.file) if self.file else MapRef.generated(self.generate or 0).text
 
     def load(self) -> GridMap:
         if self.file is None:
