@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import queue
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Callable
 
@@ -34,6 +35,7 @@ class RobotProcessConfig:
     message_ablation: str | None = None
     message_format: str = "f32"
     lease_ms: int | None = None  # the Zenoh lease (as the world's)
+    tls: str | None = None  # folder with the run's ca.pem (comms.tls): connect over tls/ endpoints
 
 
 def _decoded(data: bytes):
@@ -52,6 +54,10 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
         tl.mark("start", robot=cfg.robot)
     q: queue.SimpleQueue = queue.SimpleQueue()  # the C queue: about 15 us less per message than Queue
     conf = client_auth(Z.make_config("client", connect=list(cfg.connect), lease_ms=cfg.lease_ms))  # credentials from the environment
+    if cfg.tls is not None:
+        from comms.tls import TlsFiles, apply_tls
+
+        apply_tls(conf, TlsFiles(Path(cfg.tls)), router=False)
     robot, n = cfg.robot, cfg.n_robots
     planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation, cfg.message_format)  # a bad checkpoint fails here, before joining
     if tl is not None:

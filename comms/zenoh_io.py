@@ -130,8 +130,10 @@ def _tcp_accepts(endpoint: str) -> bool | None:
 def _connect_failure(endpoints: list[str], accepted: bool) -> str:
     up = [e for e in endpoints if _tcp_accepts(e)] or (endpoints if accepted else [])
     if up:
+        tls = (" (over TLS: or the world's certificate is not signed by this --tls ca.pem for the name dialled)"
+               if any(e.startswith("tls/") for e in up) else "")
         return (f"the router at {', '.join(up)} accepted the connection but refused the session: its "
-                "authentication (BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD) or transport settings do not match")
+                f"authentication (BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD) or transport settings do not match{tls}")
     return f"nothing is listening at {', '.join(endpoints) or 'the configured endpoints'} (wrong endpoint, or the world is not running)"
 
 

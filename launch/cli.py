@@ -17,7 +17,7 @@ app.add_typer(maps_app, name="maps")
 app.add_typer(cmd_ros2.ros2_app, name="ros2")
 for command in (cmd_episode.sim, cmd_bench.bench, cmd_bench.sweep, cmd_episode.world, cmd_episode.robot,
                 cmd_episode.run, cmd_train.train, cmd_tools.scenarios, cmd_tools.render, cmd_tools.export,
-                cmd_tools.view):
+                cmd_tools.view, cmd_tools.certs):
     app.command()(command)
 maps_app.command("generate")(cmd_tools.maps_generate)
 maps_app.command("show")(cmd_tools.maps_show)

@@ -163,6 +163,7 @@ def world(
     users: Optional[Path] = typer.Option(None, "--users", help="Required unless --insecure: the users file, one line per user, robotI:PASSWORD for each robot I and operator:PASSWORD (chmod 600). Every session must authenticate, and robot I may use only its own keys. Each robot reads its user and password from BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD in its environment."),
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control: any session on the port reads and writes every key (debugging only)."),
     recording_id: str = O.RecordingIdOpt,
+    tls: Optional[Path] = O.TlsOpt,
 ) -> None:
     """The world server: true map, motion, sensing, clock, and the radio channel (Zenoh router).
 
@@ -171,8 +172,9 @@ def world(
     from launch.run import serve_world
 
     check_router_access("world", listen, users, insecure, s.team.robots)
+    O.check_tls(tls, [listen], "--listen", router=True)
     serve_world(s, [listen], connect.split(",") if connect else None, users,
-                O.recorder_config(s.recording.record, s.recording.viewer, recording_id), summary_json)
+                O.recorder_config(s.recording.record, s.recording.viewer, recording_id), summary_json, tls=tls)
 
 
 @user_errors
@@ -182,6 +184,7 @@ def robot(
     id: int = typer.Option(..., "--id", help="This robot's index, 0..N-1."),
     connect: str = typer.Option("tcp/127.0.0.1:7447", "--connect", help="Zenoh endpoint of the world's router (or a zenohd)."),
     recording_id: str = O.RecordingIdOpt,
+    tls: Optional[Path] = O.TlsOpt,
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
     shape and the lattice spec come from the world with the first scan."""
@@ -192,9 +195,11 @@ def robot(
     check_planner(t.planner, t.checkpoint)
     if not 0 <= id < t.robots:
         raise UsageError(f"--id must be in 0..{t.robots - 1}, got {id}")
+    O.check_tls(tls, connect.split(","), "--connect", router=False)
     run_robot(RobotProcessConfig(id, t.robots, t.planner, s.seed, tuple(connect.split(",")), t.checkpoint,
                                  recorder=O.recorder_config(s.recording.record, s.recording.viewer, recording_id),
-                                 message_ablation=t.message_ablation, message_format=t.message_format))
+                                 message_ablation=t.message_ablation, message_format=t.message_format,
+                                 tls=str(tls) if tls else None))
 
 
 @user_errors

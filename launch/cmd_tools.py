@@ -155,3 +155,23 @@ def view(
     from launch.webview import view_recording
 
     view_recording(file, port, host, linger)
+
+
+@user_errors
+def certs(
+    out: Path = typer.Option(..., "--out", help="Folder to write ca.pem, ca.key, router.pem, router.key into (created)."),
+    host: list[str] = typer.Option(..., "--host", help="A name or address robots dial the world by (repeatable), e.g. "
+                                   "--host world.lan --host 10.0.0.5."),
+    days: int = typer.Option(365, "--days", min=1, help="Days the certificates are valid."),
+) -> None:
+    """Make a run's TLS certificates: a private authority and the world's certificate (for world/robot --tls)."""
+    from comms.tls import TlsError, make_certs
+
+    try:
+        files = make_certs(out, host, days)
+    except TlsError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        raise UsageError(f"--out {out}: {exc.strerror}") from None
+    console.print(f"wrote {files.ca} (give it to every robot), {files.cert} and {files.key} (the world's; key mode 0600), "
+                  f"{files.ca_key} (keep it off the robots) for {', '.join(host)}", highlight=False)

@@ -23,6 +23,8 @@ from world.maps import MapError
 SummaryOpt = typer.Option(None, "--summary-json", help="Write the run summary to this JSON file.")
 ImageOpt = typer.Option(None, "--image", help="Write a PNG of the final true map, explored union and trajectories.")
 
+TlsOpt = typer.Option(None, "--tls", help="Folder of the run's certificates (`bwexplore certs`): Zenoh over TLS, "
+                      "endpoints tls/HOST:PORT; the world needs ca.pem, router.pem, router.key, a robot ca.pem.")
 RecordingIdOpt = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run.")
 ViewerHostOpt = typer.Option("127.0.0.1", "--viewer-host", help="Address the --viewer web servers listen on; 0.0.0.0 exposes "
                              "them to the network WITHOUT authentication (anyone who reaches the ports sees the run).")
@@ -97,3 +99,15 @@ def check_router_access(command: str, listen: str, users: Optional[Path], insecu
             import sys
 
             print(f"warning: {users} is readable by other users (chmod 600 it)", file=sys.stderr)
+
+
+def check_tls(folder: Optional[Path], endpoints: list[str], flag: str, router: bool) -> None:
+    """--tls and tls/ endpoints go together, and the certificate files are there, before anything starts."""
+    from comms.tls import TlsError, TlsFiles, check_endpoints
+
+    try:
+        check_endpoints(endpoints, flag, folder is not None)
+        if folder is not None:
+            TlsFiles(folder).check(router)
+    except TlsError as exc:
+        raise UsageError(str(exc)) from None

@@ -158,21 +158,21 @@ class ProcessGroup:
 
 
 def world_server(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
-                 recorder, gmap=None):
+                 recorder, gmap=None, tls: Path | None = None):
     """The world server of these settings, built but not yet serving (no session, no recorder)."""
     from world.server import ServerConfig, WorldServer
 
     scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
                         lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
-                        users_file=users, recorder=recorder, settings={"command": "run", **s.describe()})
+                        users_file=users, tls=tls, recorder=recorder, settings={"command": "run", **s.describe()})
     return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg)
 
 
 def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
-                recorder, summary_path: Path | None, gmap=None) -> dict:
+                recorder, summary_path: Path | None, gmap=None, tls: Path | None = None) -> dict:
     """The world server process's main: the settings tree in (and the map, when the launcher has
     already loaded it), the summary out."""
-    return world_server(s, listen, connect, users, recorder, gmap).serve(summary_path)
+    return world_server(s, listen, connect, users, recorder, gmap, tls).serve(summary_path)
 
 
 def cpu_plan(n_procs: int) -> list[int | None]:

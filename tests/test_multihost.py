@@ -245,3 +245,65 @@ def test_fault_injector_ignores_malformed_control_messages():
         if victim.poll() is None:
             victim.kill()
             victim.wait()
+
+
+SNIFF = """
+import socket, sys, time
+from pathlib import Path
+s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.ntohs(3))
+s.bind((sys.argv[1], 0))
+s.settimeout(0.2)
+out, stop = open(sys.argv[2], "wb"), Path(sys.argv[3])
+Path(sys.argv[2] + ".ready").write_text("ready")
+while not stop.exists():
+    try:
+        out.write(s.recv(65535))
+    except socket.timeout:
+        pass
+out.close()
+"""
+
+
+@pytest.mark.parametrize("scheme", ["tcp", "tls"])
+def test_tls_across_hosts_hides_the_traffic(two_hosts, tmp_path, scheme):
+    """Every frame on the veth, captured in the world's namespace (a raw socket): over plain TCP the
+    run's key expressions and user names cross in the clear (the capture works, so the check can
+    fail); with `bwexplore certs` and --tls none of them does, and the run completes. A robot
+    holding another authority's ca.pem is refused."""
+    from comms.tls import make_certs
+
+    world_ns, robot_ns = two_hosts
+    users, creds = make_credentials(1, tmp_path)
+    endpoint = f"{scheme}/{WORLD_IP}:{PORT}"
+    tls = ["--tls", str(make_certs(tmp_path / "certs", [WORLD_IP]).folder)] if scheme == "tls" else []
+    cap, stop = tmp_path / "veth.bin", tmp_path / "stop"
+    sniffer = subprocess.Popen(["ip", "netns", "exec", world_ns, sys.executable, "-c", SNIFF, "bwx-w", str(cap), str(stop)])
+    procs = Procs(tmp_path)
+    try:
+        wait_for(lambda: Path(str(cap) + ".ready").exists() or sniffer.poll() is not None, 30, "the capture")
+        assert sniffer.poll() is None, "the raw-socket capture did not start"
+        summary = tmp_path / "summary.json"
+        world = procs.start("world", world_ns, ["world", "--listen", endpoint, "--users", str(users), "--robots", "1",
+                                                "--generate", "3", "--max-steps", "6", "--summary-json", str(summary), *tls])
+        wait_for(lambda: world.poll() is not None or (_hex(WORLD_IP, PORT), "00000000:0000", LISTEN) in _tcp(world.pid),
+                 90, "the world to listen", poll_s=0.1)
+        robot = ["robot", "--robots", "1", "--planner", "greedy", "--connect", endpoint, "--id", "0"]
+        if scheme == "tls":  # another authority's certificate: the world's is not trusted, so no session
+            other = make_certs(tmp_path / "other", [WORLD_IP]).folder
+            bad = procs.start("wrong-ca", robot_ns, [*robot, "--tls", str(other)], ("robot0", creds["robot0"]))
+            assert bad.wait(timeout=90) != 0, procs.logs()
+        r0 = procs.start("robot0", robot_ns, [*robot, *tls], ("robot0", creds["robot0"]))
+        assert world.wait(timeout=180) == 0, procs.logs()
+        assert r0.wait(timeout=30) == 0, procs.logs()
+        assert json.loads(summary.read_text())["steps"] > 0
+    finally:
+        stop.write_text("stop")
+        sniffer.wait(timeout=10)
+        procs.stop()
+    data = cap.read_bytes()
+    assert len(data) > 10_000, len(data)  # the run's traffic was captured
+    clear = [s for s in (b"bw/robot/0/scan", b"bw/alive/robot", b"robot0") if s in data]
+    if scheme == "tcp":
+        assert clear, "nothing readable on a plain TCP link: the capture would not show a leak either"
+    else:
+        assert not clear, f"readable on the TLS link: {clear}"

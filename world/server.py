@@ -49,6 +49,7 @@ class ServerConfig:
     decision_window_s: float = 1.0  # simulated seconds between publishing and deciding
     lease_ms: int | None = None
     users_file: Path | None = None  # user:password dictionary: enables authentication + access control
+    tls: Path | None = None  # the run's certificates (comms.tls): listen on tls/ endpoints with them
     recorder: object | None = None  # world.viz.RecorderConfig: log the world side to Rerun
     settings: dict | None = None  # the run's settings, for the recording's text document
 
@@ -98,6 +99,10 @@ class WorldServer:
                              connect=list(self.scfg.connect) if self.scfg.connect else None, lease_ms=self.scfg.lease_ms)
         if self.scfg.users_file is not None:
             secure_router(conf, self.n, self.scfg.users_file)
+        if self.scfg.tls is not None:
+            from comms.tls import TlsFiles, apply_tls
+
+            apply_tls(conf, TlsFiles(self.scfg.tls), router=True)
         tl = self.tl
         if tl is not None:
             tl.mark("start")
