@@ -57,7 +57,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
     if cfg.tls is not None:
         from comms.tls import TlsFiles, apply_tls
 
-        apply_tls(conf, TlsFiles(Path(cfg.tls)), router=False)
+        apply_tls(conf, TlsFiles(Path(cfg.tls)), router=False, robot=cfg.robot)
     robot, n = cfg.robot, cfg.n_robots
     planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation, cfg.message_format)  # a bad checkpoint fails here, before joining
     if tl is not None:

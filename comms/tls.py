@@ -48,8 +48,16 @@ class TlsFiles:
     def key(self) -> Path:
         return self.folder / "router.key"
 
-    def check(self, router: bool) -> "TlsFiles":
+    def robot_cert(self, i: int) -> Path:
+        return self.folder / f"robot{i}.pem"
+
+    def robot_key(self, i: int) -> Path:
+        return self.folder / f"robot{i}.key"
+
+    def check(self, router: bool, robot: int | None = None) -> "TlsFiles":
         need = [self.ca] + ([self.cert, self.key] if router else [])
+        if robot is not None:
+            need += [self.robot_cert(robot), self.robot_key(robot)]
         missing = [p.name for p in need if not p.is_file()]
         if missing:
             raise TlsError(f"--tls {self.folder}: no {', '.join(missing)} there (make them with `bwexplore certs "
@@ -57,8 +65,9 @@ class TlsFiles:
         return self
 
 
-def make_certs(folder: Path, hosts: list[str], days: int = 365) -> TlsFiles:
-    """A fresh authority and a router certificate for ``hosts`` (DNS names or IP addresses)."""
+def make_certs(folder: Path, hosts: list[str], robots: int = 0, days: int = 365) -> TlsFiles:
+    """A fresh authority, a router certificate for ``hosts`` (DNS names or IP addresses) and a client
+    certificate for each of ``robots`` robots (mutual TLS: the world refuses a robot without one)."""
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -94,6 +103,16 @@ def make_certs(folder: Path, hosts: list[str], days: int = 365) -> TlsFiles:
             .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
             .sign(ca_key, hashes.SHA256()))
     files = TlsFiles(folder)
+    robot_pairs = []
+    for i in range(robots):
+        rkey = ec.generate_private_key(ec.SECP256R1())
+        rcert = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"robot{i}")]))
+                 .issuer_name(ca_name).public_key(rkey.public_key()).serial_number(x509.random_serial_number())
+                 .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                 .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+                 .sign(ca_key, hashes.SHA256()))
+        robot_pairs.append((i, rcert, rkey))
 
     def write(path: Path, data: bytes, secret: bool) -> None:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if secret else 0o644)
@@ -106,6 +125,9 @@ def make_certs(folder: Path, hosts: list[str], days: int = 365) -> TlsFiles:
     write(files.ca_key, ca_key.private_bytes(pem, serialization.PrivateFormat.PKCS8, plain), True)
     write(files.cert, cert.public_bytes(pem), False)
     write(files.key, key.private_bytes(pem, serialization.PrivateFormat.PKCS8, plain), True)
+    for i, rcert, rkey in robot_pairs:
+        write(files.robot_cert(i), rcert.public_bytes(pem), False)
+        write(files.robot_key(i), rkey.private_bytes(pem, serialization.PrivateFormat.PKCS8, plain), True)
     return files
 
 
@@ -118,10 +140,17 @@ def check_endpoints(endpoints: list[str], flag: str, tls: bool) -> None:
         raise TlsError(f"{flag} {','.join(endpoints)}: a tls/ endpoint needs --tls DIR (the run's certificates)")
 
 
-def apply_tls(conf, files: TlsFiles, router: bool):
-    """Zenoh TLS settings on ``conf``: the authority for every link; the router's certificate to listen."""
+def apply_tls(conf, files: TlsFiles, router: bool, robot: int | None = None, mutual: bool = True):
+    """Zenoh TLS settings on ``conf``: the authority for every link; the router's certificate to
+    listen (with ``mutual``, it asks every robot for a certificate the authority signed); robot
+    ``robot``'s own certificate to connect with."""
     conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(files.ca)))
     if router:
         conf.insert_json5("transport/link/tls/listen_certificate", json.dumps(str(files.cert)))
         conf.insert_json5("transport/link/tls/listen_private_key", json.dumps(str(files.key)))
+    if mutual:
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    if robot is not None:
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(files.robot_cert(robot))))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(files.robot_key(robot))))
     return conf

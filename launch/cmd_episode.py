@@ -195,7 +195,7 @@ def robot(
     check_planner(t.planner, t.checkpoint)
     if not 0 <= id < t.robots:
         raise UsageError(f"--id must be in 0..{t.robots - 1}, got {id}")
-    O.check_tls(tls, connect.split(","), "--connect", router=False)
+    O.check_tls(tls, connect.split(","), "--connect", router=False, robot=id)
     run_robot(RobotProcessConfig(id, t.robots, t.planner, s.seed, tuple(connect.split(",")), t.checkpoint,
                                  recorder=O.recorder_config(s.recording.record, s.recording.viewer, recording_id),
                                  message_ablation=t.message_ablation, message_format=t.message_format,
@@ -215,6 +215,8 @@ def run(
     timeout: float = typer.Option(1800.0, "--timeout", help="Give up after this many wall-clock seconds (> 0, finite)."),
     scenario: Optional[str] = O.ScenarioOpt,
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
+    tls: bool = typer.Option(False, "--tls", help="Zenoh over mutual TLS on loopback, with fresh certificates made in "
+                             "the run's temp folder (what `world/robot --tls` do across hosts)."),
     mcap: Optional[Path] = O.McapOpt,
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
@@ -248,7 +250,7 @@ def run(
     t0 = time.perf_counter()
     try:
         line = progress_line(s.world.max_steps, quiet)
-        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap, progress=line)
+        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap, progress=line, tls=tls)
         if line:
             sys.stderr.write("\n")
     except KeyboardInterrupt:

@@ -162,16 +162,19 @@ def certs(
     out: Path = typer.Option(..., "--out", help="Folder to write ca.pem, ca.key, router.pem, router.key into (created)."),
     host: list[str] = typer.Option(..., "--host", help="A name or address robots dial the world by (repeatable), e.g. "
                                    "--host world.lan --host 10.0.0.5."),
+    robots: int = typer.Option(..., "--robots", "-n", min=1, help="Team size N: a certificate for each robot 0..N-1 "
+                               "(mutual TLS: the world refuses a robot without one)."),
     days: int = typer.Option(365, "--days", min=1, help="Days the certificates are valid."),
 ) -> None:
     """Make a run's TLS certificates: a private authority and the world's certificate (for world/robot --tls)."""
     from comms.tls import TlsError, make_certs
 
     try:
-        files = make_certs(out, host, days)
+        files = make_certs(out, host, robots, days)
     except TlsError as exc:
         raise UsageError(str(exc)) from None
     except OSError as exc:
         raise UsageError(f"--out {out}: {exc.strerror}") from None
-    console.print(f"wrote {files.ca} (give it to every robot), {files.cert} and {files.key} (the world's; key mode 0600), "
-                  f"{files.ca_key} (keep it off the robots) for {', '.join(host)}", highlight=False)
+    console.print(f"wrote {files.ca} (every robot needs it), {files.cert} and {files.key} (the world's, for "
+                  f"{', '.join(host)}), robot0..{robots - 1}.pem/.key (robot I needs its own pair), {files.ca_key} (keep it "
+                  "off the robots); keys are mode 0600", highlight=False)

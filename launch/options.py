@@ -24,7 +24,7 @@ SummaryOpt = typer.Option(None, "--summary-json", help="Write the run summary to
 ImageOpt = typer.Option(None, "--image", help="Write a PNG of the final true map, explored union and trajectories.")
 
 TlsOpt = typer.Option(None, "--tls", help="Folder of the run's certificates (`bwexplore certs`): Zenoh over TLS, "
-                      "endpoints tls/HOST:PORT; the world needs ca.pem, router.pem, router.key, a robot ca.pem.")
+                      "endpoints tls/HOST:PORT; the world needs ca.pem, router.pem, router.key; robot I ca.pem, robotI.pem, robotI.key (mutual TLS).")
 RecordingIdOpt = typer.Option("bwexplore", "--recording-id", help="Rerun recording id shared by all processes of a run.")
 ViewerHostOpt = typer.Option("127.0.0.1", "--viewer-host", help="Address the --viewer web servers listen on; 0.0.0.0 exposes "
                              "them to the network WITHOUT authentication (anyone who reaches the ports sees the run).")
@@ -101,13 +101,13 @@ def check_router_access(command: str, listen: str, users: Optional[Path], insecu
             print(f"warning: {users} is readable by other users (chmod 600 it)", file=sys.stderr)
 
 
-def check_tls(folder: Optional[Path], endpoints: list[str], flag: str, router: bool) -> None:
+def check_tls(folder: Optional[Path], endpoints: list[str], flag: str, router: bool, robot: int | None = None) -> None:
     """--tls and tls/ endpoints go together, and the certificate files are there, before anything starts."""
     from comms.tls import TlsError, TlsFiles, check_endpoints
 
     try:
         check_endpoints(endpoints, flag, folder is not None)
         if folder is not None:
-            TlsFiles(folder).check(router)
+            TlsFiles(folder).check(router, robot)
     except TlsError as exc:
         raise UsageError(str(exc)) from None

@@ -211,7 +211,8 @@ def warm_robot_code(server) -> None:
 
 
 def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
-           log=print, secure: bool = True, gmap=None, progress: Callable[[int, dict], None] | None = None) -> dict:
+           log=print, secure: bool = True, gmap=None, progress: Callable[[int, dict], None] | None = None,
+           tls: bool = False) -> dict:
     """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
     loaded it already (the forked world inherits it instead of loading it again)."""
     tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
@@ -225,7 +226,12 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))
     tmp.mkdir(parents=True, exist_ok=True)
     summary_path = tmp / "summary.json"
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
+    certs = None
+    if tls:  # fresh certificates for this run, in its temp folder (removed with it)
+        from comms.tls import make_certs
+
+        certs = make_certs(tmp / "certs", ["127.0.0.1"], n).folder
     group = ProcessGroup()
     creds: dict[str, str] = {}
     users_file = None
@@ -258,7 +264,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         # world child starts serving at once, and numba's start-up and kernel loads happen once, in
         # this process, for all children (each forked robot would otherwise pay ~0.5 s of CPU for
         # them at step 0).
-        server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap)
+        server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap, tls=certs)
         warm_robot_code(server)
         if tl is not None:
             tl.mark("world_built")
@@ -269,7 +275,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                                                      recorder=rec_cfg(i + 1),
                                                      message_ablation=s.team.message_ablation,
                                                      message_format=s.team.message_format,
-                                                     lease_ms=int(s.lease_s * 1000) if s.lease_s else None)),
+                                                     lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
+                                                     tls=str(certs) if certs else None)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
         if tl is not None:
             tl.mark("forked")

@@ -275,7 +275,7 @@ def test_tls_across_hosts_hides_the_traffic(two_hosts, tmp_path, scheme):
     world_ns, robot_ns = two_hosts
     users, creds = make_credentials(1, tmp_path)
     endpoint = f"{scheme}/{WORLD_IP}:{PORT}"
-    tls = ["--tls", str(make_certs(tmp_path / "certs", [WORLD_IP]).folder)] if scheme == "tls" else []
+    tls = ["--tls", str(make_certs(tmp_path / "certs", [WORLD_IP], robots=1).folder)] if scheme == "tls" else []
     cap, stop = tmp_path / "veth.bin", tmp_path / "stop"
     sniffer = subprocess.Popen(["ip", "netns", "exec", world_ns, sys.executable, "-c", SNIFF, "bwx-w", str(cap), str(stop)])
     procs = Procs(tmp_path)
@@ -288,10 +288,19 @@ def test_tls_across_hosts_hides_the_traffic(two_hosts, tmp_path, scheme):
         wait_for(lambda: world.poll() is not None or (_hex(WORLD_IP, PORT), "00000000:0000", LISTEN) in _tcp(world.pid),
                  90, "the world to listen", poll_s=0.1)
         robot = ["robot", "--robots", "1", "--planner", "greedy", "--connect", endpoint, "--id", "0"]
-        if scheme == "tls":  # another authority's certificate: the world's is not trusted, so no session
-            other = make_certs(tmp_path / "other", [WORLD_IP]).folder
-            bad = procs.start("wrong-ca", robot_ns, [*robot, "--tls", str(other)], ("robot0", creds["robot0"]))
-            assert bad.wait(timeout=90) != 0, procs.logs()
+        if scheme == "tls":
+            # another authority's files: the world's certificate is not trusted, nor is the robot's
+            other = make_certs(tmp_path / "other", [WORLD_IP], robots=1).folder
+            # the right authority but no certificate of its own: mutual TLS refuses it
+            no_cert = tmp_path / "no-cert"
+            no_cert.mkdir()
+            shutil.copy(tmp_path / "certs" / "ca.pem", no_cert / "ca.pem")
+            shutil.copy(other / "robot0.pem", no_cert / "robot0.pem")  # signed by the other authority
+            shutil.copy(other / "robot0.key", no_cert / "robot0.key")
+            for name, folder in (("wrong-ca", other), ("foreign-robot-cert", no_cert)):
+                bad = procs.start(name, robot_ns, [*robot, "--tls", str(folder)], ("robot0", creds["robot0"]))
+                assert bad.wait(timeout=90) != 0, procs.logs()
+                assert "refused the session" in procs.log(name, 1000), procs.log(name)
         r0 = procs.start("robot0", robot_ns, [*robot, *tls], ("robot0", creds["robot0"]))
         assert world.wait(timeout=180) == 0, procs.logs()
         assert r0.wait(timeout=30) == 0, procs.logs()
@@ -302,8 +311,10 @@ def test_tls_across_hosts_hides_the_traffic(two_hosts, tmp_path, scheme):
         procs.stop()
     data = cap.read_bytes()
     assert len(data) > 10_000, len(data)  # the run's traffic was captured
-    clear = [s for s in (b"bw/robot/0/scan", b"bw/alive/robot", b"robot0") if s in data]
+    secrets = (b"bw/robot/0/scan", b"bw/alive/robot", b"robot0", creds["robot0"].encode())
+    clear = [s for s in secrets if s in data]
     if scheme == "tcp":
         assert clear, "nothing readable on a plain TCP link: the capture would not show a leak either"
+        print("readable over tcp/:", clear)
     else:
         assert not clear, f"readable on the TLS link: {clear}"
