@@ -194,6 +194,78 @@ def two_runs_at_once(tmp: Path):
     return codes == [0, 0], f"exit codes {codes}"
 
 
+def nan_and_inf_flags(tmp: Path):
+    cases = [["sim", "--latency", "nan"], ["sim", "--loss", "inf"], ["run", "--timeout", "nan"], ["sim", "--threshold", "nan"],
+             ["train", "--lr", "inf"], ["ros2", "sim", "--insecure", "--speed", "nan"]]
+    bad = [" ".join(a) for a in cases if not one_line_error(bw(a), "finite")[0]]
+    return not bad, f"{len(cases) - len(bad)} of {len(cases)} refused in one line" + (f"; not: {bad}" if bad else "")
+
+
+def plain_endpoint_with_tls(tmp: Path):
+    r = bw(["certs", "--out", str(tmp / "c"), "--host", "127.0.0.1", "--robots", "1"])
+    if r.returncode != 0:
+        return False, f"certs: exit {r.returncode} {r.stderr.strip()[-80:]}"
+    a = one_line_error(bw(["world", "--insecure", "--tls", str(tmp / "c"), "--listen", f"tcp/127.0.0.1:{free_port()}"]),
+                       "tls/HOST:PORT")
+    b = one_line_error(bw(["robot", "--id", "0", "--robots", "1", "--connect", f"tls/127.0.0.1:{free_port()}"]),
+                       "needs --tls")
+    return a[0] and b[0], f"{a[1][:50]}; {b[1][:50]}"
+
+
+def robot_of_another_authority(tmp: Path):
+    """Mutual TLS: a robot whose certificates another authority signed is refused, in one line."""
+    for d in ("team", "other"):
+        bw(["certs", "--out", str(tmp / d), "--host", "127.0.0.1", "--robots", "1"])
+    port = free_port()
+    world = subprocess.Popen([sys.executable, "-c", ENTRY, "world", "--insecure", "--tls", str(tmp / "team"),
+                              "--robots", "1", "--generate", "5", "--listen", f"tls/127.0.0.1:{port}"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end:
+            with socket.socket() as sock:
+                if sock.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        r = bw(["robot", "--id", "0", "--robots", "1", "--tls", str(tmp / "other"), "--connect", f"tls/127.0.0.1:{port}"],
+               timeout=60)
+    finally:
+        world.kill()
+        world.wait()
+    return one_line_error(r, "refused the session")
+
+
+def run_over_tls(tmp: Path):
+    out = tmp / "s.json"
+    r = bw(["run", "--generate", "3", "--robots", "2", "--planner", "greedy", "--max-steps", "8", "--tls", "--quiet",
+            "--summary-json", str(out)])
+    ok = r.returncode == 0 and out.exists() and json.loads(out.read_text())["steps"] > 0
+    return ok, f"exit {r.returncode}" + (f", {json.loads(out.read_text())['steps']} steps" if out.exists() else "")
+
+
+def sigterm_mid_run(tmp: Path):
+    before = set(glob.glob(os.path.join(tempfile.gettempdir(), "bwexplore-run-*")))
+    p = subprocess.Popen([sys.executable, "-c", ENTRY, "run", "--generate", "2", "--robots", "3", "--planner", "greedy",
+                          "--deadline", "30", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "CI": "1"})
+    t_end = time.monotonic() + 60  # until its robot processes are up (the run under way)
+    while time.monotonic() < t_end and not subprocess.run(["pgrep", "-f", "bwexplore robot"], capture_output=True).stdout:
+        time.sleep(0.1)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    left = set(glob.glob(os.path.join(tempfile.gettempdir(), "bwexplore-run-*"))) - before
+    orphans = subprocess.run(["pgrep", "-f", "bwexplore robot|bwexplore world"], capture_output=True, text=True).stdout.split()
+    ok = p.returncode != 0 and "Traceback" not in err and not left and not orphans
+    return ok, f"exit {p.returncode}, temp folders left {len(left)}, orphans {len(orphans)}"
+
+
+def ros2_without_the_extra(tmp: Path):
+    code = ("import sys\nfor m in ('rclpy', 'nav_msgs', 'nav_msgs.msg'):\n    sys.modules[m] = None\n" + ENTRY)
+    r = subprocess.run([sys.executable, "-c", code, "ros2", "sim", "--insecure", "--generate", "1"], capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "CI": "1"})
+    return one_line_error(r, "pip install -e '.[ros2]'")
+
+
 CASES = [
     ("hostile checkpoint pickle", hostile_checkpoint),
     ("world on a port in use", world_port_in_use),
@@ -207,6 +279,12 @@ CASES = [
     ("hostile map files", hostile_map_files),
     ("start in a wall", start_in_a_wall),
     ("two runs at once", two_runs_at_once),
+    ("nan and inf flag values", nan_and_inf_flags),
+    ("--tls with a tcp/ endpoint, tls/ without --tls", plain_endpoint_with_tls),
+    ("robot of another authority (mutual TLS)", robot_of_another_authority),
+    ("run --tls on loopback", run_over_tls),
+    ("SIGTERM mid-run: no temp folder, no orphans", sigterm_mid_run),
+    ("ros2 commands without the extra", ros2_without_the_extra),
 ]
 
 
