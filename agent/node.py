@@ -36,6 +36,7 @@ class RobotProcessConfig:
     message_format: str = "f32"
     lease_ms: int | None = None  # the Zenoh lease (as the world's)
     tls: str | None = None  # folder with the run's ca.pem (comms.tls): connect over tls/ endpoints
+    live: object | None = None  # (robot, map shape, cell size) -> a publisher with publish_robot(i, agent, t), close()
 
 
 def _decoded(data: bytes):
@@ -63,6 +64,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
     if tl is not None:
         tl.mark("planner", robot=robot)
     agent: RobotAgent | None = None
+    live = None
     rec = None
     if cfg.recorder is not None:
         from world.viz import Recorder
@@ -103,9 +105,13 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                         lat = Lattice.placed(m.map_shape, m.cell_size, m.spacing_m, m.node_cells)
                         agent = RobotAgent(robot, n, lat, planner, LatticeSpec(m.spacing_m, m.utility_radius_m),
                                            seed=seeds_for(cfg.seed, n).robot(robot))
+                        if cfg.live is not None:
+                            live = cfg.live(robot, m.map_shape, m.cell_size)
                         if tl is not None:
                             tl.mark("agent", m.step, robot)
                     agent.sense(Scan(m.window, m.origin, m.cell), m.node, m.step)
+                    if live is not None:
+                        live.publish_robot(robot, agent, first=m.step == 0)
                     if rec is not None:
                         from agent.viz import log_robot
 
@@ -139,4 +145,6 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
         tl.dump()
     if rec is not None:
         rec.close()
+    if live is not None:
+        live.close()
     return agent.decisions if agent else 0

@@ -81,8 +81,8 @@ def sim(
         if ros2:
             from launch.ros2.live import LiveTopics
 
-            live = LiveTopics(gmap, s.team.robots)
-            live.wait_for_viewer(3.0)  # a viewer already running gets the run from its first step
+            live = LiveTopics(gmap.shape, gmap.cell_size, gmap.origin_xy, s.team.robots)
+            live.wait_for_viewer()  # a viewer already running gets the run from its first step
             live.attach(ep)
         line = progress_line(s.world.max_steps, quiet)
         try:
@@ -217,6 +217,8 @@ def run(
     insecure: bool = typer.Option(False, "--insecure", help="No authentication or access control (debugging only)."),
     tls: bool = typer.Option(False, "--tls", help="Zenoh over mutual TLS on loopback, with fresh certificates made in "
                              "the run's temp folder (what `world/robot --tls` do across hosts)."),
+    ros2: bool = typer.Option(False, "--ros2", help="Publish the run live as ROS 2 topics (as sim --ros2: the world "
+                              "process the world's, each robot process its own belief and graph). Needs the [ros2] extra."),
     mcap: Optional[Path] = O.McapOpt,
     viewer_host: str = O.ViewerHostOpt,
     viewer_linger: Optional[float] = O.ViewerLingerOpt,
@@ -236,6 +238,10 @@ def run(
     check_planner(s.team.planner, s.team.checkpoint, load=True, message_ablation=s.team.message_ablation,
                   message_format=s.team.message_format)
     gmap = s.map.load()  # fail here, with a clear error, not inside a child (which inherits it)
+    if ros2:
+        from launch.ros2 import require_rclpy
+
+        require_rclpy()
     faults = _faults(kill, stall, s.team.robots, s.world.max_steps)
     check_memory(s.team.planner, s.team.robots)
     if port is None:
@@ -250,7 +256,7 @@ def run(
     t0 = time.perf_counter()
     try:
         line = progress_line(s.world.max_steps, quiet)
-        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap, progress=line, tls=tls)
+        summary = launch(s, port, faults, timeout, secure=not insecure, gmap=gmap, progress=line, tls=tls, ros2=ros2)
         if line:
             sys.stderr.write("\n")
     except KeyboardInterrupt:

@@ -158,13 +158,14 @@ class ProcessGroup:
 
 
 def world_server(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
-                 recorder, gmap=None, tls: Path | None = None):
+                 recorder, gmap=None, tls: Path | None = None, live=None):
     """The world server of these settings, built but not yet serving (no session, no recorder)."""
     from world.server import ServerConfig, WorldServer
 
     scfg = ServerConfig(listen=tuple(listen), connect=tuple(connect) if connect else None, deadline_s=s.deadline_s,
                         lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
-                        users_file=users, tls=tls, recorder=recorder, settings={"command": "run", **s.describe()})
+                        users_file=users, tls=tls, recorder=recorder, settings={"command": "run", **s.describe()},
+                        live=live)
     return WorldServer(gmap if gmap is not None else s.map.load(), s.team.robots, s.world, s.link, s.seed, scfg)
 
 
@@ -212,7 +213,7 @@ def warm_robot_code(server) -> None:
 
 def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir: Path | None = None,
            log=print, secure: bool = True, gmap=None, progress: Callable[[int, dict], None] | None = None,
-           tls: bool = False) -> dict:
+           tls: bool = False, ros2: bool = False) -> dict:
     """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
     loaded it already (the forked world inherits it instead of loading it again)."""
     tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
@@ -264,7 +265,13 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         # world child starts serving at once, and numba's start-up and kernel loads happen once, in
         # this process, for all children (each forked robot would otherwise pay ~0.5 s of CPU for
         # them at step 0).
-        server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap, tls=certs)
+        live_world = live_robot = None
+        if ros2:  # made in each child (rclpy must not be started before the fork)
+            from launch.ros2.live import RobotHook, WorldHook
+
+            g = gmap if gmap is not None else s.map.load()
+            live_world, live_robot = WorldHook(g.shape, g.cell_size, g.origin_xy, n), RobotHook(g.origin_xy, n)
+        server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap, tls=certs, live=live_world)
         warm_robot_code(server)
         if tl is not None:
             tl.mark("world_built")
@@ -276,7 +283,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                                                      message_ablation=s.team.message_ablation,
                                                      message_format=s.team.message_format,
                                                      lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
-                                                     tls=str(certs) if certs else None)),
+                                                     tls=str(certs) if certs else None, live=live_robot)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
         if tl is not None:
             tl.mark("forked")

@@ -256,3 +256,27 @@ def test_sim_publishes_the_run_live(ros_env):
     belief = np.frombuffer(bytes(memoryview(t.got["/robot_0/belief"][-1].data).cast("B")), np.int8)
     assert (belief == -1).any() and (belief == 0).any()  # explored in part
     assert len(t.got["/robot_1/path"][-1].poses) >= 2  # the robot moved
+
+
+def test_run_publishes_the_run_live_from_its_processes(ros_env):
+    """`run --ros2`: the world process publishes the world's topics, each robot process its own belief."""
+    from nav_msgs.msg import OccupancyGrid, Path
+
+    t = Listener("live_run_test")
+    topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/belief": OccupancyGrid,
+              "/robot_1/path": Path}
+    for name, kind in topics.items():
+        t.listen(kind, name, latched())
+    t.start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--robots", "2", "--generate", "3", "--planner",
+                            "greedy", "--max-steps", "20", "--ros2", "--quiet"], capture_output=True, text=True,
+                           timeout=180, cwd=ROOT, env=ros_env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        try:
+            wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic")
+        except AssertionError:
+            raise AssertionError(f"live topics never received: {[k for k in topics if not t.got[k]]}") from None
+    finally:
+        t.close()
+    assert len(t.got["/robot_1/path"][-1].poses) >= 2

@@ -143,13 +143,13 @@ def ctrl_c_in_start_up(tmp: Path):
 
 def interrupted_run_leaves_no_temp_folder(tmp: Path):
     before = set(glob.glob(os.path.join(tempfile.gettempdir(), "bwexplore-run-*")))
-    p = subprocess.Popen([sys.executable, "-c", ENTRY, "run", "--generate", "1", "--robots", "4", "--planner", "mtsp",
-                          "--threshold", "1.0", "--max-steps", "128"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    # a stalled robot holds the run mid-episode for a minute, however fast this machine is
+    p = subprocess.Popen([sys.executable, "-c", ENTRY, "run", "--generate", "1", "--robots", "4", "--planner", "greedy",
+                          "--stall", "0@1:60", "--deadline", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
-    t_end = time.monotonic() + 60  # the run's folder appears at launch: interrupt it a moment later, mid-run
-    while time.monotonic() < t_end and not set(glob.glob(os.path.join(tempfile.gettempdir(), "bwexplore-run-*"))) - before:
+    t_end = time.monotonic() + 60  # until its robot processes are up (the run's folder made, the episode under way)
+    while time.monotonic() < t_end and not subprocess.run(["pgrep", "-f", "bwexplore robot"], capture_output=True).stdout:
         time.sleep(0.05)
-    time.sleep(1.5)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)
     left = set(glob.glob(os.path.join(tempfile.gettempdir(), "bwexplore-run-*"))) - before

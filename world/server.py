@@ -50,6 +50,7 @@ class ServerConfig:
     lease_ms: int | None = None
     users_file: Path | None = None  # user:password dictionary: enables authentication + access control
     tls: Path | None = None  # the run's certificates (comms.tls): listen on tls/ endpoints with them
+    live: object | None = None  # made in the serving process: () -> a publisher with publish_world(world, events), close()
     recorder: object | None = None  # world.viz.RecorderConfig: log the world side to Rerun
     settings: dict | None = None  # the run's settings, for the recording's text document
 
@@ -81,6 +82,7 @@ class WorldServer:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.link_events: list[dict] = []
         self.viz = None  # the recorder starts in ``serve`` (its threads belong to the serving process)
+        self.live = None  # live topics (``ServerConfig.live``), made in ``serve`` too
         self.tl = None
 
     # ------------------------------------------------------------------ run
@@ -117,6 +119,8 @@ class WorldServer:
             wall0 = time.perf_counter()
             if tl is not None:
                 tl.mark("up", t=wall0)
+            if self.scfg.live is not None:
+                self.live = self.scfg.live()
             s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
             self.send_scans(self.core.scans())
             self.log_step()
@@ -133,6 +137,8 @@ class WorldServer:
             tl.mark("closed")
         if self.viz is not None:
             self.viz.rec.close()
+        if self.live is not None:
+            self.live.close()
         summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed, missed_steps=self.missed_steps,
                             outages=self.outages)
         if any(self.missed):
@@ -295,6 +301,8 @@ class WorldServer:
         return node
 
     def log_step(self) -> None:
+        if self.live is not None:
+            self.live.publish_world(self.world, self.link_events)
         if self.viz is not None:
             w = self.world
             self.viz.step(w.step_count, w.clock_s, w.node_xy[w.nodes], w.alive, w.explored, w.explored_rate,
