@@ -34,6 +34,7 @@ class EpisodeConfig:
     world: WorldConfig = field(default_factory=WorldConfig)
     link: LinkConfig = field(default_factory=LinkConfig)
     decision_window_s: float = 1.0  # simulated time between publishing messages and deciding
+    send_policy: str = "always"  # when vectors go out (agent.send_policy): always, or event:THRESH[:HEARTBEAT]
 
 
 # (episode, robot -> this step's observation, robot -> newest message per team mate) -> robot -> lattice
@@ -53,7 +54,8 @@ class Episode:
         self.world, self.channel = self.core.world, self.core.channel
         spec = config.world.lattice_spec
         self.robots = [RobotAgent(i, config.n_robots, self.world.lattice, planner_factory(i), spec,
-                                  seed=self.core.seeds.robot(i)) for i in range(config.n_robots)]
+                                  seed=self.core.seeds.robot(i), send_policy=config.send_policy)
+                       for i in range(config.n_robots)]
         self.on_step: list[Callable[[Episode, StepRecord], None]] = [on_step] if on_step else []
         self.history: list[StepRecord] = []
         self._sense(self.core.scans())

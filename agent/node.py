@@ -37,6 +37,7 @@ class RobotProcessConfig:
     lease_ms: int | None = None  # the Zenoh lease (as the world's)
     tls: str | None = None  # folder with the run's ca.pem (comms.tls): connect over tls/ endpoints
     live: object | None = None  # (robot, map shape, cell size) -> a publisher with publish_robot(i, agent, t), close()
+    send_policy: str = "always"  # agent.send_policy
 
 
 def _decoded(data: bytes):
@@ -104,7 +105,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                             raise RuntimeError("the first scan carries no node placement (a world of another version?)")
                         lat = Lattice.placed(m.map_shape, m.cell_size, m.spacing_m, m.node_cells)
                         agent = RobotAgent(robot, n, lat, planner, LatticeSpec(m.spacing_m, m.utility_radius_m),
-                                           seed=seeds_for(cfg.seed, n).robot(robot))
+                                           seed=seeds_for(cfg.seed, n).robot(robot), send_policy=cfg.send_policy)
                         if cfg.live is not None:
                             live = cfg.live(robot, m.map_shape, m.cell_size)
                         if tl is not None:

@@ -20,14 +20,15 @@ import numpy as np
 from agent.belief import Belief
 from agent.graph import InformativeGraph, Observation
 from agent.planners.base import Planner, RobotView
-from comms.schema import MAP_KINDS, RobotMessage
+from agent.send_policy import Sender, SendPolicy
+from comms.schema import KIND_BEACON, KIND_NONE, MAP_KINDS, VECTOR_KINDS, Payload, RobotMessage
 from world.lattice import Lattice, LatticeSpec
 from world.sensing import Scan
 
 
 class RobotAgent:
     def __init__(self, robot: int, n_robots: int, lattice: Lattice, planner: Planner, spec: LatticeSpec,
-                 seed: int = 0):
+                 seed: int = 0, send_policy: SendPolicy | str | None = None):
         self.robot = robot
         self.n_robots = n_robots
         self.lattice = lattice
@@ -53,6 +54,8 @@ class RobotAgent:
         self.sent: RobotMessage | None = None  # this step's message
         self.view = RobotView(robot, n_robots, self.node_xy, self.belief.grid, self.graph, self.others)
         self.timings: dict[str, list[float]] | None = None  # set to {} to time each phase (tools/bench_sim.py)
+        self.sender = Sender(SendPolicy.parse(send_policy))
+        self.heard_vector: dict[int, RobotMessage] = {}  # under an event send policy: each team mate's last vector
         planner.reset(robot, n_robots, seed)
 
     # ------------------------------------------------------------ world -> robot
@@ -95,6 +98,10 @@ class RobotAgent:
         payload = self.planner.compose(self.view)
         x, y = self.node_xy[self.node]
         self.sent = RobotMessage.of(self.robot, self.step, float(x), float(y), self.node, payload)
+        if self.sender.policy.kind != "always" and (
+                payload.kind == KIND_NONE or  # position only (before a learned robot's first decision): as a beacon
+                payload.kind in VECTOR_KINDS and not self.sender.send_vector(self.step, self.sent.vector())):
+            self.sent = RobotMessage.of(self.robot, self.step, float(x), float(y), self.node, Payload.beacon())
         self.planning_time_s += time.perf_counter() - t0
         return self.sent
 
@@ -108,6 +115,8 @@ class RobotAgent:
         for m in inbox:
             if m.sender not in latest or m.step >= latest[m.sender].step:
                 latest[m.sender] = m
+            if m.kind in VECTOR_KINDS and (m.sender not in self.heard_vector or m.step >= self.heard_vector[m.sender].step):
+                self.heard_vector[m.sender] = m
         exists = self.lattice.node_exists()
         for s, m in latest.items():
             if 0 <= m.node < self.lattice.n_nodes and exists[m.node]:
@@ -124,7 +133,17 @@ class RobotAgent:
                 except ValueError:  # a map of another shape than this robot's: its position still counts
                     continue
                 self.graph.update(self.belief.grid, bbox)
-        return [latest[s] for s in sorted(latest)]
+        return [self._with_last_vector(latest[s]) for s in sorted(latest)]
+
+    def _with_last_vector(self, m: RobotMessage) -> RobotMessage:
+        """A beacon stands for its sender's last vector heard when that is at most the policy's
+        ``max_age`` steps older (placed where the beacon says the sender stands now); else it is a
+        position only, as a dropped vector is."""
+        v = self.heard_vector.get(m.sender)
+        if m.kind != KIND_BEACON or v is None or m.step - v.step > self.sender.policy.max_age:
+            return m  # a beacon alone: positions only, as if the vector had been dropped
+        x, y = self.node_xy[m.node] if 0 <= m.node < len(self.node_xy) else (v.x, v.y)
+        return RobotMessage(m.sender, m.step, float(x), float(y), m.node, v.kind, v.payload, v.shape)
 
     def _presume(self, inbox: list[RobotMessage]) -> None:
         """Team mates presumably saw what lies around every node they were heard on: every position

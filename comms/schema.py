@@ -26,13 +26,14 @@ KIND_MAP = "map"  # belief, int8 per cell
 KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
 KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
 KIND_MAP_DELTA = "map_delta"  # a key frame (whole belief) or the cells changed since the last broadcast, deflated
+KIND_BEACON = "beacon"  # position only, 6 bytes: sender, step, node (receivers place the node on their lattice)
 # the learned vector quantised, sent in the compact wire format (below): 64 x float16 (128 B), int8
 # with a per-message float16 scale (66 B), 4-bit with a float16 scale (34 B)
 KIND_F16, KIND_Q8, KIND_Q4 = "learned_f16", "learned_q8", "learned_q4"
 QUANTISED = {KIND_F16: 2 * LEARNED_DIM, KIND_Q8: 2 + LEARNED_DIM, KIND_Q4: 2 + LEARNED_DIM // 2}  # payload bytes
 MESSAGE_FORMATS = {"f32": KIND_LEARNED, "f16": KIND_F16, "q8": KIND_Q8, "q4": KIND_Q4}
 KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4,
-         KIND_MAP_DELTA)
+         KIND_MAP_DELTA, KIND_BEACON)
 # kinds whose ``belief()`` a receiver merges (a map_delta's is the changed cells on an unknown map)
 MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA)
 VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
@@ -44,6 +45,8 @@ COMPACT_MAGIC = 0xC1
 _COMPACT = struct.Struct("<BBBHHee")
 _COMPACT_CODES = {KIND_F16: 1, KIND_Q8: 2, KIND_Q4: 3}
 _COMPACT_KINDS = {v: k for k, v in _COMPACT_CODES.items()}
+BEACON_MAGIC = 0xC2  # a position beacon: magic, sender, step (u16), node (u16): 6 bytes on the wire
+_BEACON = struct.Struct("<BBHH")
 
 
 def quantise(vec: np.ndarray, kind: str) -> bytes:
@@ -259,6 +262,11 @@ class Payload:
         return cls(KIND_MAP_DELTA, encode_map_delta(belief, previous, seq), tuple(belief.shape))
 
     @classmethod
+    def beacon(cls) -> "Payload":
+        """Position only, in 6 bytes (``agent.send_policy``: what goes out on a step the vector does not)."""
+        return cls(KIND_BEACON)
+
+    @classmethod
     def goal(cls, node: int) -> "Payload":
         return cls(KIND_GOAL, np.array([node], "<i4").tobytes())
 
@@ -279,6 +287,10 @@ class RobotMessage:
     def encode(self) -> bytes:
         if self.kind not in KINDS:
             raise MessageError(f"unknown payload kind {self.kind!r}")
+        if self.kind == KIND_BEACON:
+            if not (0 <= self.sender < 256 and 0 <= self.node < 65536):
+                raise MessageError("a beacon holds senders < 256 and nodes < 65536")
+            return _BEACON.pack(BEACON_MAGIC, self.sender, self.step & 0xFFFF, self.node)
         if self.kind in _COMPACT_CODES:
             if not (0 <= self.sender < 256 and 0 <= self.node < 65536):
                 raise MessageError("the compact format holds senders < 256 and nodes < 65536")
@@ -351,6 +363,11 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
         raise MessageError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte cap")
     if data[:1] == bytes([COMPACT_MAGIC]):
         return _decode_compact(data)
+    if data[:1] == bytes([BEACON_MAGIC]):
+        if len(data) != _BEACON.size:
+            raise MessageError(f"a beacon is {_BEACON.size} bytes, got {len(data)}")
+        _, sender, step, node = _BEACON.unpack(data)
+        return RobotMessage(sender, step, 0.0, 0.0, node, KIND_BEACON)
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several exception types on garbage

@@ -70,6 +70,7 @@ class BenchSpec:
     checkpoint: str | None = None  # policy of the learned planners (None = shipped)
     message_ablation: str | None = None  # learned planners: 'zero' / 'shuffle' the received vectors
     message_format: str = "f32"  # learned planner: f32 / f16 / q8 / q4
+    send_policy: str = "always"  # learned planners: when vectors go out (agent.send_policy)
     oracle: bool = True  # also compute each map's oracle reference D (agent.oracle) and D / D_oracle
 
     def tasks(self) -> list[tuple[int, str, str, int]]:
@@ -96,7 +97,8 @@ def episode_settings(spec: BenchSpec, k: int, map_name: str, planner: str, n: in
             "max_steps": spec.max_steps, "link": spec.link.describe(),
             "checkpoint_sha256": ck_hash if planner in LEARNED else None,
             "message_ablation": spec.message_ablation if planner in LEARNED else None,
-            "message_format": format_of(planner, spec.message_format)}
+            "message_format": format_of(planner, spec.message_format)} | (
+        {"send_policy": spec.send_policy} if spec.send_policy != "always" and planner in LEARNED else {})
 
 
 def _map_digest(map_name: str) -> str | None:
@@ -158,7 +160,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
     gmap = _load_map(map_name)
     seed = spec.seed + k
     cfg = EpisodeConfig(n_robots=n, seed=seed, world=WorldConfig(threshold=spec.threshold, max_steps=spec.max_steps),
-                        link=spec.link)
+                        link=spec.link, send_policy=spec.send_policy if planner in LEARNED else "always")
     zup = np.zeros(n, np.int64)  # what the map messages would cost zlib-compressed (reported only here)
 
     def count_compressed(ep, rec) -> None:
@@ -342,6 +344,7 @@ def table_markdown(records: list[dict], spec: BenchSpec) -> str:
         succ = np.mean([r["success"] for r in rs]) * 100
         name = f"{p} [{spec.message_ablation} messages]" if spec.message_ablation and p in LEARNED else p
         name += f" [{spec.message_format}]" if format_of(p, spec.message_format) != "f32" else ""
+        name += f" [send {spec.send_policy}]" if spec.send_policy != "always" and p in LEARNED else ""
         half = mean_ci(D)[1] if len(D) > 1 else float("nan")  # launch.stats: the one interval method
         dor = [r["D_oracle_m"] for r in rs if r.get("D_oracle_m") is not None]
         ratio = [r["D_over_oracle"] for r in rs if r.get("D_over_oracle") is not None]

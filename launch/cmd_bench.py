@@ -63,7 +63,8 @@ class MapSet:
 
 @user_errors
 @with_scenario
-@takes(RunSettings, include=("world", "link", "team.checkpoint", "team.message_ablation", "team.message_format"))
+@takes(RunSettings, include=("world", "link", "team.checkpoint", "team.message_ablation", "team.message_format",
+                             "team.send_policy"))
 @takes(MapSet, into="ms")
 def bench(
     ctx: typer.Context,
@@ -103,7 +104,7 @@ def bench(
             if warn:
                 err_console.print(f"[yellow]warning:[/] {warn}", highlight=False)
     spec = BenchSpec(names, ps, ns, threshold, max_steps, seed, link, paper_maps=ms.maps is not None,
-                     checkpoint=checkpoint, message_ablation=message_ablation,
+                     checkpoint=checkpoint, message_ablation=message_ablation, send_policy=s.team.send_policy,
                      message_format=message_format, oracle=oracle)
     t0 = time.perf_counter()
     run_bench(spec, out, workers)

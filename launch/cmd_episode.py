@@ -73,7 +73,8 @@ def sim(
     try:
         ep = Episode(gmap, lambda i: make_planner(s.team.planner, s.team.checkpoint, s.team.message_ablation,
                                                   s.team.message_format),
-                     EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link))
+                     EpisodeConfig(n_robots=s.team.robots, seed=s.seed, world=s.world, link=s.link,
+                                   send_policy=s.team.send_policy))
         if recorder is not None:
             recorder.attach(ep, {"command": "sim", **s.describe()})
             attached = True

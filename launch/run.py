@@ -283,7 +283,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                                                      message_ablation=s.team.message_ablation,
                                                      message_format=s.team.message_format,
                                                      lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
-                                                     tls=str(certs) if certs else None, live=live_robot)),
+                                                     tls=str(certs) if certs else None, live=live_robot,
+                                                     send_policy=s.team.send_policy)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
         if tl is not None:
             tl.mark("forked")

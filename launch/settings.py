@@ -109,8 +109,17 @@ class TeamSettings:
                                    "q8 (77 B: int8 + scale) or q4 (45 B: 4-bit + scale, one 51-byte LoRa frame); "
                                    "quantised formats use a compact header.")
 
+    send_policy: str = opt("always", flag="--send-policy",
+                           help="When a learned robot sends its vector: always (every step), or "
+                                "event:THRESH[:HEARTBEAT[:MAX_AGE]] (when it moved by more than THRESH relative L2 since "
+                                "the last one sent, or every HEARTBEAT steps, default 8; a 6-byte position beacon on the "
+                                "other steps; receivers hear a vector up to MAX_AGE steps old with a beacon, default 0).")
+
     def __post_init__(self) -> None:
         check_fields(self, UsageError)
+        from agent.send_policy import SendPolicy
+
+        object.__setattr__(self, "send_policy", str(SendPolicy.parse(self.send_policy)))
         if self.message_ablation is not None and self.planner not in LEARNED:
             raise UsageError(f"--message-ablation applies to the learned planners, not {self.planner!r}")
         if self.message_format not in PLANNERS[self.planner].message_formats:

@@ -71,12 +71,14 @@ def test_router_client_delivery_and_liveliness():
     assert zenoh.SampleKind.PUT in alive and zenoh.SampleKind.DELETE in alive
 
 
-@pytest.mark.parametrize("planner,steps", [("greedy", 40), ("frontier", 40), ("mtsp", 12), ("learned", 40)])
-def test_distributed_equals_in_process(tmp_path, planner, steps):
+@pytest.mark.parametrize("planner,steps,extra", [("greedy", 40, []), ("frontier", 40, []), ("mtsp", 12, []),
+                                                ("learned", 40, []),
+                                                ("learned", 30, ["--message-format", "q4", "--send-policy", "event:1:6"])])
+def test_distributed_equals_in_process(tmp_path, planner, steps, extra):
     out = tmp_path / "d.json"
     chosen = [] if planner == "learned" else ["--planner", planner]  # learned: run's and sim's default, as typed
     args = ["--robots", "3", *chosen, "--generate", "4", "--seed", "2", "--max-steps", str(steps), "--loss", "0.1",
-            "--latency", "50"]
+            "--latency", "50", *extra]
     r = bw("run", *args, "--summary-json", str(out))
     assert r.returncode == 0, r.stderr + r.stdout
     d = json.loads(out.read_text())
