@@ -51,9 +51,8 @@ def _decoded(data: bytes):
 
 def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
     """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made."""
-    tl = Z.timeline(f"robot{cfg.robot}")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
-    if tl is not None:
-        tl.mark("start", robot=cfg.robot)
+    tl = Z.timeline(f"robot{cfg.robot}")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
+    tl.mark("start", robot=cfg.robot)
     q: queue.SimpleQueue = queue.SimpleQueue()  # the C queue: about 15 us less per message than Queue
     conf = client_auth(Z.make_config("client", connect=list(cfg.connect), lease_ms=cfg.lease_ms))  # credentials from the environment
     if cfg.tls is not None:
@@ -62,8 +61,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
         apply_tls(conf, TlsFiles(Path(cfg.tls)), router=False, robot=cfg.robot)
     robot, n = cfg.robot, cfg.n_robots
     planner = make_planner(cfg.planner, cfg.checkpoint, cfg.message_ablation, cfg.message_format)  # a bad checkpoint fails here, before joining
-    if tl is not None:
-        tl.mark("planner", robot=robot)
+    tl.mark("planner", robot=robot)
     agent: RobotAgent | None = None
     live = None
     rec = None
@@ -76,8 +74,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
         subs = [s.declare_subscriber(k, lambda smp, tag=tag: q.put((tag, smp.payload.to_bytes())))
                 for tag, k in (("scan", Z.key_scan(robot)), ("inbox", Z.key_inbox(robot)))]
         token = s.liveliness().declare_token(Z.key_alive(robot))
-        if tl is not None:
-            tl.mark("session", robot=robot)
+        tl.mark("session", robot=robot)
         last = time.perf_counter()  # when the world was last heard (also the timeline's arrival time)
         while True:
             try:
@@ -91,13 +88,11 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
             try:
                 if tag == "scan":
                     m = decode_scan(data)
-                    if tl is not None:
-                        tl.mark("scan_rx", m.step, robot, last)
-                        if m.step == 1:
-                            tl.mark_cpu("step1", robot)  # the step loop's CPU, start-up (step 0) left out
+                    tl.mark("scan_rx", m.step, robot, last)
+                    if m.step == 1:
+                        tl.mark_cpu("step1", robot)  # the step loop's CPU, start-up (step 0) left out
                     if m.done:
-                        if tl is not None:
-                            tl.mark_cpu("loop_end", robot)
+                        tl.mark_cpu("loop_end", robot)
                         break
                     if agent is None:
                         if m.node_cells is None:
@@ -108,8 +103,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                                            seed=seeds_for(cfg.seed, n).robot(robot), send_policy=cfg.send_policy)
                         if cfg.live is not None:
                             live = cfg.live(robot, m.map_shape, m.cell_size)
-                        if tl is not None:
-                            tl.mark("agent", m.step, robot)
+                        tl.mark("agent", m.step, robot)
                     agent.sense(Scan(m.window, m.origin, m.cell), m.node, m.step)
                     if live is not None:
                         live.publish_robot(robot, agent, first=m.step == 0)
@@ -119,31 +113,25 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
                         log_robot(rec, agent, m.step)
                         rec.flush()  # a robot may be SIGKILLed at any step: keep what it logged
                     out = agent.compose().encode()
-                    if tl is not None:
-                        tl.mark("outbox_put", m.step, robot)
+                    tl.mark("outbox_put", m.step, robot)
                     s.put(Z.key_outbox(robot), out)
-                    if tl is not None:
-                        tl.mark("outbox_sent", m.step, robot)
+                    tl.mark("outbox_sent", m.step, robot)
                 elif tag == "inbox" and agent is not None:
                     step, raw = decode_inbox(data)
-                    if tl is not None:
-                        tl.mark("inbox_rx", step, robot, last)
+                    tl.mark("inbox_rx", step, robot, last)
                     msgs = [m for m in map(_decoded, raw) if m is not None]
                     target = agent.decide(agent.receive(msgs))
                     out = encode_action(robot, step, target, agent.mean_planning_time_s(), agent.planner_events())
-                    if tl is not None:
-                        tl.mark("action_put", step, robot)
+                    tl.mark("action_put", step, robot)
                     s.put(Z.key_action(robot), out)
-                    if tl is not None:
-                        tl.mark("action_sent", step, robot)
+                    tl.mark("action_sent", step, robot)
             except MessageError as exc:
                 log(f"robot {robot}: dropped a malformed {tag} message ({exc})")
         token.undeclare()
         for sub in subs:
             sub.undeclare()
-    if tl is not None:
-        tl.mark("closed", robot=robot)
-        tl.dump()
+    tl.mark("closed", robot=robot)
+    tl.dump()
     if rec is not None:
         rec.close()
     if live is not None:

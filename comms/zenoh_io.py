@@ -199,8 +199,10 @@ class Timeline:
     """Debug timestamps of one process (``tools/bench_runtime.py`` reads them): events
     ``(label, step, robot, t)`` with ``t = time.perf_counter()`` (CLOCK_MONOTONIC on Linux, so the
     processes of one machine share the clock), written to ``DIR/NAME.json`` by ``dump``. Made
-    only when the environment variable ``BWEXPLORE_TIMING_DIR`` names a folder (``timeline``), so a
-    normal run pays one ``is not None`` test per mark site."""
+    only when the environment variable ``BWEXPLORE_TIMING_DIR`` names a folder (``timeline``); else
+    ``timeline`` gives a :class:`NullTimeline`, whose marks do nothing, so no call site asks."""
+
+    enabled = True
 
     def __init__(self, name: str, directory: str):
         self.path = os.path.join(directory, f"{name}.json")
@@ -220,6 +222,21 @@ class Timeline:
             json.dump(self.events, f)
 
 
-def timeline(name: str) -> Timeline | None:
+class NullTimeline:
+    """The timeline of a normal run: every mark a no-op."""
+
+    enabled = False
+
+    def mark(self, label: str, step: int = -1, robot: int = -1, t: float | None = None) -> None:
+        pass
+
+    def mark_cpu(self, label: str, robot: int = -1) -> None:
+        pass
+
+    def dump(self) -> None:
+        pass
+
+
+def timeline(name: str) -> "Timeline | NullTimeline":
     d = os.environ.get(TIMING_ENV)
-    return Timeline(name, d) if d else None
+    return Timeline(name, d) if d else NullTimeline()

@@ -216,9 +216,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
            tls: bool = False, ros2: bool = False) -> dict:
     """Run world + robots; returns the world's summary dict. ``gmap``: the run's map, if the caller
     loaded it already (the forked world inherits it instead of loading it again)."""
-    tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
-    if tl is not None:
-        tl.mark("launch")
+    tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
+    tl.mark("launch")
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
     from agent.node import RobotProcessConfig, run_robot
     from launch.options import recorder_config
@@ -273,8 +272,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
             live_world, live_robot = WorldHook(g.shape, g.cell_size, g.origin_xy, n), RobotHook(g.origin_xy, n)
         server = world_server(s, [endpoint], None, users_file, rec_cfg(0), gmap, tls=certs, live=live_world)
         warm_robot_code(server)
-        if tl is not None:
-            tl.mark("world_built")
+        tl.mark("world_built")
         cpus = cpu_plan(n + 1)
         world = group.start(lambda: server.serve(summary_path), "bwexplore world", tmp / "world.log", cpu=cpus[0])
         robots = [group.start(
@@ -286,8 +284,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                                                      tls=str(certs) if certs else None, live=live_robot,
                                                      send_policy=s.team.send_policy)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
-        if tl is not None:
-            tl.mark("forked")
+        tl.mark("forked")
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
               + f" (logs in {tmp})", file=sys.stderr, flush=True)
         watcher = (_FaultWatcher(endpoint, robots, faults, log, creds.get(OPERATOR), progress)
@@ -301,16 +298,14 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
                     raise RuntimeError(f"robot {i} crashed (exit {p.returncode}): {_last_line(tmp / f'robot{i}.log')} "
                                        f"(logs in {tmp})")
             time.sleep(0.01)  # the run's end is noticed within 10 ms (polling costs next to nothing)
-        if tl is not None:
-            tl.mark("world_exit")
+        tl.mark("world_exit")
         if world.returncode != 0 or not summary_path.exists():
             raise RuntimeError(f"world server failed (exit {world.returncode}): {_last_line(tmp / 'world.log')} "
                                f"(logs in {tmp})")
         for p in robots:  # robots leave on the world's 'done'; give them a moment
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
-        if tl is not None:
-            tl.mark("robots_exit")
+        tl.mark("robots_exit")
         summary = json.loads(summary_path.read_text())
         summary.update(fault_report(faults, watcher.fired if watcher else {}, summary))
     except BaseException as exc:
@@ -351,9 +346,8 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         summary["logs"] = None
     else:
         summary["logs"] = str(tmp)
-    if tl is not None:
-        tl.mark("end")
-        tl.dump()
+    tl.mark("end")
+    tl.dump()
     return summary
 
 

@@ -83,13 +83,13 @@ class WorldServer:
         self.link_events: list[dict] = []
         self.viz = None  # the recorder starts in ``serve`` (its threads belong to the serving process)
         self.live = None  # live topics (``ServerConfig.live``), made in ``serve`` too
-        self.tl = None
+        self.tl = Z.NullTimeline()  # the timeline starts in ``serve``
 
     # ------------------------------------------------------------------ run
     def serve(self, summary_path: Path | None = None) -> dict:
         """Serve the run; the server may have been built in another process (the launcher builds
         it before forking, so the world's set-up overlaps nothing and is done once)."""
-        self.tl = Z.timeline("world")  # debug timestamps (BWEXPLORE_TIMING_DIR), else None
+        self.tl = Z.timeline("world")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
         if self.scfg.recorder is not None:
             from world.viz import Recorder, WorldViz
 
@@ -106,19 +106,16 @@ class WorldServer:
 
             apply_tls(conf, TlsFiles(self.scfg.tls), router=True)
         tl = self.tl
-        if tl is not None:
-            tl.mark("start")
+        tl.mark("start")
         with Z.open_session(conf) as s:
             self.session = s
-            if tl is not None:
-                tl.mark("session")
-            outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox", stamp=tl is not None)
-            actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action", stamp=tl is not None)
+            tl.mark("session")
+            outbox = Z.Inbox(s, f"{Z.PREFIX}/robot/*/outbox", stamp=tl.enabled)
+            actions = Z.Inbox(s, f"{Z.PREFIX}/robot/*/action", stamp=tl.enabled)
             live_sub = s.liveliness().declare_subscriber(f"{Z.PREFIX}/alive/robot/*", self._on_alive, history=True)
             self.wait_for_robots()
             wall0 = time.perf_counter()
-            if tl is not None:
-                tl.mark("up", t=wall0)
+            tl.mark("up", t=wall0)
             if self.scfg.live is not None:
                 self.live = self.scfg.live()
             s.put(Z.KEY_CONTROL, msgpack.packb(["step", 0]))
@@ -126,15 +123,13 @@ class WorldServer:
             self.log_step()
             while not self.world.done:
                 self.step(outbox, actions)
-            if tl is not None:
-                tl.mark_cpu("loop_end")
+            tl.mark_cpu("loop_end")
             self.send_done()
             wall = time.perf_counter() - wall0
             self.log(f"world: {self.world.step_count} steps in {wall:.2f} s "
                      f"({wall / max(self.world.step_count, 1) * 1e3:.1f} ms/step)")
             live_sub.undeclare()
-        if tl is not None:
-            tl.mark("closed")
+        tl.mark("closed")
         if self.viz is not None:
             self.viz.rec.close()
         if self.live is not None:
@@ -146,9 +141,8 @@ class WorldServer:
                      "on this machine's load")
         if summary_path is not None:
             summary_path.write_text(json.dumps(summary, indent=2))
-        if tl is not None:
-            tl.mark("summary")
-            tl.dump()
+        tl.mark("summary")
+        tl.dump()
         return summary
 
     def step(self, outbox: "Z.Inbox", actions: "Z.Inbox") -> None:
@@ -156,17 +150,14 @@ class WorldServer:
         step = w.step_count
         msgs = self.collect(outbox, self._parse_outbox, "outbox")
         delivered = self.core.deliver(msgs)
-        if tl is not None:
-            tl.mark("delivered", step)
+        tl.mark("delivered", step)
         for i in self.core.alive_robots():
             data = encode_inbox(step, [d.data for d in delivered.get(i, [])])
-            if tl is not None:
-                tl.mark("inbox_put", step, i)  # as the put starts: its receiver may run before it returns
+            tl.mark("inbox_put", step, i)  # as the put starts: its receiver may run before it returns
             s.put(Z.key_inbox(i), data)
         acts = self.collect(actions, self._parse_action, "action")
         rec, scans = self.core.move([acts.get(i) for i in range(self.n)])
-        if tl is not None:
-            tl.mark("moved", step)
+        tl.mark("moved", step)
         self.link_events = rec.channel_events
         # the step, and its progress for the launcher's live line
         s.put(Z.KEY_CONTROL, msgpack.packb(["step", w.step_count, progress(self.core, sum(self.missed))]))
@@ -214,10 +205,9 @@ class WorldServer:
 
     def send_scans(self, scans: dict) -> None:
         w, g, tl = self.world, self.gmap, self.tl
-        if tl is not None:
-            tl.mark("scans", w.step_count)
-            if w.step_count == 1:
-                tl.mark_cpu("step1")  # the step loop's CPU, start-up (step 0) left out
+        tl.mark("scans", w.step_count)
+        if w.step_count == 1:
+            tl.mark_cpu("step1")  # the step loop's CPU, start-up (step 0) left out
         for i, sc in scans.items():
             self._scanned_at[i] = w.step_count
             if w.alive[i]:
@@ -226,8 +216,7 @@ class WorldServer:
                 data = encode_scan(i, w.step_count, w.nodes[i], sc.origin, sc.cell, sc.window, g.shape, g.cell_size,
                                    spacing_m=self.spec.spacing_m, utility_radius_m=self.spec.utility_radius_m,
                                    node_cells=w.node_cells if first else None)
-                if tl is not None:
-                    tl.mark("scan_put", w.step_count, i)  # as the put starts: its receiver may run before it returns
+                tl.mark("scan_put", w.step_count, i)  # as the put starts: its receiver may run before it returns
                 self.session.put(Z.key_scan(i), data)
 
     def send_done(self) -> None:
@@ -252,16 +241,14 @@ class WorldServer:
             self.check_liveliness()
             want = set(self.core.alive_robots())
             if want <= set(got):
-                if tl is not None:
-                    tl.mark(f"{phase}_all", self.world.step_count)
+                tl.mark(f"{phase}_all", self.world.step_count)
                 return got
             left = deadline - time.monotonic()
             if left <= 0:
                 for i in want - set(got):
                     self.missed[i] += 1
                     self.missed_steps[i].append(self.world.step_count)
-                if tl is not None:
-                    tl.mark(f"{phase}_all", self.world.step_count)
+                tl.mark(f"{phase}_all", self.world.step_count)
                 return got
             item = box.get(timeout=min(left, 0.05))
             if item is None:
@@ -272,9 +259,9 @@ class WorldServer:
                 val = parse(i, data)
                 if val is not None:
                     got[i] = val
-                    if tl is not None:
+                    if tl.enabled:  # (stamped arrivals only when timing)
                         tl.mark(f"{phase}_rx", self.world.step_count, i, item[2])
-                        tl.mark(f"{phase}_got", self.world.step_count, i)
+                    tl.mark(f"{phase}_got", self.world.step_count, i)
 
     def _parse_outbox(self, i: int, data: bytes):
         """The first valid message of this step from robot i's outbox, as (bytes, decoded). Garbage
