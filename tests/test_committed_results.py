@@ -29,7 +29,9 @@ def test_a_committed_result_names_the_shipped_checkpoint(doc):
 
 
 def test_the_sweep_says_it_predates_the_shipped_policy():
-    """docs/sweep was made with an older policy: it must say so, and name that checkpoint, not the shipped one."""
-    text = (ROOT / "docs" / "benchmarks.md").read_text()
-    assert "docs/sweep" in text or "sweep/table.md" in text
-    assert "made with the policy shipped before" in text
+    """docs/sweep was made with an older policy: it names that checkpoint (not the shipped one), and
+    the page that shows its plot says it is older."""
+    table = (ROOT / "docs" / "sweep" / "table.md").read_text()
+    named = set(re.findall(r"\b[0-9a-f]{12,64}\b", table.split("\n\n")[0]))
+    assert any(not SHIPPED.startswith(h) for h in named) and "not the shipped one" in table
+    assert "made with the policy shipped before" in (ROOT / "docs" / "benchmarks.md").read_text()
