@@ -226,22 +226,15 @@ def test_without_the_extra_ros2_commands_say_what_to_install(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
 
 
-def test_sim_publishes_the_run_live(ros_env):
-    """`sim --ros2`: a separate rclpy subscriber gets the MCAP export's topics, in the map frame."""
-    from geometry_msgs.msg import PoseStamped
-    from nav_msgs.msg import OccupancyGrid, Path
-    from visualization_msgs.msg import MarkerArray
-
+def _live_run(args: list[str], topics: dict, env: dict) -> Listener:
+    """Run a `bwexplore` command with a listener on ``topics`` (latched); every topic must arrive."""
     t = Listener("live_test")
-    topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/pose": PoseStamped,
-              "/robot_1/path": Path, "/robot_0/graph": MarkerArray, "/channel/links": MarkerArray}
     for name, kind in topics.items():
         t.listen(kind, name, latched())
     t.start()
     try:
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--robots", "2", "--generate", "3", "--ros2",
-                            "--quiet"], capture_output=True, text=True,
-                           timeout=120, cwd=ROOT, env=ros_env)
+        r = subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, timeout=180,
+                           cwd=ROOT, env=env)
         assert r.returncode == 0, r.stderr[-2000:]
         try:
             wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic")
@@ -249,6 +242,18 @@ def test_sim_publishes_the_run_live(ros_env):
             raise AssertionError(f"live topics never received: {[k for k in topics if not t.got[k]]}") from None
     finally:
         t.close()
+    return t
+
+
+def test_sim_publishes_the_run_live(ros_env):
+    """`sim --ros2`: a separate rclpy subscriber gets the MCAP export's topics, in the map frame."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import OccupancyGrid, Path
+    from visualization_msgs.msg import MarkerArray
+
+    topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/pose": PoseStamped,
+              "/robot_1/path": Path, "/robot_0/graph": MarkerArray, "/channel/links": MarkerArray}
+    t = _live_run(["sim", "--robots", "2", "--generate", "3", "--ros2", "--quiet"], topics, ros_env)
     m = t.got["/world/map"][-1]
     assert m.header.frame_id == "map" and (m.info.width, m.info.height) == (250, 250)
     vals = np.frombuffer(bytes(memoryview(m.data).cast("B")), np.int8)
@@ -262,21 +267,8 @@ def test_run_publishes_the_run_live_from_its_processes(ros_env):
     """`run --ros2`: the world process publishes the world's topics, each robot process its own belief."""
     from nav_msgs.msg import OccupancyGrid, Path
 
-    t = Listener("live_run_test")
     topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/belief": OccupancyGrid,
               "/robot_1/path": Path}
-    for name, kind in topics.items():
-        t.listen(kind, name, latched())
-    t.start()
-    try:
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "run", "--robots", "2", "--generate", "3", "--planner",
-                            "greedy", "--max-steps", "20", "--ros2", "--quiet"], capture_output=True, text=True,
-                           timeout=180, cwd=ROOT, env=ros_env)
-        assert r.returncode == 0, r.stderr[-2000:]
-        try:
-            wait_for(lambda: all(t.got[k] for k in topics), 20, "every live topic")
-        except AssertionError:
-            raise AssertionError(f"live topics never received: {[k for k in topics if not t.got[k]]}") from None
-    finally:
-        t.close()
+    t = _live_run(["run", "--robots", "2", "--generate", "3", "--planner", "greedy", "--max-steps", "20", "--ros2",
+                   "--quiet"], topics, ros_env)
     assert len(t.got["/robot_1/path"][-1].poses) >= 2

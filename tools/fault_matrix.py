@@ -45,6 +45,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def wait_for_port(port: int, timeout: float = 60) -> None:
+    """Until something accepts TCP connections on 127.0.0.1:port (a world up), for at most ``timeout``."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+
+
 # ------------------------------------------------------------------ cases
 def hostile_checkpoint(tmp: Path):
     import torch
@@ -84,12 +94,7 @@ def robot_wrong_password(tmp: Path):
                               "--generate", "5", "--listen", f"tcp/127.0.0.1:{port}"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        t_end = time.monotonic() + 60
-        while time.monotonic() < t_end:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        wait_for_port(port)
         t0 = time.monotonic()
         try:
             r = bw(["robot", "--id", "0", "--robots", "2", "--connect", f"tcp/127.0.0.1:{port}"], timeout=60,
@@ -221,12 +226,7 @@ def robot_of_another_authority(tmp: Path):
                               "--robots", "1", "--generate", "5", "--listen", f"tls/127.0.0.1:{port}"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        t_end = time.monotonic() + 60
-        while time.monotonic() < t_end:
-            with socket.socket() as sock:
-                if sock.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        wait_for_port(port)
         r = bw(["robot", "--id", "0", "--robots", "1", "--tls", str(tmp / "other"), "--connect", f"tls/127.0.0.1:{port}"],
                timeout=60)
     finally:
