@@ -259,6 +259,47 @@ def sigterm_mid_run(tmp: Path):
     return ok, f"exit {p.returncode}, temp folders left {len(left)}, orphans {len(orphans)}"
 
 
+def hostile_scenario_files(tmp: Path):
+    files = {"not-toml.toml": "loss = = 3\n", "unknown-key.toml": "lossy = 0.3\n", "bad-value.toml": "loss = 1.5\n",
+             "nan.toml": "latency = nan\n"}
+    results = []
+    for name, text in files.items():
+        (tmp / name).write_text(text)
+        results.append(one_line_error(bw(["sim", "--generate", "1", "--scenario", str(tmp / name)]), ""))
+    ok = all(o for o, _ in results)
+    return ok, "; ".join(f"{'ok' if o else 'NOT'} {n}" for (o, _), n in zip(results, files))
+
+
+def hostile_wire_bytes(tmp: Path):
+    """A rogue session (an --insecure run: no access control) floods robot 0's outbox with garbage and
+    forged messages: the channel drops and counts them, and the run completes."""
+    import numpy as np
+
+    from comms import zenoh_io as Z
+    from comms.schema import RobotMessage
+
+    port, out = free_port(), tmp / "s.json"
+    p = subprocess.Popen([sys.executable, "-c", ENTRY, "run", "--robots", "2", "--planner", "greedy", "--generate", "5",
+                          "--max-steps", "15", "--port", str(port), "--insecure", "--quiet", "--summary-json", str(out)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**os.environ, "CI": "1"})
+    try:
+        wait_for_port(port)
+        with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as rogue:
+            forged = RobotMessage.learned(1, 0, 0.0, 0.0, 0, np.zeros(64, np.float32)).encode()
+            for _ in range(60):
+                rogue.put(Z.key_outbox(0), b"\x92\x01garbage")
+                rogue.put(Z.key_outbox(0), forged)  # claims robot 1 on robot 0's key
+                time.sleep(0.05)
+        _, err = p.communicate(timeout=240)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    if p.returncode != 0 or not out.exists():
+        return False, f"exit {p.returncode}: {err.strip().splitlines()[-1][:90] if err.strip() else ''}"
+    dropped = json.loads(out.read_text())["messages"]["dropped"]["malformed"]
+    return dropped > 0, f"run completed, {dropped} malformed copies dropped and counted"
+
+
 def ros2_without_the_extra(tmp: Path):
     code = ("import sys\nfor m in ('rclpy', 'nav_msgs', 'nav_msgs.msg'):\n    sys.modules[m] = None\n" + ENTRY)
     r = subprocess.run([sys.executable, "-c", code, "ros2", "sim", "--insecure", "--generate", "1"], capture_output=True,
@@ -285,6 +326,8 @@ CASES = [
     ("run --tls on loopback", run_over_tls),
     ("SIGTERM mid-run: no temp folder, no orphans", sigterm_mid_run),
     ("ros2 commands without the extra", ros2_without_the_extra),
+    ("hostile scenario files", hostile_scenario_files),
+    ("hostile wire bytes from a rogue session", hostile_wire_bytes),
 ]
 
 
