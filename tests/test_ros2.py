@@ -159,8 +159,10 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
     sim = bw("ros2", "sim", "--robots", "3", "--generate", "7", "--seed", str(seed), "--users", str(users),
              "--listen", f"tcp/127.0.0.1:{port}", "--bandwidth", "9.6kbps", "--loss", "0.1", "--time-scale", "10",
              "--summary-json", str(out), env=env)
+    # messages on new decisions only (as run sends one a step): no wall-clock re-sends to reorder the loss draws
     nodes = [bw("ros2", "explore", "--robot", str(i), "--robots", "3", "--seed", str(seed), "--connect",
-                f"tcp/127.0.0.1:{port}", env=env | {ENV_USER: f"robot{i}", ENV_PASSWORD: creds[f"robot{i}"]})
+                f"tcp/127.0.0.1:{port}", "--send-period", "1000",
+                env=env | {ENV_USER: f"robot{i}", ENV_PASSWORD: creds[f"robot{i}"]})
              for i in range(3)]
     try:
         if kill is not None:
@@ -190,9 +192,10 @@ def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
     """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
     same episode as `run`, tests/test_runtime.py). They differ because here robots decide
     asynchronously, each when it arrives, scan along the way, not only at nodes, and which
-    messages the 10 % loss takes depends on the order they reach the channel: one episode's D
-    ranges over 0.90-1.25x run's (tools/ros2_vs_run.py; mean 1.07x), so one episode is held to
-    30 %, not the 15 % a mean over episodes meets."""
+    messages the 10 % loss takes depends on the order they reach the channel: with messages on
+    new decisions only, one episode's D ranged over 0.81-1.09x run's in 9 episodes, mean 0.996x
+    (tools/ros2_vs_run.py --send-period 100000), so one episode is held to 30 %, not the 15 %
+    the mean meets."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig

@@ -18,7 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ros2_episode(gen: int, seed: int, n: int, link: list[str], scale: float, domain: int) -> dict:
+def ros2_episode(gen: int, seed: int, n: int, link: list[str], scale: float, domain: int,
+                 node_args: list[str] = ()) -> dict:
     from comms.zenoh_io import free_port
 
     env = os.environ | {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "CI": "1"}
@@ -30,7 +31,7 @@ def ros2_episode(gen: int, seed: int, n: int, link: list[str], scale: float, dom
                                       "--listen", f"tcp/127.0.0.1:{port}", "--time-scale", str(scale), "--summary-json",
                                       str(out), *link], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         nodes = [subprocess.Popen(cli + ["explore", "--robot", str(i), "--robots", str(n), "--seed", str(seed), "--connect",
-                                         f"tcp/127.0.0.1:{port}"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
+                                         f"tcp/127.0.0.1:{port}", *node_args], env=env, cwd=ROOT, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL) for i in range(n)]
         _, err = sim.communicate(timeout=900)
         for p in nodes:
@@ -48,6 +49,8 @@ def main() -> None:
     ap.add_argument("--bandwidth", default=None, help="e.g. 9.6kbps")
     ap.add_argument("--loss", type=float, default=0.0)
     ap.add_argument("--time-scale", type=float, default=10.0, help="simulated seconds per wall second")
+    ap.add_argument("--send-period", type=float, default=None,
+                    help="the explore nodes' --send-period in seconds (a large one: messages only on new decisions)")
     a = ap.parse_args()
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
@@ -63,7 +66,8 @@ def main() -> None:
             t0 = time.perf_counter()
             ref = Episode(generate_dungeon(gen), lambda i: make_planner("learned"),
                           EpisodeConfig(n_robots=a.robots, seed=seed, world=WorldConfig(), link=link)).run()
-            r = ros2_episode(gen, seed, a.robots, link_flags, a.time_scale, 60 + len(rows) % 30)
+            node_args = ["--send-period", str(a.send_period)] if a.send_period else []
+            r = ros2_episode(gen, seed, a.robots, link_flags, a.time_scale, 60 + len(rows) % 30, node_args)
             ratio = r["distance_max_m"] / ref["distance_max_m"]
             rows.append(ratio)
             print(f"map {gen} seed {seed}: run D {ref['distance_max_m']:.1f} m ({ref['success']}), ros2 D "
