@@ -193,9 +193,9 @@ def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
     same episode as `run`, tests/test_runtime.py). They differ because here robots decide
     asynchronously, each when it arrives, scan along the way, not only at nodes, and which
     messages the 10 % loss takes depends on the order they reach the channel: with messages on
-    new decisions only, one episode's D ranged over 0.81-1.09x run's in 9 episodes, mean 0.996x
-    (tools/ros2_vs_run.py --send-period 100000), so one episode is held to 30 %, not the 15 %
-    the mean meets."""
+    new decisions only, one episode's D ranged over 0.81-1.27x run's in 19 episodes on this map
+    (4 seeds), mean 0.99x (tools/ros2_vs_run.py --send-period 100000), so one episode is held to
+    35 %, not the 15 % the mean meets."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig
@@ -209,7 +209,7 @@ def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
                   EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
                                 link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
     assert ref["success"]
-    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.30 * ref["distance_max_m"], \
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.35 * ref["distance_max_m"], \
         (s["distance_max_m"], ref["distance_max_m"])
 
 

@@ -230,7 +230,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         final = state["explorer"].status() if state["explorer"] is not None else {"robot": team.robot, "state": "waiting"}
-        final["ended_by"] = "simulator" if radio.done else "signal"
+        final["ended_by"] = ("simulator gone" if radio.gone else "simulator") if radio.done else "signal"
         final["messages"] = radio.counts()
         with _suppress():
             status_pub.publish(String(data=json.dumps(final)))

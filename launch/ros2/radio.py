@@ -42,6 +42,8 @@ class Radio:
         self.sent = self.heard = self.malformed = 0
         self.shaper = Channel(n, cfg.link, seed=cfg.seed * 1000 + robot) if cfg.mode == "peer" else None
         self.t0 = time.monotonic()
+        self.router_seen = time.monotonic()  # world mode: when the simulator's router was last connected
+        self.gone = False  # world mode: the router has been away for a lease: the simulator is gone
 
     def __enter__(self) -> "Radio":
         mode = "client" if self.cfg.mode == "world" else "peer"
@@ -73,8 +75,14 @@ class Radio:
         self.tick()
 
     def tick(self) -> None:
-        """Peer mode: hand on what the shaper has let through by now."""
+        """Peer mode: hand on what the shaper has let through by now. World mode: notice a router that
+        is gone (a simulator that ended, its last word lost with its session) and end too."""
         if self.shaper is None:
+            now = time.monotonic()
+            if self.session.info.routers_zid():
+                self.router_seen = now
+            elif now - self.router_seen > 2 * self.cfg.lease_s:
+                self.gone = self.done = True
             return
         for r, deliveries in self.shaper.advance(time.monotonic() - self.t0).items():
             self.session.put(Z.key_inbox(r), encode_inbox(0, [d.data for d in deliveries]))

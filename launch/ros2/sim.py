@@ -291,8 +291,13 @@ class RosSim:
                     last = now
                     self.t_sim += dt
                     self._relay(s)
+                    waiting = [r.awaiting_since for r in self.robots]
                     self.move(dt)
                     self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
+                    for i, r in enumerate(self.robots):  # a robot that just arrived: its map before its pose,
+                        if r.dirty and r.awaiting_since is not None and waiting[i] is None:  # so it decides on it
+                            map_pubs[i].publish(M.occupancy_grid(r.belief.grid, frame, "map", time.time()))
+                            r.dirty = False
                     for i in range(self.n):
                         publish_pose(i, time.time())
                     if now - last_pub >= self.sim.publish_period_s:
@@ -303,6 +308,7 @@ class RosSim:
                 reason = "interrupted"
             finally:
                 s.put(Z.KEY_CONTROL, msgpack.packb(["done", 0]))
+                self._wait_for_nodes_to_leave(5.0)  # the nodes leave on it; closing at once could lose it
                 summary = self.summary(reason, time.perf_counter() - wall0)
                 status_pub.publish(String(data=json.dumps({"state": "done", **summary})))
                 out_sub.undeclare()
@@ -321,6 +327,17 @@ class RosSim:
                 raise TimeoutError(f"only robots {up} of {self.n} came up within {timeout_s:g} s")
             rclpy.spin_once(node, timeout_sec=0.05)
             self._drain_liveliness()
+
+    def _wait_for_nodes_to_leave(self, timeout_s: float) -> None:
+        live = {i for i, r in enumerate(self.robots) if r.alive}
+        t_end = time.monotonic() + timeout_s
+        while live and time.monotonic() < t_end:
+            try:
+                ev = self.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if ev[0] == "alive" and not ev[2]:
+                live.discard(self._robot_of(ev[1]))
 
     def _robot_of(self, key: str) -> int | None:
         parts = key.split("/")
