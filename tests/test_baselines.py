@@ -110,10 +110,11 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
     (["--generate", "1", "--threshold", "0"], "--threshold"),
 ])
 def test_bench_bad_arguments(tmp_path, args, needle):
+    from clirun import cli
+
     args = [str(tmp_path) if a == "EMPTY" else a for a in args]
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", *args, "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
+    r = cli("bench", *args, "--out", tmp_path / "o")
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_a_planner_whose_logic_changed_is_benchmarked_again(monkeypatch):

@@ -97,7 +97,9 @@ def test_scenarios_load_and_flags_override(tmp_path):
     assert ch["range_m"] == 40.0 and ch["loss"] == 0.5  # file value, and the flag winning over it
     bad = tmp_path / "bad.toml"
     bad.write_text("lossy = 3\n")
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--scenario", str(bad)], capture_output=True, text=True, timeout=60)
+    from clirun import cli
+
+    r = cli("sim", "--scenario", bad)
     assert r.returncode == 2 and "lossy" in r.stderr
 
 
@@ -119,8 +121,9 @@ def test_scenario_precedence_types_and_bench(tmp_path):
         assert s["robots"] == 3 and s["steps"] <= 2  # the flag wins; the file's other value holds
     bad = tmp_path / "bad.toml"
     bad.write_text('robots = "abc"\n')
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--scenario", str(bad)], capture_output=True, text=True,
-                       timeout=60)
+    from clirun import cli
+
+    r = cli("sim", "--scenario", bad)
     assert r.returncode == 2 and "robots = 'abc'" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", "--generate", "1", "--robots", "2", "--planners",
                         "greedy", "--max-steps", "3", "--scenario", "wifi", "--jitter", "3", "--queue", "4",

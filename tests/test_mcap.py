@@ -260,10 +260,11 @@ def test_sim_mcap_and_export_cli(tmp_path):
     bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--record", "sim.rrd", cwd=tmp_path)
     r = bwexplore("export", "sim.rrd", "--mcap", "again.mcap", cwd=tmp_path)
     assert read_mcap(tmp_path / "again.mcap")[0] == schemas and "ROS 2 messages" in r.stdout
-    exe = [sys.executable, "-m", "launch.cli"]
+    from clirun import cli
+
     for args, needle in ((["export", "sim.rrd", "--mcap", "x.txt"], "must end in .mcap"),
                          (["export", "sim.rrd", "--mcap", "no/such/dir/x.mcap"], "does not exist"),
                          (["export", "nothing.rrd", "--mcap", "x.mcap"], "nothing.rrd"),
                          (["sim", "--generate", "3", "--mcap", "no/such/dir/x.mcap"], "does not exist")):
-        bad = subprocess.run(exe + args, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        bad = cli(*args, cwd=tmp_path)
         assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, (args, bad.stderr)

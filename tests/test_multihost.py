@@ -197,7 +197,9 @@ def bw(*args: str) -> subprocess.CompletedProcess:
 
 def test_world_is_secure_by_default(tmp_path):
     """No --users and no --insecure, or a users file with a bad line: one line, exit 2, before
-    anything listens (the port given here is never opened)."""
+    anything listens (the port given here is never opened). In this process: nothing starts."""
+    from clirun import cli as bw
+
     world = ["world", "--listen", "tcp/127.0.0.1:9", "--robots", "2", "--generate", "3", "--max-steps", "1"]
     r = bw(*world)
     assert r.returncode == 2 and "--users" in r.stderr and "--insecure" in r.stderr, r.stderr

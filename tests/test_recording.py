@@ -81,7 +81,9 @@ def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
     assert bright[1] > 1.5 * bright[0], bright  # the unexplored part is dimmed: the explored area grows
     gif = tmp_path / "run.gif"
     assert bw("render", str(path), "--out", str(gif)).returncode == 0 and gif.stat().st_size > 1000
-    bad = bw("render", str(tmp_path / "none.rrd"))
+    from clirun import cli
+
+    bad = cli("render", tmp_path / "none.rrd")
     assert bad.returncode == 2 and "not found" in bad.stderr
 
 
@@ -102,7 +104,9 @@ def test_distributed_recording_merges_all_processes_and_survives_a_kill(tmp_path
 
 
 def test_bad_record_path_is_a_clear_error():
-    r = bw("sim", "--record", "out.txt", timeout=60)
+    from clirun import cli
+
+    r = cli("sim", "--record", "out.txt")
     assert r.returncode == 2 and ".rrd" in r.stderr
 
 

@@ -181,7 +181,9 @@ def test_bad_run_values_are_one_line_errors():
                          (["--port", str(port)], "in use"), (["--kill", "9@3"], "robot"),
                          (["--kill", "1@-2"], "fault steps"), (["--deadline", "0"], "--deadline"),
                          (["--robots", "400", "--planner", "learned"], "available")):
-        r = bw("run", *args, timeout=60)
+        from clirun import cli
+
+        r = cli("run", *args)
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     busy.close()
 

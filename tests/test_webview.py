@@ -270,9 +270,7 @@ def test_view_serves_a_recording_then_stops_and_bad_viewer_flags_are_one_line_er
             proc.wait()
     assert not viewer_pids(port) and not listening(port) and not listening(port + 1)
 
-    def bw(*args):
-        return subprocess.run([sys.executable, "-m", "launch.cli", *args], capture_output=True, text=True, timeout=60,
-                              env=os.environ | {"PYTHONPATH": str(ROOT)})
+    from clirun import cli as bw
 
     for args, words in ((["view", str(tmp_path / "none.rrd")], "not found"),
                         (["view", str(tmp_path / "notes.txt")], "not found"),
