@@ -59,3 +59,16 @@ def read_checkpoint(path: str | Path, what: str = "policy checkpoint") -> dict:
     if not isinstance(blob, dict):
         raise CheckpointError(f"{path}: not a bwexplore {what} (it holds a {type(blob).__name__}, not a dict)")
     return blob
+
+
+def save_policy(path: str | Path, policy: dict, net_config: dict, trained: dict) -> Path:
+    """The one writer of a policy file: ``{"policy": state dict, "net_config": ..., "trained": what
+    made it}``, tensors and plain data only (so ``read_checkpoint`` reads it back), written whole or
+    not at all (a temporary file, then a rename)."""
+    import torch
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"policy": policy, "net_config": net_config, "trained": trained}, tmp)
+    tmp.replace(path)
+    return path

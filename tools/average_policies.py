@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 import torch
-from agent.checkpoint import read_checkpoint
+from agent.checkpoint import read_checkpoint, save_policy
 
 
 def main() -> None:
@@ -33,10 +33,8 @@ def main() -> None:
     mean = {k: torch.stack([b["policy"][k].float() for b in blobs]).mean(0).to(blobs[0]["policy"][k].dtype)
             for k in keys}
     last = blobs[-1].get("trained", {})
-    out = {"policy": mean, "net_config": blobs[0]["net_config"],
-           "trained": {**last, "averaged": [str(p) for p in a.checkpoints]}}
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(out, a.out)
+    save_policy(a.out, mean, blobs[0]["net_config"], {**last, "averaged": [str(p) for p in a.checkpoints]})
     print(f"{a.out}: mean of {len(blobs)} policies")
 
 

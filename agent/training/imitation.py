@@ -31,7 +31,7 @@ from agent.graph import POS_SCALE_M, team_positions
 from agent.training.config import ImitationConfig  # noqa: F401  (re-exported: the run's settings)
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
-from agent.checkpoint import read_checkpoint
+from agent.checkpoint import read_checkpoint, save_policy
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
@@ -575,20 +575,18 @@ class ImitationTrainer:
             improved = self.best is None or score > self.best
             if improved:
                 self.best = score
-                torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
-                            "trained": {"method": f"BC+DAgger from the {self.expert_name()}"
-                                                  + (f", soft labels W={self.cfg.soft_weight}" if self.cfg.soft_weight > 0 else ""), "iteration": it,
-                                        "team_steps": len(self.data), "wall_s": row["wall_s"],
-                                        "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}}},
-                           self.out / "best.pt")
+                save_policy(self.out / "best.pt", self.policy_state(), self.cfg.net,
+                            {"method": f"BC+DAgger from the {self.expert_name()}"
+                                       + (f", soft labels W={self.cfg.soft_weight}" if self.cfg.soft_weight > 0 else ""),
+                             "iteration": it, "team_steps": len(self.data), "wall_s": row["wall_s"],
+                             "eval": {k: row[k] for k in ("eval_success", "eval_explored", "eval_D")}})
                 if self.cfg.ship_to:
                     shutil.copy(self.out / "best.pt", self.cfg.ship_to)
                     export_npz(Path(self.cfg.ship_to))  # the NumPy weights planners load without torch
             snap = self.out / "policies"
             snap.mkdir(exist_ok=True)
-            torch.save({"policy": self.policy_state(), "net_config": self.cfg.net,
-                        "trained": {"iteration": it, "team_steps": len(self.data), "wall_s": row["wall_s"]}},
-                       snap / f"iter_{it:03d}.pt")  # every iteration: selection on a large held-out set happens after
+            save_policy(snap / f"iter_{it:03d}.pt", self.policy_state(), self.cfg.net,  # every iteration: selection
+                        {"iteration": it, "team_steps": len(self.data), "wall_s": row["wall_s"]})  # on held-out maps after
             self.iteration += 1
             self._save()
             append_metrics_row(metrics_path, row)  # a run resumed with other flags keeps its file's columns

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent.checkpoint import read_checkpoint
+from agent.checkpoint import read_checkpoint, save_policy
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 from agent.training.metrics import append_metrics_row
@@ -380,7 +380,6 @@ def train_sac(cfg: SACConfig) -> None:
         blob = learner.state() | {"updates": done_updates, "config": asdict(cfg)}
         torch.save(blob, out / "ckpt.pt.tmp")
         (out / "ckpt.pt.tmp").replace(ck)
-        torch.save({"policy": learner.actor.state_dict(), "net_config": cfg.net,
-                    "trained": {"method": "SAC fine-tune", "updates": done_updates}}, out / "policy.pt")
+        save_policy(out / "policy.pt", learner.actor.state_dict(), cfg.net, {"method": "SAC fine-tune", "updates": done_updates})
         round_ += 1
     bar.close()
