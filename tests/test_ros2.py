@@ -118,8 +118,11 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
             pose_pub.publish(pose)
             return bool(t.got["/robot0/goal_pose"])
 
-        wait_for(lambda: p.poll() is not None or (goal_came() and t.got["/robot0/exploration/markers"]), 90,
-                 "a goal and markers from the explore node", poll_s=0.2)
+        def graph_markers() -> list:  # the markers published after its first decision hold its graph
+            return [m for ma in t.got["/robot0/exploration/markers"] for m in ma.markers if m.ns == "graph" and m.points]
+
+        wait_for(lambda: p.poll() is not None or (goal_came() and graph_markers()), 90,
+                 "a goal and graph markers from the explore node", poll_s=0.2)
         assert p.poll() is None, p.communicate()[1][-2000:]
     finally:
         p.send_signal(signal.SIGINT)
@@ -132,7 +135,7 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     col, row = int(math.floor((gx - ox) / res)), int(math.floor((gy - oy) / res))
     assert 0 <= row < h and 0 <= col < w and data[row, col] == 0, (gx, gy, row, col)
     assert "ended by signal" in out  # stopped cleanly on SIGINT
-    graph = next(m for m in t.got["/robot0/exploration/markers"][-1].markers if m.ns == "graph")
+    graph = graph_markers()[-1]
     on_free = [data[int(math.floor((q.y - oy) / res)), int(math.floor((q.x - ox) / res))] == 0 for q in graph.points]
     assert graph.points and all(on_free), on_free  # the nodes it knows free are free in the map's frame
 
