@@ -187,7 +187,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         st = ex.status()
         status_pub.publish(String(data=json.dumps(st)))
         fr = state["frame"]
-        xy = [fr.to_map(p) for p in ex.agent.node_xy[ex.agent.graph.node_free]] if hasattr(ex.agent.graph, "node_free") else []
+        xy = [fr.to_map(p) for p in ex.agent.node_xy[ex.agent.graph.node_free]]
         front = np.argwhere(ex.agent.graph.frontier)
         fxy = [fr.to_map(((c + 0.5) * fr.cell_size, (r + 0.5) * fr.cell_size)) for r, c in front[:: max(1, len(front) // 2000)]]
         team_xy = [fr.to_map(ex.agent.node_xy[n]) for n in ex.agent.others.values()]
