@@ -229,6 +229,10 @@ def apply_scenario(params: dict, ctx: typer.Context) -> dict:
             out[pname] = p.process_value(ctx, value)
         except typer.BadParameter as exc:
             raise UsageError(f"{path}: {keys[pname]} = {value!r}: {exc.format_message()}") from None
+        try:  # the value against its field's own bounds too, so the error names the file and the key
+            settings_from({pname: out[pname]})
+        except SpecError as exc:
+            raise UsageError(f"{path}: {keys[pname]} = {value!r}: {exc}") from None
     return out
 
 

@@ -230,3 +230,16 @@ def test_actions_carry_planner_events_and_refuse_garbage():
                 head + [0.1, {f"k{j}": 1 for j in range(17)}], head + [0.1, {}, 0], head + [0.1, []]):
         with pytest.raises(MessageError):
             decode_action(msgpack.packb(bad))
+
+
+def test_a_scenario_value_outside_its_bounds_names_the_file_and_the_key(tmp_path):
+    """A value of the right type but out of bounds (loss = 1.5, latency = nan) is refused by the
+    settings; the one-line error still says which file and which key."""
+    from clirun import cli
+
+    for text, key in (("loss = 1.5\n", "loss = 1.5"), ("latency = nan\n", "latency = nan")):
+        f = tmp_path / "s.toml"
+        f.write_text(text)
+        r = cli("sim", "--generate", "1", "--scenario", f)
+        assert r.returncode == 2 and str(f) in r.stderr and key in r.stderr and len(r.stderr.strip().splitlines()) == 1, \
+            r.stderr

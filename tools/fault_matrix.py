@@ -265,7 +265,7 @@ def hostile_scenario_files(tmp: Path):
     results = []
     for name, text in files.items():
         (tmp / name).write_text(text)
-        results.append(one_line_error(bw(["sim", "--generate", "1", "--scenario", str(tmp / name)]), ""))
+        results.append(one_line_error(bw(["sim", "--generate", "1", "--scenario", str(tmp / name)]), name))  # names the file
     ok = all(o for o, _ in results)
     return ok, "; ".join(f"{'ok' if o else 'NOT'} {n}" for (o, _), n in zip(results, files))
 
@@ -300,6 +300,20 @@ def hostile_wire_bytes(tmp: Path):
     return dropped > 0, f"run completed, {dropped} malformed copies dropped and counted"
 
 
+def committed_results_name_the_checkpoint(tmp: Path):
+    """Every committed result of the shipped policy names its sha256 (else it may be stale, silently)."""
+    import hashlib
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    sha = hashlib.sha256((root / "agent" / "checkpoints" / "learned.pt").read_bytes()).hexdigest()
+    docs = [root / "agent" / "checkpoints" / "README.md", root / "docs" / "buildings" / "README.md",
+            root / "docs" / "scaling" / "README.md"]
+    stale = [str(d.relative_to(root)) for d in docs
+             if not d.exists() or not any(sha.startswith(h) for h in re.findall(r"\b[0-9a-f]{12,64}\b", d.read_text()))]
+    return not stale, f"{len(docs) - len(stale)} of {len(docs)} name checkpoint {sha[:12]}" + (f"; not: {stale}" if stale else "")
+
+
 def ros2_without_the_extra(tmp: Path):
     code = ("import sys\nfor m in ('rclpy', 'nav_msgs', 'nav_msgs.msg'):\n    sys.modules[m] = None\n" + ENTRY)
     r = subprocess.run([sys.executable, "-c", code, "ros2", "sim", "--insecure", "--generate", "1"], capture_output=True,
@@ -328,6 +342,7 @@ CASES = [
     ("ros2 commands without the extra", ros2_without_the_extra),
     ("hostile scenario files", hostile_scenario_files),
     ("hostile wire bytes from a rogue session", hostile_wire_bytes),
+    ("committed results name the shipped checkpoint", committed_results_name_the_checkpoint),
 ]
 
 
