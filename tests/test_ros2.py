@@ -275,6 +275,8 @@ def test_run_publishes_the_run_live_from_its_processes(ros_env):
 
     topics = {"/world/map": OccupancyGrid, "/robot_0/belief": OccupancyGrid, "/robot_1/belief": OccupancyGrid,
               "/robot_1/path": Path}
+    # robot 0 stalls 4 s at step 2, so the run outlasts DDS discovery on a loaded machine (seen in CI: a
+    # 2-second run can be over before a robot process's publishers are matched); beliefs change after it
     t = _live_run(["run", "--robots", "2", "--generate", "3", "--planner", "greedy", "--max-steps", "20", "--ros2",
-                   "--quiet"], topics, ros_env)
+                   "--stall", "0@2:4", "--deadline", "10", "--quiet"], topics, ros_env)
     assert len(t.got["/robot_1/path"][-1].poses) >= 2
