@@ -191,7 +191,17 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
     return json.loads(out.read_text())
 
 
-def test_ros2_sim_team_explores_to_theta_like_run(tmp_path, ros_env):
+def test_ros2_sim_team_explores_to_theta(tmp_path, ros_env):
+    """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) reach theta;
+    every robot published goals and maps; the simulator's channel applied the link. (D against
+    `run`: the benchmark-marked test below; one asynchronous episode's D is load-dependent.)"""
+    s = _team(tmp_path, ros_env, seed=0)
+    assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
+    assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
+
+
+@pytest.mark.benchmark
+def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
     """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
     same episode as `run`, tests/test_runtime.py). They differ because here robots decide
     asynchronously, each when it arrives, scan along the way, not only at nodes, and which
