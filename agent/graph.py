@@ -356,7 +356,8 @@ class InformativeGraph:
         return self._structure
 
     def observe(self, robot: int, step: int, current_node: int, other_nodes: dict[int, int] | None = None,
-                guidepost_targets: int = 2, visited: np.ndarray | None = None) -> Observation:
+                guidepost_targets: int = 2, visited: np.ndarray | None = None,
+                stood_on: np.ndarray | None = None) -> Observation:
         """Compact observation around ``current_node``; ``other_nodes`` maps robot -> lattice node.
 
         ``visited`` (lattice-sized bool) marks nodes some robot has stood on: their utility reads 0.
@@ -365,6 +366,12 @@ class InformativeGraph:
         would pull every planner back to nodes already visited. The graph part comes from
         ``structure`` (cached); the team mates, visited nodes, guidepost and features are a cheap
         overlay on it.
+
+        ``stood_on`` (lattice-sized bool, robots that do not share maps): the nodes this robot
+        itself sensed from. When nothing is left with team mates' nodes read as 0, utilities come
+        back at their nodes: what a team mate saw there is not in this robot's belief, and the only
+        way to learn what lies beyond is to go (without it, a robot whose start room team mates had
+        left stayed there for the rest of the episode: seen in 3 of 4 robots on generated offices).
         """
         other_nodes = other_nodes or {}
         st = self.structure(current_node)
@@ -382,10 +389,13 @@ class InformativeGraph:
         xy = self.node_xy[all_ids]
         util = np.zeros(n, self.utility.dtype)
         # the frontiers no team mate presumably saw; when only presumed-seen ones are left, all of them
-        for source in (self.utility, self.utility_raw) if self.presumes else (self.utility,):
+        passes = [(self.utility, visited)] + ([(self.utility_raw, visited)] if self.presumes else [])
+        if stood_on is not None:
+            passes.append((self.utility_raw, stood_on))
+        for source, zeroed in passes:
             util[:n_real] = source[ids]
-            if visited is not None:
-                util[:n_real][visited[ids]] = 0
+            if zeroed is not None:
+                util[:n_real][zeroed[ids]] = 0
             if util.any():
                 break
         dist = np.concatenate([st.dist_m, np.full(len(extra), np.inf)]) if extra else st.dist_m

@@ -44,6 +44,7 @@ class RobotAgent:
         self.graph = InformativeGraph(lattice, spec.utility_radius_m)
         self.node_xy = lattice.node_xy()
         self.visited = np.zeros(lattice.n_nodes, bool)  # nodes this robot or a team mate stood on
+        self.stood_on = np.zeros(lattice.n_nodes, bool)  # nodes this robot itself sensed from
         # a robot that never receives maps presumes team mates saw what lies around where they were
         # heard (``InformativeGraph.presume_seen``); one that merges their maps knows it instead
         self.presumes_team_sight = not planner.shares_map
@@ -63,6 +64,7 @@ class RobotAgent:
         self.node = int(node)
         self.step = int(step)
         self.visited[self.node] = True
+        self.stood_on[self.node] = True
         self.presumed_from[self.node] = True  # what it saw from here it knows: nothing to presume
         t0 = time.perf_counter()
         bbox = self.belief.apply(scan)
@@ -87,7 +89,8 @@ class RobotAgent:
         receiving would miss the merged maps and fresh positions (recordings use ``decided_obs``)."""
         if self.obs is None:
             t0 = time.perf_counter()
-            self.obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited)
+            self.obs = self.graph.observe(self.robot, self.step, self.node, self.others, visited=self.visited,
+                                         stood_on=self.stood_on if self.presumes_team_sight else None)
             self.observation_builds += 1
             if self.timings is not None:
                 self._time("observation", time.perf_counter() - t0)

@@ -18,7 +18,8 @@ def robot_frame(agent, step: int, sim_time_s: float | None = None) -> dict:
     # after sensing, before receiving) would build too early and so change the decision
     obs = agent.decided_obs
     if obs is None:  # step 0: no decision yet; an uncached view of its graph now
-        obs = agent.graph.observe(agent.robot, agent.step, agent.node, dict(agent.others), visited=agent.visited.copy())
+        obs = agent.graph.observe(agent.robot, agent.step, agent.node, dict(agent.others), visited=agent.visited.copy(),
+                                  stood_on=agent.stood_on if agent.presumes_team_sight else None)
     cs = agent.lattice.cell_size
     frame = {"robot": agent.robot, "step": int(step), "sim_time_s": sim_time_s, "changed": bool(changed),
              "node_px": obs.xy / cs, "utility": obs.utility.astype(float), "guidepost": obs.features[:, 3] > 0,

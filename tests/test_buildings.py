@@ -234,3 +234,16 @@ def test_pillars_and_desks_survive_the_resampling(offset_px):
     cells = resample(img, 0.05, 0.4)
     assert (cells[7:11, 7:11] == 1).any()  # the pillar
     assert (cells[12:14, 3:7] == 1).any()  # the board
+
+
+def test_a_robot_leaves_the_start_room_its_team_mates_left_first():
+    """Robots that do not share maps read the nodes team mates stood on as explored. In a generated
+    office three of four learned robots once found every node of their own graph so marked (the
+    start room; what lay beyond the door only team mates had seen) and stayed there for 40-127 of
+    128 steps. Now a robot goes back to its own belief's utilities there and leaves the room."""
+    m = generate_office(1).grid()
+    ep = Episode(m, lambda i: make_planner("learned"), EpisodeConfig(n_robots=4, seed=1))
+    s = ep.run()
+    stops = [ev.get("stopped_nothing_left", 0) for ev in s["planner_events_per_robot"]]
+    assert max(stops) <= 3, stops
+    assert s["success"], s["done_reason"]

@@ -111,15 +111,17 @@ class PlannerSpec:
 # (the planners that do not share maps): their utilities leave out frontiers presumably seen by
 # team mates (agent.robot, InformativeGraph.presume_seen); learned 5, greedy and frontier 3: from
 # every position in the inbox, not only each sender's newest.
+# learned 6, greedy and frontier 4: when nothing is left with team mates' nodes read as 0, a robot
+# goes back to the utilities of its own belief there (InformativeGraph.observe, ``stood_on``).
 PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
-    PlannerSpec("learned", _learned, "the shipped checkpoint", version=5, learned=True,
+    PlannerSpec("learned", _learned, "the shipped checkpoint", version=6, learned=True,
                 message_formats=("f32", "f16", "q8", "q4"), process_mb=50, typical_message=_vector),
     PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=3,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
     PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", process_mb=80, typical_message=_map),
     PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", process_mb=80,
                 typical_message=_key_frame),
-    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=3, process_mb=35,
+    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=4, process_mb=35,
                 typical_message=_goal),
     PlannerSpec("greedy", _greedy, "nearest utility, position only", version=3, process_mb=35),
 )}
