@@ -274,19 +274,55 @@ def test_sac_run_writes_a_metrics_table_whose_rows_match_its_header(tmp_path):
         train_sac(replace(cfg, gamma=0.9))
 
 
+class _EchoWorker:
+    """A stand-in rollout worker: each job back with the weights it ran under and the call's args."""
+
+    def __init__(self, cfg_dict: dict):
+        self.weights = None
+
+    def set_weights(self, state: dict) -> None:
+        self.weights = state["w"]
+
+    def collect(self, jobs: list, *args) -> list:
+        return [(job, self.weights, args) for job in jobs]
+
+
+def test_an_in_process_rollout_pool_runs_its_jobs_in_order():
+    from agent.training.common import RolloutPool
+
+    pool = RolloutPool(_EchoWorker, {}, workers=0)
+    pool.set_weights({"w": 3})
+    want = [(j, 3, (True,)) for j in "abc"]
+    assert pool.map(list("abc"), True) == want
+    assert pool.map(list("abc"), True, desc="rollouts") == want  # one job at a time under a progress bar
+    pool.close()
+
+
 def test_tiny_ray_rollout():
+    """Two Ray actors hold the weights sent, run jobs[k::2] each, and their results come back
+    worker by worker (the order training has always stored its data in): the in-process pool's
+    results for the same jobs, in that order. A pool that started Ray ends it."""
     ray = pytest.importorskip("ray")
+    from agent.training.common import RolloutPool
     from agent.training.imitation import ImitationConfig, RolloutWorker
 
     cfg = ImitationConfig(robots=2, max_steps=6, net=SMALL.to_dict())
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    state = PolicyNet(SMALL).state_dict()
+    jobs = [(5, 2, 0.5, True), (6, 3, 0.5, True), (7, 4, 0.5, True)]
+    local = RolloutPool(RolloutWorker, asdict(cfg), workers=0)
+    local.set_weights(state)
+    want = local.map(jobs, True)
+    pool = RolloutPool(RolloutWorker, asdict(cfg), workers=2)
     try:
-        w = ray.remote(num_cpus=1)(RolloutWorker).remote(asdict(cfg))
-        ray.get(w.set_weights.remote(PolicyNet(SMALL).state_dict()))
-        (samples, info), = ray.get(w.collect.remote([(5, 2, 0.5, True)], True))
-        assert info["steps"] == len(samples) <= 6 and len(samples[0]["label"]) == 2
+        pool.set_weights(state)
+        got = pool.map(jobs, True)
     finally:
-        ray.shutdown()
+        pool.close()
+    assert not ray.is_initialized()
+    assert [info for _, info in got] == [want[k][1] for k in (0, 2, 1)]
+    assert [info["map"] for _, info in got] == [5, 7, 6]
+    (samples, info) = got[0]
+    assert info["steps"] == len(samples) <= 6 and len(samples[0]["label"]) == 2
 
 
 def test_deployed_messages_equal_the_ones_training_recomputes(dungeon):
@@ -542,9 +578,9 @@ def test_a_run_keeps_its_teacher_and_labels_with_it(tmp_path):
                           teacher=str(teacher))
     t = ImitationTrainer(cfg)
     pinned = str((tmp_path / "run" / "teacher.pt").resolve())
-    assert t.cfg.teacher == pinned and t.workers[0].cfg.teacher == pinned
+    assert t.cfg.teacher == pinned and t.pool.workers[0].cfg.teacher == pinned
     assert (tmp_path / "run" / "teacher.pt").read_bytes() == teacher.read_bytes()
-    samples, _ = t.workers[0].collect([(-3, 1, 1.0, True, 2)], use_student=False)[0]
+    samples, _ = t.pool.workers[0].collect([(-3, 1, 1.0, True, 2)], use_student=False)[0]
     assert samples and all(0 <= y < (nb[c] >= 0).sum() for s in samples for nb, c, y in zip(s["neigh"], s["current"], s["label"]))
     ImitationTrainer(cfg)  # the same file again: resumes
     torch.save({"policy": PolicyNet(SMALL).state_dict(), "net_config": SMALL.to_dict()}, teacher)  # other weights

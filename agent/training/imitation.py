@@ -1,19 +1,18 @@
 """Imitation warm start: behaviour cloning of the map-sharing mTSP expert (or of a teacher policy
 run as learned-global on the union map, ``teacher``), then DAgger.
 
-Read top to bottom: (1) rollouts on Ray actors produce team-step samples (every robot's own-belief
-observation and the expert's label); iteration 0 is driven by the expert (pure BC data), later
-iterations by the student with probability 1 - beta (DAgger), always labelled by the expert;
-(2) the learner trains on the aggregate with cross-entropy; messages are recomputed from the team
-mates' observations in the same team step, so gradients flow through them into the senders
-(``detach_messages`` cuts that, as the original code did); random link drops during training
-teach the receiver to cope with loss; (3) each iteration is evaluated greedily on fixed maps and
-the best policy is saved. Everything is checkpointed and resumes.
+Read top to bottom: (1) rollouts on Ray actors (``agent.training.common.RolloutPool``) produce
+team-step samples (every robot's own-belief observation and the expert's label); iteration 0 is
+driven by the expert (pure BC data), later iterations by the student with probability 1 - beta
+(DAgger), always labelled by the expert; (2) the learner trains on the aggregate with
+cross-entropy; messages are recomputed from the team mates' observations in the same team step, so
+gradients flow through them into the senders (``detach_messages`` cuts that, as the original code
+did); random link drops during training teach the receiver to cope with loss; (3) each iteration is
+evaluated greedily on fixed maps and the best policy is saved. Everything is checkpointed and
+resumes.
 """
 
 from __future__ import annotations
-
-import functools
 
 import csv
 import json
@@ -32,6 +31,7 @@ from agent.training.config import ImitationConfig  # noqa: F401  (re-exported: t
 from agent.inference import export_npz, file_sha256
 from agent.training.metrics import append_metrics_row
 from agent.checkpoint import read_checkpoint, save_policy
+from agent.training.common import RolloutPool, training_map
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
                             where_heard)
@@ -54,26 +54,6 @@ AUX_LOSSES = {"coverage_bce": "coverage_weight", "soft_ce": "soft_weight", "inte
 
 
 # ------------------------------------------------------------------------------ rollouts
-def _map_for(cfg: ImitationConfig, k: int):
-    """Map k of the training set (paper maps or generated dungeons); k < 0: generated dungeon -k,
-    the held-out evaluation maps (training never draws negative indices)."""
-    from world.maps import generate_dungeon, load_map, map_files
-
-    if k < 0:
-        return generate_dungeon(-k)
-    if cfg.maps:
-        files = _folder_maps(cfg.maps)
-        return load_map(files[k % len(files)])
-    return generate_dungeon(k)
-
-
-@functools.lru_cache(maxsize=4)
-def _folder_maps(folder: str) -> tuple:
-    from world.maps import map_files
-
-    return tuple(sorted(map_files(folder), key=lambda p: p.name))  # the order training always used
-
-
 def intent_key(cfg: ImitationConfig) -> str:
     """The sample entry the intent loss reads: the expert's target ("intent"), or where the sender
     stands k steps on ("intent_ahead_k"); shards without that entry add no intent loss."""
@@ -103,7 +83,7 @@ def rollout(net: PolicyNet | None, cfg: ImitationConfig, map_index: int, seed: i
     from agent.planners.learned import LearnedPlanner, shared_policy
     from world.world import WorldConfig
 
-    gmap = _map_for(cfg, map_index)
+    gmap = training_map(cfg.maps, map_index)
     rng = np.random.default_rng(seed)
     # without a student the expert drives and the robots' planners only send positions
     factory = (lambda i: LearnedPlanner(net, sample=label, message_format=cfg.message_format)) if net is not None else (lambda i: GreedyPlanner())
@@ -350,7 +330,8 @@ class ImitationTrainer:
         self._pin_teacher()
         self._resume()
         self.prior = self._load_prior()
-        self.workers = self._start_workers()
+        # the rollout workers get the settings as pinned (the run's own teacher copy)
+        self.pool = RolloutPool(RolloutWorker, asdict(self.cfg), self.cfg.workers, self.cfg.ray_address)
 
     # ---------------------------------------------------------------- state
     def _resume(self) -> None:
@@ -455,36 +436,10 @@ class ImitationTrainer:
                     "wall_s": self.wall_before + time.time() - self.t_start}, tmp)
         tmp.replace(self.out / "ckpt.pt")
 
-    def _start_workers(self):
-        if self.cfg.workers <= 0:
-            return [RolloutWorker(asdict(self.cfg))]
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(address=self.cfg.ray_address, num_cpus=None if self.cfg.ray_address else self.cfg.workers,
-                     include_dashboard=False, log_to_driver=False, configure_logging=False)
-        Actor = ray.remote(num_cpus=1)(RolloutWorker)
-        return [Actor.remote(asdict(self.cfg)) for _ in range(self.cfg.workers)]
-
     def _map(self, jobs: list, use_student: bool) -> list:
-        state = self.policy_state()  # rollouts run on CPUs
-        if self.cfg.workers <= 0:
-            w = self.workers[0]
-            w.set_weights(state)
-            out = []
-            for j in tqdm(jobs, desc="rollouts", unit="ep", leave=False):
-                out += w.collect([j], use_student)
-            return out
-        import ray
-
-        ref = ray.put(state)
-        ray.get([w.set_weights.remote(ref) for w in self.workers])
-        chunks = [jobs[k::len(self.workers)] for k in range(len(self.workers))]
-        futs = [w.collect.remote(c, use_student) for w, c in zip(self.workers, chunks) if c]
-        out = []
-        for f in tqdm(futs, desc="rollouts", unit="worker", leave=False):
-            out += ray.get(f)
-        return out
+        """The jobs' rollouts with the acting weights (on the CPU, where rollouts run)."""
+        self.pool.set_weights(self.policy_state())
+        return self.pool.map(jobs, use_student, desc="rollouts")
 
     # ---------------------------------------------------------------- loop
     def collect(self, it: int) -> dict:
@@ -592,6 +547,7 @@ class ImitationTrainer:
             append_metrics_row(metrics_path, row)  # a run resumed with other flags keeps its file's columns
             print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
             plot_curve(metrics_path, self.out / "curve.png")
+        self.pool.close()  # the rollout actors, and Ray when the pool started it
 
 
 def plot_curve(metrics_csv: Path, out_png: Path) -> None:

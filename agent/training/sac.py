@@ -5,7 +5,8 @@ robots; messages recomputed from the team mates' stored observations, so the act
 reaches the message layer). Critics: two Q-networks and their targets on the ground-truth graph
 (the same lattice built on the true map, utility = unexplored true free area), no communication.
 Temperature alpha is learned towards a target entropy. Rewards are the paper's (agent.reward).
-Rollouts run on Ray actors with the latest weights; the learner samples team transitions.
+Rollouts run on Ray actors with the latest weights (``agent.training.common.RolloutPool``); the
+learner samples team transitions.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from tqdm import tqdm
 from agent.checkpoint import read_checkpoint, save_policy
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
+from agent.training.common import RolloutPool, training_map
 from agent.training.metrics import append_metrics_row
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.training.config import SACConfig  # noqa: F401  (re-exported: the run's settings)
@@ -76,10 +78,9 @@ def sac_rollout(net: PolicyNet, cfg: SACConfig, map_index: int, seed: int) -> tu
     from agent.episode import Episode, EpisodeConfig
     from agent.planners.learned import LearnedPlanner
     from agent.reward import RewardConfig, TeamReward
-    from agent.training.imitation import ImitationConfig, _map_for
     from world.world import WorldConfig
 
-    gmap = _map_for(ImitationConfig(maps=cfg.maps), map_index)
+    gmap = training_map(cfg.maps, map_index)
     ep = Episode(gmap, lambda i: LearnedPlanner(net, sample=True),
                  EpisodeConfig(n_robots=cfg.robots, seed=seed, world=WorldConfig(max_steps=cfg.max_steps)))
     w = ep.world
@@ -330,30 +331,15 @@ def train_sac(cfg: SACConfig) -> None:
         print(f"resumed after {done_updates} updates")
     shards = ReplayShards(out / "replay", cfg.replay)
     replay = shards.load()
-    if cfg.workers > 0:
-        import ray
-
-        if not ray.is_initialized():
-            ray.init(address=cfg.ray_address, num_cpus=None if cfg.ray_address else cfg.workers,
-                     include_dashboard=False, log_to_driver=False, configure_logging=False)
-        workers = [ray.remote(num_cpus=1)(SACWorker).remote(asdict(cfg)) for _ in range(cfg.workers)]
-    else:
-        workers = [SACWorker(asdict(cfg))]
     bar = tqdm(total=cfg.updates, initial=done_updates, desc="SAC updates", unit="upd")
     round_ = done_updates // max(cfg.updates_per_round, 1)
+    pool = RolloutPool(SACWorker, asdict(cfg), cfg.workers, cfg.ray_address)
     while done_updates < cfg.updates:
         t0 = time.time()
         state = {k: v.clone() for k, v in learner.actor.state_dict().items()}
         jobs = [(int(rng.integers(0, 1 << 30)), 500_000 + 1000 * round_ + k) for k in range(cfg.episodes_per_round)]
-        if cfg.workers > 0:
-            import ray
-
-            ref = ray.put(state)
-            ray.get([w.set_weights.remote(ref) for w in workers])
-            res = sum(ray.get([w.collect.remote(jobs[k::len(workers)]) for k, w in enumerate(workers)]), [])
-        else:
-            workers[0].set_weights(state)
-            res = workers[0].collect(jobs)
+        pool.set_weights(state)
+        res = pool.map(jobs)
         env_steps = sum(e["steps"] for _, e in res) * cfg.robots
         new_trans = [t for trans, _ in res for t in trans]
         replay = (replay + new_trans)[-cfg.replay:]
@@ -383,3 +369,4 @@ def train_sac(cfg: SACConfig) -> None:
         save_policy(out / "policy.pt", learner.actor.state_dict(), cfg.net, {"method": "SAC fine-tune", "updates": done_updates})
         round_ += 1
     bar.close()
+    pool.close()  # the rollout actors, and Ray when the pool started it
