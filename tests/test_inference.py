@@ -105,6 +105,30 @@ def test_sidecar_must_match_its_checkpoint(tmp_path, monkeypatch):
     assert np.array_equal(sd["msg_proj.bias"], net.msg_proj.bias.detach().numpy())
 
 
+def test_a_checkpoint_rewritten_on_disk_is_loaded_again(tmp_path, monkeypatch):
+    """Planners share one loaded policy per checkpoint file (however the path is spelled), and a
+    file rewritten in place of it (as training rewrites best.pt and --ship-to) gives the new
+    weights, not the ones first read (checked to fail with the old cache keyed by the path)."""
+    from agent.checkpoint import save_policy
+    from agent.planners.learned import shared_policy
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    torch.manual_seed(0)
+    net = PolicyNet(NetConfig(layers=1))
+    path = tmp_path / "p.pt"
+    save_policy(path, net.state_dict(), net.config.to_dict(), {})
+    first = shared_policy(path)
+    monkeypatch.chdir(tmp_path)
+    assert shared_policy("p.pt") is first and LearnedPlanner(checkpoint=path).net is first
+    with torch.no_grad():
+        net.msg_proj.bias += 1.0
+    save_policy(path, net.state_dict(), net.config.to_dict(), {})
+    again = shared_policy(path)
+    assert again is not first and np.array_equal(again.msg_proj.b, net.msg_proj.bias.detach().numpy())
+    assert not np.array_equal(first.msg_proj.b, again.msg_proj.b)
+    assert shared_policy(path) is again and LearnedPlanner(checkpoint=path).net is again
+
+
 def test_shipped_sidecar_matches_and_deploys_without_torch(dungeon):
     """The shipped checkpoint's sidecar is current (re-export after shipping a new policy), and a
     learned episode in a fresh process never imports torch."""

@@ -41,15 +41,47 @@ def load_policy(path: str | Path | None = None) -> NumpyPolicy:
         raise CheckpointError(f"{path}: not a bwexplore policy checkpoint ({exc})") from None
 
 
-_CACHE: dict[str, NumpyPolicy] = {}
+class PolicyStore:
+    """The policies loaded in a process, one per checkpoint file version, shared by every planner
+    that names the file (the weights are read-only).
+
+    Why a store and not a dict of paths: a policy cached by its path string for the life of the
+    process is served stale once the file is rewritten (a training run's ``best.pt``, a
+    ``--ship-to`` copy, a test's checkpoint), and one file spelled two ways is loaded twice. A file
+    here is its resolved path and its identity on disk (size, mtime_ns, inode), read before
+    loading: when the identity changed, the file is loaded again and replaces the old version.
+    ``save_policy`` writes a new file and renames it over the old one, so a rewrite changes the
+    inode even within one tick of the file system's clock."""
+
+    def __init__(self) -> None:
+        self._loaded: dict[Path, tuple[tuple[int, int, int], NumpyPolicy]] = {}
+
+    def get(self, path: str | Path | None = None) -> NumpyPolicy:
+        """The policy of checkpoint ``path`` (default: the shipped one) as the file is now."""
+        path = Path(path or DEFAULT_CHECKPOINT)
+        key = path.resolve()
+        try:
+            st = key.stat()
+        except OSError:
+            return load_policy(path)  # no file: its one-line CheckpointError
+        identity = (st.st_size, st.st_mtime_ns, st.st_ino)
+        hit = self._loaded.get(key)
+        if hit is None or hit[0] != identity:
+            hit = self._loaded[key] = (identity, load_policy(path))
+        return hit[1]
+
+    def clear(self) -> None:
+        """Forget every loaded policy (the next ``get`` of each file reads it again)."""
+        self._loaded.clear()
+
+
+POLICIES = PolicyStore()  # this process's store: what ``shared_policy`` reads
 
 
 def shared_policy(path: str | Path | None = None) -> NumpyPolicy:
-    """One loaded network per process, shared by every robot planner in it (weights are read-only)."""
-    key = str(path or DEFAULT_CHECKPOINT)
-    if key not in _CACHE:
-        _CACHE[key] = load_policy(path)
-    return _CACHE[key]
+    """The process's one loaded network of checkpoint ``path``, shared by every robot planner in
+    it, reloaded when the file changed on disk (``PolicyStore``)."""
+    return POLICIES.get(path)
 
 
 _FROM_TORCH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # torch net -> (versions, NumpyPolicy)
