@@ -32,13 +32,20 @@ import numpy as np
 EPS = 1e-5  # torch.nn.LayerNorm's default
 
 
-def single_thread_blas() -> None:
-    """One BLAS thread in this process. The policy's products are tiny (hundreds of rows by 64):
-    OpenBLAS's worker threads only spin against the other robots and the world on a small machine
-    (measured on the 2-core machine: a (300, 64) x (64, 512) product takes 0.18 ms on one thread,
-    4-16 ms with two while other processes run)."""
+def limit_blas_threads() -> None:
+    """One BLAS thread in this whole process, from now on: a process-wide setting, so it is made
+    by process entry points (the ``bwexplore`` commands that simulate or plan, the episode workers
+    of bench and sweep, the training rollout workers), never as a side effect of loading a policy.
+
+    Why one: the policy's products are tiny (hundreds of rows by 64), and OpenBLAS's worker threads
+    only spin against the other robots and the world on a small machine (measured on the 2-core
+    machine: a (300, 64) x (64, 512) product takes 0.18 ms on one thread, 4-16 ms with two while
+    other processes run). A process may hold several OpenBLAS copies (NumPy's, OpenCV's, SciPy's):
+    the ones loaded so far are limited now, the environment variable makes any loaded later (and
+    in processes started from this one) start with one thread; forked processes inherit both."""
     from threadpoolctl import threadpool_limits
 
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
     threadpool_limits(1, user_api="blas")
 
 
@@ -282,7 +289,6 @@ class NumpyPolicy:
 
     @classmethod
     def load(cls, checkpoint: str | Path) -> "NumpyPolicy":
-        single_thread_blas()
         return cls(*load_weights(Path(checkpoint)))
 
     def encode(self, items: list[tuple[np.ndarray, np.ndarray, int]]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -203,6 +203,10 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
 
 
 def _worker(args: tuple) -> tuple[str, dict]:
+    """A bench episode in a pool worker (or in this process for --workers 1): its entry point."""
+    from agent.inference import limit_blas_threads
+
+    limit_blas_threads()  # one BLAS thread per episode process (agent.inference)
     spec, k, m, p, n, path, settings = args
     rec = run_one(spec, k, m, p, n) | {"settings": settings}
     tmp = Path(str(path) + ".tmp")

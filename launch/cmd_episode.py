@@ -53,8 +53,11 @@ def sim(
         recorder = EpisodeRecorder(rcfg, s.team.robots)
     try:
         from agent.episode import Episode, EpisodeConfig
+        from agent.inference import limit_blas_threads
         from agent.planners import check_planner, make_planner
         from world.core import progress
+
+        limit_blas_threads()  # the whole team plans in this process
 
         check_planner(s.team.planner, s.team.checkpoint, message_ablation=s.team.message_ablation,
                       message_format=s.team.message_format)
@@ -170,8 +173,10 @@ def world(
 
     Secure by default: give --users FILE (lines robotI:PASSWORD, operator:PASSWORD) and start each
     robot with BWEXPLORE_ZENOH_USER=robotI and BWEXPLORE_ZENOH_PASSWORD=... in its environment."""
+    from agent.inference import limit_blas_threads
     from launch.run import serve_world
 
+    limit_blas_threads()  # the world process: one BLAS thread, as each robot's
     check_router_access("world", listen, users, insecure, s.team.robots)
     O.check_tls(tls, [listen], "--listen", router=True)
     serve_world(s, [listen], connect.split(",") if connect else None, users,
@@ -189,9 +194,11 @@ def robot(
 ) -> None:
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
     shape and the lattice spec come from the world with the first scan."""
+    from agent.inference import limit_blas_threads
     from agent.node import RobotProcessConfig, run_robot
     from agent.planners import check_planner
 
+    limit_blas_threads()  # the robot process: its planner's products are tiny (agent.inference)
     t = s.team
     check_planner(t.planner, t.checkpoint)
     if not 0 <= id < t.robots:

@@ -41,10 +41,13 @@ def explore(
     """The exploration node of one robot: SLAM map and pose in, goal_pose out, team messages over Zenoh.
 
     Credentials for a secure `ros2 sim` (or router) come from BWEXPLORE_ZENOH_USER / BWEXPLORE_ZENOH_PASSWORD."""
+    from agent.inference import limit_blas_threads
     from agent.planners import check_planner
     from launch.ros2 import require_rclpy
     from launch.ros2.explore import TeamMember, run_explore
     from launch.ros2.radio import RadioConfig
+
+    limit_blas_threads()  # the robot's exploration process (agent.inference)
 
     t = s.team
     if not 0 <= robot < t.robots:
@@ -79,9 +82,11 @@ def sim(
     summary_json: Optional[Path] = O.SummaryOpt,
 ) -> None:
     """The bwexplore world as a ROS 2 simulator: per robot its SLAM-like map, pose and odometry; robots follow goal_pose."""
+    from agent.inference import limit_blas_threads
     from launch.ros2 import require_rclpy
     from launch.ros2.sim import RosSim
 
+    limit_blas_threads()  # the simulator process, as `bwexplore world`
     check_router_access("ros2 sim", listen, users, insecure, s.team.robots)
     if summary_json is not None:
         O.check_output(summary_json, "--summary-json")

@@ -219,8 +219,11 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     tl = Z.timeline("launcher")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
     tl.mark("launch")
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
+    from agent.inference import limit_blas_threads
     from agent.node import RobotProcessConfig, run_robot
     from launch.options import recorder_config
+
+    limit_blas_threads()  # before forking: the world and every robot process inherit one BLAS thread
 
     n = s.team.robots
     tmp = Path(workdir or tempfile.mkdtemp(prefix="bwexplore-run-"))

@@ -90,6 +90,10 @@ def link_grid(base: LinkConfig, bandwidths: list[float | None], losses: list[flo
 
 
 def _remote_run(task):  # a module-level function: Ray and process pools both pickle it by name
+    """A sweep episode in a Ray task, a pool worker or this process: its entry point."""
+    from agent.inference import limit_blas_threads
+
+    limit_blas_threads()  # one BLAS thread per episode process (agent.inference)
     spec, k, m, p, n = task
     return run_one(spec, k, m, p, n)
 

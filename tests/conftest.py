@@ -5,6 +5,14 @@ import pytest
 os.environ.setdefault("CI", "1")  # keeps Rerun's analytics quiet
 
 
+def pytest_configure(config) -> None:
+    """The test process plans as a bwexplore process does: with one BLAS thread, set once at its
+    entry (agent.inference.limit_blas_threads; loading a policy no longer sets it)."""
+    from agent.inference import limit_blas_threads
+
+    limit_blas_threads()
+
+
 @pytest.fixture(scope="session")
 def dungeon():
     from world.maps import generate_dungeon

@@ -1,5 +1,7 @@
 """The NumPy forward pass every planner runs equals the torch PolicyNet that training updates."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -127,6 +129,25 @@ def test_a_checkpoint_rewritten_on_disk_is_loaded_again(tmp_path, monkeypatch):
     assert again is not first and np.array_equal(again.msg_proj.b, net.msg_proj.bias.detach().numpy())
     assert not np.array_equal(first.msg_proj.b, again.msg_proj.b)
     assert shared_policy(path) is again and LearnedPlanner(checkpoint=path).net is again
+
+
+def test_loading_a_policy_leaves_the_process_blas_threads_alone():
+    """The BLAS thread count is a process-wide setting: loading a policy (as any importer of the
+    planners may) keeps it; the entry points' limit_blas_threads sets one thread in every BLAS
+    library, those loaded after it too (SciPy's). In a fresh process (this one's entry already set
+    it). Checked to fail with the limit back inside NumpyPolicy.load (on a machine with 2 CPUs)."""
+    import subprocess
+    import sys
+
+    code = ("import threadpoolctl, numpy;"
+            "n = lambda: {i['filepath']: i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'};"
+            "before = n(); from agent.planners.learned import load_policy; load_policy(); after = n();"
+            "from agent.inference import limit_blas_threads; limit_blas_threads(); import scipy.linalg;"
+            "print(all(after[k] == v for k, v in before.items()), set(n().values()) == {1})")
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["True", "True"]
 
 
 def test_shipped_sidecar_matches_and_deploys_without_torch(dungeon):

@@ -49,12 +49,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-compile", action="store_true")
     a = ap.parse_args()
-    from agent.inference import NumpyPolicy
+    from agent.inference import NumpyPolicy, limit_blas_threads
     from agent.networks import NetConfig, PolicyNet, collate, obs_item
     from agent.planners import DEFAULT_CHECKPOINT
     from agent.planners.learned import slot_offsets
     from world.maps import generate_dungeon, load_map
 
+    limit_blas_threads()  # as every planning process (the NumPy engine's timings: one BLAS thread)
     gmap = load_map(a.map) if a.map else generate_dungeon(7)
     steps = record(gmap, a.robots)
     items = [[obs_item(o) for o in st] for st in steps]

@@ -143,6 +143,12 @@ def main() -> None:
     ap.add_argument("--planners", nargs="*", default=["mtsp", "learned"])
     ap.add_argument("--out", default="docs/scaling")
     a = ap.parse_args()
+    try:  # one BLAS thread, as `bwexplore sim` sets at its entry
+        from agent.inference import limit_blas_threads
+    except ImportError:  # an older tree (PYTHONPATH): loading its policy set the limit
+        pass
+    else:
+        limit_blas_threads()
     if a.scaling:
         scaling(a.out, a.scaling_steps, a.sizes, a.teams, a.planners)
         return

@@ -44,6 +44,12 @@ CHILD = r"""
 import json, sys, time
 t0 = time.perf_counter()
 import world.world, world.maps, agent.episode, agent.planners
+try:  # one BLAS thread, as `bwexplore sim` sets at its entry
+    from agent.inference import limit_blas_threads
+except ImportError:  # an older tree: loading its policy set the limit
+    pass
+else:
+    limit_blas_threads()
 t1 = time.perf_counter()
 from agent.episode import Episode, EpisodeConfig
 from agent.planners import make_planner

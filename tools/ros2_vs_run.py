@@ -53,10 +53,13 @@ def main() -> None:
                     help="the explore nodes' --send-period in seconds (a large one: messages only on new decisions)")
     a = ap.parse_args()
     from agent.episode import Episode, EpisodeConfig
+    from agent.inference import limit_blas_threads
     from agent.planners import make_planner
     from comms.link import LinkConfig, parse_rate
     from world.maps import generate_dungeon
     from world.world import WorldConfig
+
+    limit_blas_threads()  # the in-process reference episodes plan here, as `bwexplore sim`
 
     link_flags = (["--bandwidth", a.bandwidth] if a.bandwidth else []) + ["--loss", str(a.loss)]
     link = LinkConfig(bandwidth_bps=parse_rate(a.bandwidth), loss=a.loss)

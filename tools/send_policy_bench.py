@@ -46,6 +46,9 @@ def main() -> None:
     jobs = [(m, n, p, a.message_format, None) for n in a.robots for p in a.policies for m in names]
     if a.zero:
         jobs += [(m, n, "always", a.message_format, "zero") for n in a.robots for m in names]
+    from agent.inference import limit_blas_threads
+
+    limit_blas_threads()  # one BLAS thread in this process and the forked workers, as `bwexplore bench`
     with ProcessPoolExecutor(a.workers) as ex:
         rows = list(ex.map(episode, jobs))
     base = {(g, n): d for g, n, p, ab, ok, d, b in rows if p == "always" and ab is None}

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from agent.graph import POS_SCALE_M, team_positions
 from agent.training.config import ImitationConfig  # noqa: F401  (re-exported: the run's settings)
-from agent.inference import export_npz, file_sha256
+from agent.inference import export_npz, file_sha256, limit_blas_threads
 from agent.training.metrics import append_metrics_row
 from agent.checkpoint import read_checkpoint, save_policy
 from agent.training.common import RolloutPool, training_map
@@ -143,7 +143,8 @@ class RolloutWorker:
     """A Ray actor (or a local object) holding its own copy of the policy."""
 
     def __init__(self, cfg_dict: dict):
-        torch.set_num_threads(1)
+        torch.set_num_threads(1)  # a worker's process runs rollouts only: one thread for torch and BLAS
+        limit_blas_threads()
         self.cfg = ImitationConfig(**cfg_dict)
         self.net = PolicyNet(NetConfig(**self.cfg.net))
         self.net.eval()

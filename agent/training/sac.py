@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from agent.checkpoint import read_checkpoint, save_policy
+from agent.inference import limit_blas_threads
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
 from agent.training.common import RolloutPool, training_map
@@ -165,7 +166,8 @@ class ReplayShards:
 
 class SACWorker:
     def __init__(self, cfg_dict: dict):
-        torch.set_num_threads(1)
+        torch.set_num_threads(1)  # a worker's process runs rollouts only: one thread for torch and BLAS
+        limit_blas_threads()
         self.cfg = SACConfig(**cfg_dict)
         self.net = PolicyNet(NetConfig(**self.cfg.net)).eval()
 
