@@ -69,7 +69,7 @@ def _mark_seen_kernel(belief, frontier, seen, r0, c0, radius) -> int:
 
 
 @nb.njit(cache=True, nogil=True)
-def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out, seen, out_raw):
+def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out, seen, out_raw, out_any):
     h, w = belief.shape
     rad = int(radius)
     r2max = radius * radius
@@ -78,6 +78,7 @@ def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out,
         if not node_free[i]:
             out[i] = 0
             out_raw[i] = 0
+            out_any[i] = 0
             continue
         r0, c0 = node_cells[i, 0], node_cells[i, 1]
         count = 0
@@ -93,6 +94,7 @@ def _utility_kernel(belief, frontier, node_cells, node_free, nodes, radius, out,
                             count += 1
         out[i] = count if count > 1 else 0  # tiny utilities (<= 1) count as 0
         out_raw[i] = raw if raw > 1 else 0
+        out_any[i] = raw  # every frontier cell, a single one too: the last resort (``observe``)
 
 
 @dataclass(frozen=True)
@@ -250,6 +252,7 @@ class InformativeGraph:
         self.edges = np.zeros(self.neighbours.shape, bool)
         self.utility = np.zeros(n, np.int64)  # frontier cells no team mate has presumably seen
         self.utility_raw = self.utility  # all frontier cells (a separate array once team mates are heard)
+        self.utility_any = np.zeros(n, np.int64)  # all frontier cells, a single one counted too
         self.frontier = np.zeros(lattice.shape, bool)
         self.team_seen = np.zeros(lattice.shape, bool)  # cells a team mate presumably saw (``presume_seen``)
         self.presumes = False  # True once ``presume_seen`` ran: ``utility`` then leaves team_seen out
@@ -267,7 +270,7 @@ class InformativeGraph:
         """A graph over given node/edge/utility arrays (e.g. the ground-truth graph), so the critic's
         observation is built by the very same code as the robots'."""
         g = cls(lattice, utility_radius_m)
-        g.node_free, g.edges, g.utility, g.utility_raw = node_free, edges, utility, utility
+        g.node_free, g.edges, g.utility, g.utility_raw, g.utility_any = node_free, edges, utility, utility, utility
         return g
 
     # ---------------------------------------------------------------- updates
@@ -308,7 +311,7 @@ class InformativeGraph:
 
     def _utilities(self, belief: np.ndarray, nodes: np.ndarray) -> None:
         _utility_kernel(belief, self.frontier, self.node_cells, self.node_free, nodes, self.radius_cells,
-                        self.utility, self.team_seen, self.utility_raw)
+                        self.utility, self.team_seen, self.utility_raw, self.utility_any)
 
     def presume_seen(self, belief: np.ndarray, nodes) -> None:
         """Team mates stood on these lattice ``nodes``: the cells they would have seen from there
@@ -367,6 +370,9 @@ class InformativeGraph:
         ``structure`` (cached); the team mates, visited nodes, guidepost and features are a cheap
         overlay on it.
 
+        When nothing is left at all, a node that shows a single frontier cell counts (the paper's
+        rule reads it as 0).
+
         ``stood_on`` (lattice-sized bool, robots that do not share maps): the nodes this robot
         itself sensed from. When nothing is left with team mates' nodes read as 0, utilities come
         back at their nodes: what a team mate saw there is not in this robot's belief, and the only
@@ -392,6 +398,10 @@ class InformativeGraph:
         passes = [(self.utility, visited)] + ([(self.utility_raw, visited)] if self.presumes else [])
         if stood_on is not None:
             passes.append((self.utility_raw, stood_on))
+        # last, the tiny utilities the paper's rule reads as 0: a door seen edge-on from every node
+        # the robot knows shows one frontier cell, and the node that shows it may be the only way
+        # on (seen on generated offices: a team ending with 17 % of the building never entered)
+        passes.append((self.utility_any, visited if stood_on is None else stood_on))
         for source, zeroed in passes:
             util[:n_real] = source[ids]
             if zeroed is not None:

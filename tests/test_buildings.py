@@ -247,3 +247,41 @@ def test_a_robot_leaves_the_start_room_its_team_mates_left_first():
     stops = [ev.get("stopped_nothing_left", 0) for ev in s["planner_events_per_robot"]]
     assert max(stops) <= 3, stops
     assert s["success"], s["done_reason"]
+
+
+def test_the_team_starts_on_the_start_points_side_of_a_wall():
+    """A start 0.5 m from a wall: the start region straddles it. Robots take the nodes in straight
+    sight of the start cell first. They once took the nearest nodes on both sides (in a generated
+    office: one in the corridor and three in a room whose door the three never saw from inside,
+    so they stayed all episode)."""
+    from world.geometry import segment_free
+    from world.rosmap import grid_from_pixels
+
+    px = lambda m: int(round(m / 0.05))  # noqa: E731
+    img = np.ones((px(20), px(30)), np.int8)  # 1 wall 0 free, y down from the top
+    img[px(0.2):px(19.8), px(0.2):px(29.8)] = 0
+    img[:, px(15):px(15.2)] = 1  # a wall between two halls ...
+    img[px(18):px(19), px(15):px(15.2)] = 0  # ... with a door far from the start
+    m = grid_from_pixels(img, 0.05, (0.0, 0.0), 0.4, (14.5, 10.0), "test", "test")
+    sr, sc = m.start_free_cell()
+    cells = World(m, 4).lattice.node_cells()
+    for seed in range(5):
+        nodes = World(m, 4).start_nodes(seed)
+        assert all(segment_free(m.grid, int(cells[n][0]), int(cells[n][1]), sr, sc) for n in nodes), seed
+        assert all(cells[n][1] * m.cell_size < 15 for n in nodes), seed  # all in the start's hall
+
+
+def test_a_door_that_shows_one_frontier_cell_is_still_entered(tmp_path):
+    """The paper's rule reads a utility of one frontier cell as 0. In a generated office the only
+    way into a fifth of the building showed one frontier cell from every node the team knew, and
+    mtsp ended as nothing_left at 83 %. Once nothing else is left, such a node counts."""
+    m = load_map_like_generated(32, tmp_path)
+    s = Episode(m, lambda i: make_planner("mtsp"), EpisodeConfig(n_robots=4, seed=32)).run()
+    assert s["success"], (s["done_reason"], s["explored_rate"])
+
+
+def load_map_like_generated(seed: int, folder):
+    """The office `bwexplore maps generate --style office --seed SEED` writes, loaded from its YAML."""
+    path = folder / f"office_{seed:05d}.yaml"
+    generate_office(seed).write(path)
+    return load_map(path)

@@ -111,7 +111,11 @@ class World:
         """Distinct free lattice nodes nearest the start region, connected on the true map.
 
         A 5 m start region holds only one or two 4 m lattice nodes, so robots take the nodes
-        nearest its centre; the seed picks which of the closest ones each robot gets.
+        nearest its centre; the seed picks which of the closest ones each robot gets. Nodes in
+        straight sight of the start cell come first: a start region that straddles a wall (a
+        start beside an office's door) once put one robot in the corridor and three in a room
+        whose door they could never see from inside (the edge through it is free, but its cells
+        lie in the shadow of the jamb from the room's side), so three robots stayed all episode.
         """
         free = node_free_mask(self.grid, self.node_cells)
         centre = np.array(self.gmap.start_center_cell())
@@ -122,7 +126,12 @@ class World:
         square = self.lattice.square_at(self.gmap.start_free_cell())
         seed_node = square if free[square] else int(np.argmin(np.where(free, d, np.inf)))
         ok = free & self.truth.component(seed_node)
-        order = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
+        sr, sc = self.gmap.start_free_cell()
+        nearest = [int(i) for i in np.argsort(d, kind="stable") if ok[i]]
+        in_sight = [segment_free(self.grid, int(self.node_cells[i][0]), int(self.node_cells[i][1]), sr, sc)
+                    for i in nearest]
+        seen = [i for i, s in zip(nearest, in_sight) if s]
+        order = seen if len(seen) >= self.n_robots else seen + [i for i, s in zip(nearest, in_sight) if not s]
         if len(order) < self.n_robots:
             raise MapError(
                 f"{self.gmap.name}: only {len(order)} free waypoints connected to the start region, "

@@ -48,6 +48,12 @@ def _learned_global(**kw: object) -> Planner:
     return LearnedPlanner(share_map=True, **kw)
 
 
+def _learned_global_delta(**kw: object) -> Planner:
+    from agent.planners.learned_delta import LearnedGlobalDeltaPlanner
+
+    return LearnedGlobalDeltaPlanner(**kw)
+
+
 def _no_payload(shape, fmt, belief, known):
     from comms.schema import Payload
 
@@ -90,6 +96,14 @@ def _key_frame(shape, fmt, belief, known):
     return Payload.map_delta(known)
 
 
+def _key_frame_and_vector(shape, fmt, belief, known):
+    import numpy as np
+
+    from comms.schema import Payload
+
+    return Payload.map_delta_and_vector(known, None, 0, np.zeros(64))
+
+
 @dataclass(frozen=True)
 class PlannerSpec:
     """Everything the rest of the system needs to know about a planner, declared once: adding a
@@ -113,17 +127,21 @@ class PlannerSpec:
 # every position in the inbox, not only each sender's newest.
 # learned 6, greedy and frontier 4: when nothing is left with team mates' nodes read as 0, a robot
 # goes back to the utilities of its own belief there (InformativeGraph.observe, ``stood_on``).
+# Every planner, next version (learned 7, frontier and greedy 5, mtsp 2, learned-global 4): when
+# nothing is left at all, a node showing a single frontier cell counts (the paper's rule reads it as 0).
 PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
-    PlannerSpec("learned", _learned, "the shipped checkpoint", version=6, learned=True,
+    PlannerSpec("learned", _learned, "the shipped checkpoint", version=7, learned=True,
                 message_formats=("f32", "f16", "q8", "q4"), process_mb=50, typical_message=_vector),
-    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=3,
+    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=4,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
-    PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", process_mb=80, typical_message=_map),
-    PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", process_mb=80,
+    PlannerSpec("learned-global-delta", _learned_global_delta, "learned-global sending map changes and key frames",
+                version=4, learned=True, process_mb=55, typical_message=_key_frame_and_vector),
+    PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", version=2, process_mb=80, typical_message=_map),
+    PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", version=2, process_mb=80,
                 typical_message=_key_frame),
-    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=4, process_mb=35,
+    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=5, process_mb=35,
                 typical_message=_goal),
-    PlannerSpec("greedy", _greedy, "nearest utility, position only", version=3, process_mb=35),
+    PlannerSpec("greedy", _greedy, "nearest utility, position only", version=5, process_mb=35),
 )}
 
 
