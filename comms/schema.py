@@ -26,6 +26,7 @@ KIND_MAP = "map"  # belief, int8 per cell
 KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
 KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
 KIND_MAP_DELTA = "map_delta"  # a key frame (whole belief) or the cells changed since the last broadcast, deflated
+KIND_MAP_DELTA_LEARNED = "map_delta_learned"  # 64 float32 then a map_delta key frame or delta (learned-global-delta)
 KIND_BEACON = "beacon"  # position only, 6 bytes: sender, step, node (receivers place the node on their lattice)
 # the learned vector quantised, sent in the compact wire format (below): 64 x float16 (128 B), int8
 # with a per-message float16 scale (66 B), 4-bit with a float16 scale (34 B)
@@ -33,10 +34,11 @@ KIND_F16, KIND_Q8, KIND_Q4 = "learned_f16", "learned_q8", "learned_q4"
 QUANTISED = {KIND_F16: 2 * LEARNED_DIM, KIND_Q8: 2 + LEARNED_DIM, KIND_Q4: 2 + LEARNED_DIM // 2}  # payload bytes
 MESSAGE_FORMATS = {"f32": KIND_LEARNED, "f16": KIND_F16, "q8": KIND_Q8, "q4": KIND_Q4}
 KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4,
-         KIND_MAP_DELTA, KIND_BEACON)
+         KIND_MAP_DELTA, KIND_BEACON, KIND_MAP_DELTA_LEARNED)
 # kinds whose ``belief()`` a receiver merges (a map_delta's is the changed cells on an unknown map)
-MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA)
-VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4)
+MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED)
+VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4, KIND_MAP_DELTA_LEARNED)
+DELTA_KINDS = (KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED)  # map payloads that are key frames or deltas
 
 # Compact wire format of the quantised kinds, so a whole message fits one small radio frame (a q4
 # message is 45 B: one LoRa frame at its slowest data rates carries 51 B; q8, 77 B, fits its 222 B):
@@ -262,6 +264,13 @@ class Payload:
         return cls(KIND_MAP_DELTA, encode_map_delta(belief, previous, seq), tuple(belief.shape))
 
     @classmethod
+    def map_delta_and_vector(cls, belief: np.ndarray, previous: np.ndarray | None, seq: int,
+                             vec: np.ndarray) -> "Payload":
+        """learned-global over deltas: the 64-float vector (float32) then ``map_delta``'s bytes."""
+        return cls(KIND_MAP_DELTA_LEARNED, cls.vector(vec).data + encode_map_delta(belief, previous, seq),
+                   tuple(belief.shape))
+
+    @classmethod
     def beacon(cls) -> "Payload":
         """Position only, in 6 bytes (``agent.send_policy``: what goes out on a step the vector does not)."""
         return cls(KIND_BEACON)
@@ -329,7 +338,7 @@ class RobotMessage:
     def belief(self) -> np.ndarray:
         if self.kind not in MAP_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map")
-        if self.kind == KIND_MAP_DELTA:
+        if self.kind in DELTA_KINDS:
             return self.map_delta().dense()
         if self.kind == KIND_MAP_Z:
             raw = zlib.decompress(self.payload)
@@ -344,9 +353,12 @@ class RobotMessage:
 
     def map_delta(self) -> MapDelta:
         """The key frame or delta of a map_delta message (flags, sequence number, cells)."""
-        if self.kind != KIND_MAP_DELTA:
+        if self.kind not in DELTA_KINDS:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a map delta")
-        return decode_map_delta(self.payload, self.shape)
+        return decode_map_delta(self._delta_bytes(), self.shape)
+
+    def _delta_bytes(self) -> bytes:
+        return self.payload[LEARNED_BYTES:] if self.kind == KIND_MAP_DELTA_LEARNED else self.payload
 
     def goal(self) -> int:
         if self.kind != KIND_GOAL:
@@ -396,12 +408,12 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     if kind in QUANTISED:
         raise MessageError(f"{kind} travels in the compact format only")
     msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload, (shape[0], shape[1]))
-    if kind == KIND_MAP_LEARNED and len(payload) < LEARNED_BYTES:
-        raise MessageError(f"map_learned payload must start with {LEARNED_BYTES} vector bytes")
+    if kind in (KIND_MAP_LEARNED, KIND_MAP_DELTA_LEARNED) and len(payload) < LEARNED_BYTES:
+        raise MessageError(f"{kind} payload must start with {LEARNED_BYTES} vector bytes")
     if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
-    if kind == KIND_MAP_DELTA:
-        decode_map_delta(payload, msg.shape)
+    if kind in DELTA_KINDS:
+        decode_map_delta(msg._delta_bytes(), msg.shape)
     elif kind in MAP_KINDS:
         h, w = shape
         if kind == KIND_MAP_Z:

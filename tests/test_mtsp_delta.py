@@ -34,7 +34,7 @@ def _zipped_upload(ep):
 def test_registered():
     check_options("mtsp-delta")
     p = make_planner("mtsp-delta", key_every=4)
-    assert p.name == "mtsp-delta" and p.shares_map and p.key_every == 4
+    assert p.name == "mtsp-delta" and p.shares_map and p.stream.key_every == 4
     assert message_bytes("mtsp-delta", (250, 250)) < 200
     with pytest.raises(ValueError):
         make_planner("mtsp-delta", key_every=0)
@@ -50,7 +50,7 @@ def test_ideal_link_same_exploration_as_mtsp_for_a_fraction_of_the_bytes(dungeon
     def sizes_hook(ep, rec):
         for r in ep.robots:
             d = r.sent.map_delta()
-            assert d.key == r.planner.is_key_frame(d.seq) and d.seq == rec.step - 1
+            assert d.key == r.planner.stream.is_key_frame(d.seq) and d.seq == rec.step - 1
             sizes[d.key].append(len(r.sent.encode()))
 
     b.on_step.append(sizes_hook)
@@ -66,7 +66,7 @@ def test_ideal_link_same_exploration_as_mtsp_for_a_fraction_of_the_bytes(dungeon
     zmean = zup.sum() / (sa["steps"] * 3)
     assert np.median(sizes[False]) < 0.25 * zmean  # a typical delta vs a compressed map
     assert len(sizes[True]) >= 3 * (sb["steps"] // 10)  # key frames: every 10th broadcast, staggered
-    assert [p.key_phase for p in (r.planner for r in b.robots)] == [0, 3, 6]
+    assert [p.stream.key_phase for p in (r.planner for r in b.robots)] == [0, 3, 6]
     # relaying merged cells between key frames: the same beliefs too, for more bytes
     c = _episode(dungeon, "mtsp-delta", relay=True)
     sc = c.run()
@@ -86,7 +86,7 @@ def test_a_lost_delta_is_healed_by_the_next_key_frame(dungeon):
     sender's next key frame, then equals the sender's belief; a stale delta is harmless."""
     ep = _episode(dungeon, "mtsp-delta", n=2, max_steps=25, key_every=8)
     sent: list[tuple[RobotMessage, np.ndarray]] = []
-    ep.on_step.append(lambda ep, rec: sent.append((ep.robots[0].sent, ep.robots[0].planner.last_sent.copy())))
+    ep.on_step.append(lambda ep, rec: sent.append((ep.robots[0].sent, ep.robots[0].planner.stream.last_sent.copy())))
     ep.run()
     msgs = [(decode_message(m.encode()), b) for m, b in sent]
     keys = [i for i, (m, _) in enumerate(msgs) if m.map_delta().key]
@@ -134,8 +134,8 @@ def test_a_lost_delta_is_healed_in_the_team_belief(dungeon):
     while not ep.done and not ep.robots[0].sent.map_delta().key:
         ep.step()
     assert ep.robots[0].sent.map_delta().key and not ep.done
-    known = p0.last_sent != -1  # robot 0's belief when it composed the key frame
-    assert (ep.robots[1].belief.grid[known] == p0.last_sent[known]).all()
+    known = p0.stream.last_sent != -1  # robot 0's belief when it composed the key frame
+    assert (ep.robots[1].belief.grid[known] == p0.stream.last_sent[known]).all()
 
 
 def _packed(payload: bytes, shape=(4, 5), kind=KIND_MAP_DELTA) -> bytes:
@@ -193,3 +193,21 @@ def test_roundtrip_and_hostile_bytes_raise_only_message_errors():
             except MessageError:
                 continue
             assert m.belief().shape == (4, 5)
+
+
+def test_learned_global_over_deltas_decides_as_learned_global_for_a_fraction_of_the_bytes(dungeon):
+    """learned-global-delta: the vector with a key frame or a delta instead of the whole belief.
+    On an ideal link every merged belief equals learned-global's, so the trajectories match; the
+    messages carry the vector (256 B) and the delta, not 10 kB of belief a step."""
+    runs = {}
+    for name in ("learned-global", "learned-global-delta"):
+        ep = _episode(dungeon, name, n=3, max_steps=40)
+        runs[name] = (ep.run(), ep)
+    full, delta = runs["learned-global"][0], runs["learned-global-delta"][0]
+    assert delta["trajectories"] == full["trajectories"]
+    assert sum(delta["upload_bytes"]) < 0.2 * sum(full["upload_bytes"])
+    kinds = {m.kind for m in (r.sent for r in runs["learned-global-delta"][1].robots)}
+    assert kinds == {"map_delta_learned"}
+    m = runs["learned-global-delta"][1].robots[0].sent
+    back = decode_message(m.encode())
+    assert np.array_equal(back.vector(), m.vector()) and back.map_delta().seq == m.map_delta().seq

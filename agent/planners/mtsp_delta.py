@@ -50,20 +50,18 @@ from world.geometry import UNKNOWN
 KEY_EVERY = 10  # broadcasts between key frames
 
 
-class MTSPDeltaPlanner(MTSPPlanner):
-    name = "mtsp-delta"
-    shares_map = True
+class DeltaStream:
+    """The sender's side of map sharing by deltas (module docstring), apart from any planner:
+    ``mtsp-delta`` and ``learned-global-delta`` both broadcast through one of these."""
 
-    def __init__(self, key_every: int = KEY_EVERY, relay: bool = False, max_viewpoints: int = 40,
-                 time_limit_s: float = SAFETY_LIMIT_S):
+    def __init__(self, key_every: int = KEY_EVERY, relay: bool = False):
         if int(key_every) < 1:
             raise ValueError(f"key_every must be >= 1 broadcasts, got {key_every}")
-        super().__init__(max_viewpoints=max_viewpoints, time_limit_s=time_limit_s)
         self.key_every = int(key_every)
         self.relay = bool(relay)
+        self.reset(0, 1)
 
-    def reset(self, robot: int, n_robots: int, seed: int) -> None:
-        super().reset(robot, n_robots, seed)
+    def reset(self, robot: int, n_robots: int) -> None:
         self.seq = 0  # broadcasts composed so far
         # team mates' key frames are staggered over the period, so one of them comes every K/N steps
         self.key_phase = (robot * self.key_every) // max(n_robots, 1)
@@ -73,21 +71,43 @@ class MTSPDeltaPlanner(MTSPPlanner):
     def is_key_frame(self, seq: int) -> bool:
         return (seq + self.key_phase) % self.key_every == 0
 
-    def compose(self, view) -> Payload:
-        belief = view.belief
+    def next(self, belief: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, int]:
+        """(belief, base, seq) of this broadcast: base None for a key frame, else what the delta is
+        taken against."""
         if self.is_key_frame(self.seq):
-            payload = Payload.map_delta(belief, None, self.seq)
+            base = None
         else:
             base = self.last_sent if self.last_sent is not None else np.full(belief.shape, UNKNOWN, np.int8)
             if not self.relay and self.at_decision is not None:
                 base = self.at_decision  # what changed since then is this robot's own scans
-            payload = Payload.map_delta(belief, base, self.seq)
+        seq = self.seq
         self.last_sent = belief.copy()
         self.at_decision = None
         self.seq += 1
-        return payload
+        return belief, base, seq
+
+    def decided(self, belief: np.ndarray) -> None:
+        """The robot decided on this (merged) belief: without relay, the next delta leaves it out."""
+        if not self.relay:
+            self.at_decision = belief.copy()
+
+
+class MTSPDeltaPlanner(MTSPPlanner):
+    name = "mtsp-delta"
+    shares_map = True
+
+    def __init__(self, key_every: int = KEY_EVERY, relay: bool = False, max_viewpoints: int = 40,
+                 time_limit_s: float = SAFETY_LIMIT_S):
+        self.stream = DeltaStream(key_every, relay)
+        super().__init__(max_viewpoints=max_viewpoints, time_limit_s=time_limit_s)
+
+    def reset(self, robot: int, n_robots: int, seed: int) -> None:
+        super().reset(robot, n_robots, seed)
+        self.stream.reset(robot, n_robots)
+
+    def compose(self, view) -> Payload:
+        return Payload.map_delta(*self.stream.next(view.belief))
 
     def decide(self, obs, inbox, view) -> int:
-        if not self.relay:
-            self.at_decision = view.belief.copy()
+        self.stream.decided(view.belief)
         return super().decide(obs, inbox, view)
