@@ -134,7 +134,8 @@ def sweep(
     s: RunSettings,
     ms: MapSet,
     planners: str = typer.Option("learned mtsp frontier", "--planners",
-                                 help="Planners, space or comma separated; learned:f16|q8|q4 adds a quantised message format as its own variant."),
+                                 help="Planners, space or comma separated; learned:f16|q8|q4 adds a quantised message format as its own variant, "
+                                 "and @POLICY a send policy (learned:q4@event:100:16: the vector every 16 steps, a 6-byte beacon between)."),
     bandwidth: str = typer.Option("unlimited,100kbps,9.6kbps,1.2kbps", "--bandwidth",
                                   help="Bandwidths to sweep (bits per second): unlimited, 1Mbps, 100kbps, 9.6kbps, ..."),
     loss: str = typer.Option("0,0.1,0.3,0.5", "--loss", help="Loss probabilities per message copy to sweep, 0 to 1."),
@@ -163,6 +164,13 @@ def sweep(
     for v in variants:
         check_options(v.planner, None, v.message_format)
         check_planner(v.planner, checkpoint, load=True)
+        if v.send_policy != "always":
+            from agent.planners import LEARNED
+            from agent.send_policy import SendPolicy
+
+            if v.planner not in LEARNED:
+                raise UsageError(f"--planners {v.label}: a send policy applies to the learned planners only")
+            SendPolicy.parse(v.send_policy)  # a one-line SpecError (user_errors) for a bad policy
     if workers < 1:
         raise UsageError(f"--workers must be >= 1, got {workers}")
     none_or = lambda f: (lambda v: None if v.lower() in ("none", "unlimited", "inf", "off") else f(v))  # noqa: E731

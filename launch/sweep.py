@@ -44,20 +44,32 @@ class SweepError(RuntimeError):
 
 @dataclass(frozen=True)
 class Variant:
-    """A planner as the sweep compares it: its name and, for ``learned``, the message format."""
+    """A planner as the sweep compares it: its name and, for ``learned``, the message format and
+    when it sends its vector (``agent.send_policy``)."""
 
     planner: str
     message_format: str = "f32"
+    send_policy: str = "always"
+
+    @property
+    def format_label(self) -> str:
+        """The rows' ``format`` column: the message format, then ``@POLICY`` when not always."""
+        return format_label(self.message_format, self.send_policy)
 
     @property
     def label(self) -> str:
-        return self.planner if self.message_format == "f32" else f"{self.planner}:{self.message_format}"
+        return self.planner if self.format_label == "f32" else f"{self.planner}:{self.format_label}"
 
     @classmethod
     def parse(cls, text: str) -> "Variant":
-        """'learned', 'learned:q8', 'mtsp' ..."""
-        name, _, fmt = text.partition(":")
-        return cls(name, fmt or "f32")
+        """'learned', 'learned:q8', 'learned:q4@event:100:16', 'mtsp' ..."""
+        head, _, send = text.partition("@")
+        name, _, fmt = head.partition(":")
+        return cls(name, fmt or "f32", send or "always")
+
+
+def format_label(message_format: str, send_policy: str) -> str:
+    return message_format if send_policy == "always" else f"{message_format}@{send_policy}"
 
 
 @dataclass(frozen=True)
@@ -75,7 +87,8 @@ class SweepSpec:
 
     def bench_spec(self, v: Variant, link: LinkConfig) -> BenchSpec:
         return BenchSpec(self.maps, [v.planner], self.robots, self.threshold, self.max_steps, self.seed, link,
-                         paper_maps=self.paper_maps, checkpoint=self.checkpoint, message_format=v.message_format)
+                         paper_maps=self.paper_maps, checkpoint=self.checkpoint, message_format=v.message_format,
+                         send_policy=v.send_policy)
 
     def tasks(self) -> list[tuple[BenchSpec, int, str, str, int]]:
         return [(self.bench_spec(v, link), k, m, v.planner, n)
@@ -164,15 +177,19 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int = 1, address: str | None 
         raise SweepError(f"{len(failed)} of {len(todo)} sweep episodes failed (the others are saved; rerun "
                            f"to retry only these): {failed[0]}")
     links = {json.dumps(link.describe(), sort_keys=True): i for i, link in enumerate(spec.links)}
-    variants = {(v.planner, v.message_format): i for i, v in enumerate(spec.variants)}
+    variants = {(v.planner, v.format_label): i for i, v in enumerate(spec.variants)}
     done.sort(key=lambda rs: (links.get(json.dumps(rs[1]["link"], sort_keys=True), 1 << 30),
                               spec.robots.index(rs[1]["robots"]),
-                              variants.get((rs[1]["planner"], rs[1]["message_format"]), 1 << 30), rs[1]["seed"]))
+                              variants.get((rs[1]["planner"], _format_of(rs[1])), 1 << 30), rs[1]["seed"]))
     rows = [_row(rec, s) for rec, s in done]
     if spec.oracle:  # one per (map, N, seed), whatever the link or planner
         attach_oracle(rows, run_oracles(spec.bench_spec(spec.variants[0], spec.links[0]), out, workers, progress))
     write_outputs(rows, out)
     return rows
+
+
+def _format_of(settings: dict) -> str:
+    return format_label(settings.get("message_format", "f32"), settings.get("send_policy", "always"))
 
 
 def _cell_key(r: dict) -> tuple:
@@ -186,7 +203,7 @@ def _row(rec: dict, settings: dict) -> dict:
     n = int(rec["robots"])
     up_total = rec.get("UV_total_bytes")  # every robot's upload, when the episode recorded it
     per_step = (up_total / n if up_total is not None else rec.get("UV_bytes", 0)) / steps
-    return {"map": rec["map"], "planner": rec["planner"], "format": settings.get("message_format", "f32"),
+    return {"map": rec["map"], "planner": rec["planner"], "format": _format_of(settings),
             "robots": n, "seed": rec["seed"], "bandwidth_bps": link.get("bandwidth_bps"), "loss": link.get("loss", 0.0),
             "latency_ms": round(1e3 * float(link.get("latency_s", 0.0)), 3), "gilbert": link.get("gilbert"),
             "range_m": link.get("range_m"), "success": bool(rec.get("success")),

@@ -17,6 +17,9 @@ def test_grid_statistics_and_front():
     assert 0.69 < lo < 0.73 and hi == 1.0  # all 10 succeeded: still not certain
     assert pareto_front([(10, 200), (100, 150), (50, 250), (1000, 140), (1000, 300)]) == [0, 1, 3]
     assert Variant.parse("learned:q8") == Variant("learned", "q8") and Variant.parse("mtsp").label == "mtsp"
+    v = Variant.parse("learned:q4@event:100:16")
+    assert v == Variant("learned", "q4", "event:100:16") and v.label == "learned:q4@event:100:16"
+    assert Variant.parse("learned@event:100:16").label == "learned:f32@event:100:16"
 
 
 def test_sweep_resumes_and_keys_every_setting(tmp_path):
