@@ -290,3 +290,29 @@ def test_run_publishes_the_run_live_from_its_processes(ros_env):
     t = _live_run(["run", "--robots", "2", "--generate", "3", "--planner", "greedy", "--max-steps", "20", "--ros2",
                    "--stall", "0@2:4", "--deadline", "10", "--quiet"], topics, ros_env)
     assert len(t.got["/robot_1/path"][-1].poses) >= 2
+
+
+def test_the_goal_is_replaced_once_the_map_shows_its_utility_gone():
+    """The node takes each SLAM map into its graph as it comes, not only at decisions: a goal whose
+    frontier the map has since filled in is replaced at once ("utility_gone"), not after the robot
+    drove there. (Before, maps were applied only at decisions, so this trigger never fired.)"""
+    from launch.ros2.explore import Explorer, TeamMember
+    from launch.ros2.msgs import PlanningFrame
+    from launch.ros2.settings import ExploreSettings
+    from world.geometry import FREE, OCCUPIED, UNKNOWN
+
+    frame = PlanningFrame((0.0, 0.0), (50, 50), 0.4)  # 20 m x 20 m
+    truth = np.full((50, 50), FREE, np.int8)
+    truth[[0, -1], :] = OCCUPIED
+    truth[:, [0, -1]] = OCCUPIED
+    seen = np.full((50, 50), UNKNOWN, np.int8)
+    seen[:, :25] = truth[:, :25]  # the west half known: the frontier runs down the middle
+    ex = Explorer(TeamMember(0, 1, planner="greedy"), ExploreSettings(), frame)
+    ex.on_map(seen)
+    ex.on_pose(3.0, 10.0)
+    d = ex.decide(0.0)
+    assert ex.goal_had_utility and not d.nothing_left
+    assert ex.due(0.5) is None  # far from the goal, nothing changed
+    ex.on_map(truth)  # SLAM has since seen the whole room
+    ex.apply_map()
+    assert ex.due(0.6) == "utility_gone"

@@ -62,6 +62,7 @@ class Explorer:
     goal_had_utility: bool = field(default=False, init=False)
     step: int = field(default=0, init=False)
     map_fresh: bool = field(default=False, init=False)  # a map came since the last decision
+    map_applied: bool = field(default=True, init=False)  # the latest map is in the belief and graph
 
     def __post_init__(self) -> None:
         spec = WorldConfig().lattice_spec
@@ -75,6 +76,15 @@ class Explorer:
     def on_map(self, belief: np.ndarray) -> None:
         self.belief_in = belief
         self.map_fresh = True
+        self.map_applied = False
+
+    def apply_map(self) -> None:
+        """Take the latest SLAM map into the belief and graph now, between decisions too, so the
+        goal's utility is today's (``due``: a goal whose utility is gone is replaced at once, not
+        when the robot arrives). Decisions still take the map in themselves."""
+        if self.ready and not self.map_applied:
+            self.agent.sense(Scan(self.belief_in, (0, 0), self.frame.xy_to_cell(*self.pose)), self.current_node(), self.step)
+            self.map_applied = True
 
     def on_pose(self, x: float, y: float) -> None:
         self.pose = (x, y)
@@ -120,6 +130,7 @@ class Explorer:
         window = self.belief_in
         self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step)
         self.map_fresh = False
+        self.map_applied = True
         latest = self.agent.receive(self.pending)
         self.pending = []
         stops = self.agent.stops
@@ -209,6 +220,8 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             if poses:
                 ex.on_pose(*poses[-1])
                 poses.clear()
+            if ex.step > 0:
+                ex.apply_map()  # the goal's utility follows the map as it comes
             why = ex.due(now)
             changed = False
             if why is not None:
