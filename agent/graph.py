@@ -370,7 +370,7 @@ class InformativeGraph:
         ``structure`` (cached); the team mates, visited nodes, guidepost and features are a cheap
         overlay on it.
 
-        When nothing is left at all, a node that shows a single frontier cell counts (the paper's
+        When nothing else is left, a node that shows a single frontier cell counts (the paper's
         rule reads it as 0).
 
         ``stood_on`` (lattice-sized bool, robots that do not share maps): the nodes this robot
@@ -396,12 +396,12 @@ class InformativeGraph:
         util = np.zeros(n, self.utility.dtype)
         # the frontiers no team mate presumably saw; when only presumed-seen ones are left, all of them
         passes = [(self.utility, visited)] + ([(self.utility_raw, visited)] if self.presumes else [])
-        if stood_on is not None:
-            passes.append((self.utility_raw, stood_on))
-        # last, the tiny utilities the paper's rule reads as 0: a door seen edge-on from every node
+        # then the tiny utilities the paper's rule reads as 0: a door seen edge-on from every node
         # the robot knows shows one frontier cell, and the node that shows it may be the only way
         # on (seen on generated offices: a team ending with 17 % of the building never entered)
-        passes.append((self.utility_any, visited if stood_on is None else stood_on))
+        passes.append((self.utility_any, visited))
+        if stood_on is not None:  # last, what its own belief still shows where team mates stood
+            passes.append((self.utility_any, stood_on))
         for source, zeroed in passes:
             util[:n_real] = source[ids]
             if zeroed is not None:

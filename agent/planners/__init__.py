@@ -129,19 +129,21 @@ class PlannerSpec:
 # goes back to the utilities of its own belief there (InformativeGraph.observe, ``stood_on``).
 # Every planner, next version (learned 7, frontier and greedy 5, mtsp 2, learned-global 4): when
 # nothing is left at all, a node showing a single frontier cell counts (the paper's rule reads it as 0).
+# Next (learned 8, frontier and greedy 6, mtsp 3, learned-global 5): that node counts before the nodes
+# team mates stood on (a team stuck at 94.9 % of an office walked its own belief's frontiers there).
 PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
-    PlannerSpec("learned", _learned, "the shipped checkpoint", version=7, learned=True,
+    PlannerSpec("learned", _learned, "the shipped checkpoint", version=8, learned=True,
                 message_formats=("f32", "f16", "q8", "q4"), process_mb=50, typical_message=_vector),
-    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=4,
+    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=5,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
     PlannerSpec("learned-global-delta", _learned_global_delta, "learned-global sending map changes and key frames",
-                version=4, learned=True, process_mb=55, typical_message=_key_frame_and_vector),
-    PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", version=2, process_mb=80, typical_message=_map),
-    PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", version=2, process_mb=80,
+                version=5, learned=True, process_mb=55, typical_message=_key_frame_and_vector),
+    PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", version=3, process_mb=80, typical_message=_map),
+    PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", version=3, process_mb=80,
                 typical_message=_key_frame),
-    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=5, process_mb=35,
+    PlannerSpec("frontier", _frontier, "nearest frontier, spread by goals", version=6, process_mb=35,
                 typical_message=_goal),
-    PlannerSpec("greedy", _greedy, "nearest utility, position only", version=5, process_mb=35),
+    PlannerSpec("greedy", _greedy, "nearest utility, position only", version=6, process_mb=35),
 )}
 
 
