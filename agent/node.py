@@ -6,6 +6,7 @@ spacing, utility radius): the robot has no defaults of its own for them.
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import time
 from pathlib import Path
@@ -50,7 +51,9 @@ def _decoded(data: bytes):
 
 
 def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> int:
-    """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made."""
+    """Serve robot ``cfg.robot`` until the world says done; returns the number of decisions made.
+    Its recording part is closed however it leaves: the world's done, a failure, or a signal the
+    process's launcher turned into an exception (``launch.signals``; a robot sets no signal policy)."""
     tl = Z.timeline(f"robot{cfg.robot}")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
     tl.mark("start", robot=cfg.robot)
     q: queue.SimpleQueue = queue.SimpleQueue()  # the C queue: about 15 us less per message than Queue
@@ -69,8 +72,7 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
         from world.viz import Recorder
 
         rec = Recorder(cfg.recorder, n, send_blueprint=False)
-        rec.close_on_signals()
-    with Z.open_session(conf) as s:
+    with contextlib.closing(rec) if rec is not None else contextlib.nullcontext(), Z.open_session(conf) as s:
         subs = [s.declare_subscriber(k, lambda smp, tag=tag: q.put((tag, smp.payload.to_bytes())))
                 for tag, k in (("scan", Z.key_scan(robot)), ("inbox", Z.key_inbox(robot)))]
         token = s.liveliness().declare_token(Z.key_alive(robot))
@@ -132,8 +134,6 @@ def run_robot(cfg: RobotProcessConfig, log: Callable[[str], None] = print) -> in
             sub.undeclare()
     tl.mark("closed", robot=robot)
     tl.dump()
-    if rec is not None:
-        rec.close()
     if live is not None:
         live.close()
     return agent.decisions if agent else 0

@@ -195,8 +195,9 @@ def robot(
     """One robot process: belief, graph, planner; talks only through its own Zenoh keys. The map
     shape and the lattice spec come from the world with the first scan."""
     from agent.inference import limit_blas_threads
-    from agent.node import RobotProcessConfig, run_robot
+    from agent.node import RobotProcessConfig
     from agent.planners import check_planner
+    from launch.run import robot_main
 
     limit_blas_threads()  # the robot process: its planner's products are tiny (agent.inference)
     t = s.team
@@ -204,10 +205,10 @@ def robot(
     if not 0 <= id < t.robots:
         raise UsageError(f"--id must be in 0..{t.robots - 1}, got {id}")
     O.check_tls(tls, connect.split(","), "--connect", router=False, robot=id)
-    run_robot(RobotProcessConfig(id, t.robots, t.planner, s.seed, tuple(connect.split(",")), t.checkpoint,
-                                 recorder=O.recorder_config(s.recording.record, s.recording.viewer, recording_id),
-                                 message_ablation=t.message_ablation, message_format=t.message_format,
-                                 tls=str(tls) if tls else None))
+    robot_main(RobotProcessConfig(id, t.robots, t.planner, s.seed, tuple(connect.split(",")), t.checkpoint,
+                                  recorder=O.recorder_config(s.recording.record, s.recording.viewer, recording_id),
+                                  message_ablation=t.message_ablation, message_format=t.message_format,
+                                  tls=str(tls) if tls else None))
 
 
 @user_errors

@@ -23,6 +23,7 @@ import sys
 import traceback
 from multiprocessing.connection import Connection
 
+from launch import signals
 from world.recorder_config import RecorderConfig
 
 FRAMES_PER_SEND = 256  # world and robot frames buffered at most before a send (51 steps of 4 robots; memory bounded)
@@ -45,11 +46,7 @@ def _sigterm_allowed():
 
 def record(frames: Connection, results: Connection, cfg: RecorderConfig, n: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the simulation, which closes us in order
-
-    def stop(signum, frame):  # terminate: close the file, then go
-        raise SystemExit(0)
-
-    signal.signal(signal.SIGTERM, stop)
+    signals.raise_on(lambda signum: SystemExit(0), signal.SIGTERM)  # terminate: close the file, then go
     signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGTERM])  # see _sigterm_allowed
     rec = None
     try:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from agent.view_frame import robot_frame
+from launch import signals
 from launch.settings import UsageError
 from world.images import robot_colour
 from world.recorder_config import RecorderConfig
@@ -85,7 +86,9 @@ class EpisodeRecorder:
         self._queue: queue.Queue | None = None  # sized by the map in ``attach``
         self._sender: threading.Thread | None = None
         self.closed = False
-        _sigterm_exits()
+        # SIGTERM ends the simulation through its finally blocks (which close the recording), as
+        # Ctrl-C does; its default action would skip them
+        signals.raise_on(signals.exit_status, signal.SIGTERM)
 
     def _alive(self) -> bool:
         return self._proc.poll() is None
@@ -179,16 +182,6 @@ class EpisodeRecorder:
         if status != "ok":
             last = detail.strip().splitlines()[-1] if detail.strip() else detail
             raise RecorderError(f"recording failed: {last}")
-
-
-def _sigterm_exits() -> None:
-    """SIGTERM ends the simulation through its ``finally`` blocks (which close the recording), as
-    Ctrl-C does; without this, the default action would skip them."""
-    def exit_now(signum, frame):
-        raise SystemExit(128 + signum)
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, exit_now)
 
 
 def rerun_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

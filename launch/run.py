@@ -19,14 +19,19 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import msgpack
 import setproctitle
 
 from comms import zenoh_io as Z
 from comms.security import ENV_PASSWORD, ENV_USER, OPERATOR, client_auth, make_credentials, robot_user
+from launch import signals
 from launch.settings import RunSettings
+
+if TYPE_CHECKING:
+    from agent.node import RobotProcessConfig
+    from world.server import WorldServer
 
 
 @dataclass
@@ -171,9 +176,25 @@ def world_server(s: RunSettings, listen: list[str], connect: list[str] | None, u
 
 def serve_world(s: RunSettings, listen: list[str], connect: list[str] | None, users: Path | None,
                 recorder, summary_path: Path | None, gmap=None, tls: Path | None = None) -> dict:
-    """The world server process's main: the settings tree in (and the map, when the launcher has
-    already loaded it), the summary out."""
-    return world_server(s, listen, connect, users, recorder, gmap, tls).serve(summary_path)
+    """`bwexplore world`: the settings tree in (and the map, when the launcher has already loaded
+    it), the summary out (``world_main``)."""
+    return world_main(world_server(s, listen, connect, users, recorder, gmap, tls), summary_path)
+
+
+def world_main(server: WorldServer, summary_path: Path | None) -> dict:
+    """A world process's main (``bwexplore world``, and the world ``launch`` forks): the built
+    server serves under the process's signal policy (``launch.signals.closing_on_signals``)."""
+    with signals.closing_on_signals(server.scfg.recorder is not None):
+        return server.serve(summary_path)
+
+
+def robot_main(cfg: RobotProcessConfig) -> int:
+    """A robot process's main (``bwexplore robot``, and each robot ``launch`` forks): ``run_robot``
+    under the process's signal policy (``launch.signals.closing_on_signals``)."""
+    from agent.node import run_robot
+
+    with signals.closing_on_signals(cfg.recorder is not None):
+        return run_robot(cfg)
 
 
 def cpu_plan(n_procs: int) -> list[int | None]:
@@ -220,7 +241,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     tl.mark("launch")
     import world.server  # noqa: F401  (imported once here, inherited by the forked world)
     from agent.inference import limit_blas_threads
-    from agent.node import RobotProcessConfig, run_robot
+    from agent.node import RobotProcessConfig
     from launch.options import recorder_config
 
     limit_blas_threads()  # before forking: the world and every robot process inherit one BLAS thread
@@ -259,8 +280,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
     def env_for(user: str) -> dict[str, str]:
         return {ENV_USER: user, ENV_PASSWORD: creds[user]} if secure else {}
 
-    old_term = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _interrupt)
+    replaced = signals.raise_on(signals.interrupt, signal.SIGTERM)  # SIGTERM takes Ctrl-C's cleanup path
     watcher = None
     try:
         # The world (true map, ground-truth graph, ray tables) is built here, before forking: the
@@ -277,15 +297,15 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         warm_robot_code(server)
         tl.mark("world_built")
         cpus = cpu_plan(n + 1)
-        world = group.start(lambda: server.serve(summary_path), "bwexplore world", tmp / "world.log", cpu=cpus[0])
+        world = group.start(lambda: world_main(server, summary_path), "bwexplore world", tmp / "world.log", cpu=cpus[0])
         robots = [group.start(
-            lambda i=i: run_robot(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
-                                                     recorder=rec_cfg(i + 1),
-                                                     message_ablation=s.team.message_ablation,
-                                                     message_format=s.team.message_format,
-                                                     lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
-                                                     tls=str(certs) if certs else None, live=live_robot,
-                                                     send_policy=s.team.send_policy)),
+            lambda i=i: robot_main(RobotProcessConfig(i, n, s.team.planner, s.seed, (endpoint,), s.team.checkpoint,
+                                                      recorder=rec_cfg(i + 1),
+                                                      message_ablation=s.team.message_ablation,
+                                                      message_format=s.team.message_format,
+                                                      lease_ms=int(s.lease_s * 1000) if s.lease_s else None,
+                                                      tls=str(certs) if certs else None, live=live_robot,
+                                                      send_policy=s.team.send_policy)),
             f"bwexplore robot {i}", tmp / f"robot{i}.log", env_for(robot_user(i)), cpus[i + 1]) for i in range(n)]
         tl.mark("forked")
         print(f"processes: world={world.pid} " + " ".join(f"robot{i}={p.pid}" for i, p in enumerate(robots))
@@ -327,7 +347,7 @@ def launch(s: RunSettings, port: int, faults: Faults, timeout_s: float, workdir:
         if watcher is not None:
             watcher.close()  # its session and any pending --stall resume
         group.stop()  # every child is gone (recordings closed on SIGTERM) before parts are merged
-        signal.signal(signal.SIGTERM, old_term)
+        signals.restore(replaced)
         if users_file is not None:
             users_file.unlink(missing_ok=True)  # the run's passwords never outlive it
     if record:
@@ -381,11 +401,6 @@ def salvage_recording(parts: list[Path], record: Path) -> str:
 def _last_line(log: Path) -> str:
     lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
     return lines[-1] if lines else "(no output)"
-
-
-def _interrupt(signum, frame) -> None:
-    """SIGTERM takes the same cleanup path as Ctrl-C."""
-    raise KeyboardInterrupt
 
 
 def _signal_group(pid: int, sig: int) -> None:

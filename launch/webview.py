@@ -35,6 +35,7 @@ from functools import wraps
 from pathlib import Path
 from urllib.parse import quote
 
+from launch import signals
 from launch.options import UsageError
 
 DEFAULT_WEB_PORT = 9090
@@ -212,18 +213,11 @@ class WebViewer:
         what = "until Ctrl-C" if seconds is None else f"for {seconds:g} s (Ctrl-C stops it sooner)"
         self.log(f"viewer: serving {self.url} {what}")
 
-        def interrupt(signum, frame):
-            raise KeyboardInterrupt
-
-        old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
         t_end = None if seconds is None else time.monotonic() + seconds
-        try:
-            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C ends the lingering, not the program
-                while self.running and (t_end is None or time.monotonic() < t_end):
-                    time.sleep(0.1)
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
+        # Ctrl-C (or SIGTERM) ends the lingering, not the program
+        with signals.raising_on(signals.interrupt, signal.SIGINT, signal.SIGTERM), contextlib.suppress(KeyboardInterrupt):
+            while self.running and (t_end is None or time.monotonic() < t_end):
+                time.sleep(0.1)
         if not self.running and self.proc is not None:
             self.log(f"viewer: the Rerun web viewer exited ({self._tail() or 'no output'})")
 

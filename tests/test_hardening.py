@@ -98,3 +98,34 @@ def test_ctrl_c_during_start_up_is_one_line_not_a_traceback():
     assert err.strip().splitlines()[-1].startswith("interrupted")
 
 
+
+
+def test_signal_policy_raises_within_its_block_and_restores_the_old_handlers():
+    """launch.signals (the one place process signal handlers are installed): inside ``raising_on``
+    a signal raises the chosen exception, and the handlers it replaced come back after the block,
+    however it ends; a process that does not record keeps the defaults."""
+    import os
+    import signal
+    import time
+
+    from launch import signals
+
+    sig = signal.SIGUSR1  # default action: terminate, so a handler that was not installed fails loudly
+    before = signal.getsignal(sig)
+    with pytest.raises(SystemExit) as stopped:
+        with signals.raising_on(signals.exit_status, sig):
+            os.kill(os.getpid(), sig)
+            time.sleep(5)  # the handler runs in this (main) thread at once
+    assert stopped.value.code == 128 + sig
+    assert signal.getsignal(sig) is before
+    with pytest.raises(KeyboardInterrupt), signals.raising_on(signals.interrupt, sig):
+        os.kill(os.getpid(), sig)
+        time.sleep(5)
+    assert signal.getsignal(sig) is before
+    stop = (signal.SIGINT, signal.SIGTERM)
+    old = [signal.getsignal(s) for s in stop]
+    with signals.closing_on_signals(False):
+        assert [signal.getsignal(s) for s in stop] == old
+    with signals.closing_on_signals(True):
+        assert all(signal.getsignal(s) is not h for s, h in zip(stop, old))
+    assert [signal.getsignal(s) for s in stop] == old

@@ -17,6 +17,7 @@ A robot whose liveliness token disappears is reported lost and the run goes on w
 
 from __future__ import annotations
 
+import contextlib
 import json
 import queue
 import re
@@ -88,15 +89,38 @@ class WorldServer:
     # ------------------------------------------------------------------ run
     def serve(self, summary_path: Path | None = None) -> dict:
         """Serve the run; the server may have been built in another process (the launcher builds
-        it before forking, so the world's set-up overlaps nothing and is done once)."""
+        it before forking, so the world's set-up overlaps nothing and is done once). The recording
+        part is closed however serving ends: the world's done, a failure, or a signal the process's
+        launcher turned into an exception (``launch.signals``; the world sets no signal policy)."""
         self.tl = Z.timeline("world")  # debug timestamps (BWEXPLORE_TIMING_DIR), else a no-op timeline
+        rec = None
         if self.scfg.recorder is not None:
             from world.viz import Recorder, WorldViz
 
             rec = Recorder(self.scfg.recorder, self.n)
-            rec.close_on_signals()
-            self.viz = WorldViz(rec, self.gmap.cell_size, self.n)
-            self.viz.static(self.gmap.occupied, self.scfg.settings or {})
+        with contextlib.closing(rec) if rec is not None else contextlib.nullcontext():
+            if rec is not None:
+                self.viz = WorldViz(rec, self.gmap.cell_size, self.n)
+                self.viz.static(self.gmap.occupied, self.scfg.settings or {})
+            wall = self._serve_session()
+        tl = self.tl
+        tl.mark("closed")
+        if self.live is not None:
+            self.live.close()
+        summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed, missed_steps=self.missed_steps,
+                            outages=self.outages)
+        if any(self.missed):
+            self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
+                     "on this machine's load")
+        if summary_path is not None:
+            summary_path.write_text(json.dumps(summary, indent=2))
+        tl.mark("summary")
+        tl.dump()
+        return summary
+
+    def _serve_session(self) -> float:
+        """The router's session from the robots' arrival to the world's done; returns the step
+        loop's wall seconds."""
         conf = Z.make_config("router", listen=list(self.scfg.listen),
                              connect=list(self.scfg.connect) if self.scfg.connect else None, lease_ms=self.scfg.lease_ms)
         if self.scfg.users_file is not None:
@@ -129,21 +153,7 @@ class WorldServer:
             self.log(f"world: {self.world.step_count} steps in {wall:.2f} s "
                      f"({wall / max(self.world.step_count, 1) * 1e3:.1f} ms/step)")
             live_sub.undeclare()
-        tl.mark("closed")
-        if self.viz is not None:
-            self.viz.rec.close()
-        if self.live is not None:
-            self.live.close()
-        summary = summarize(self.core, self.planning, self.planner_events, step_loop_s=round(wall, 3), missed_deadlines=self.missed, missed_steps=self.missed_steps,
-                            outages=self.outages)
-        if any(self.missed):
-            self.log(f"world: WARNING missed deadlines per robot {self.missed}: robots held position, so D depends "
-                     "on this machine's load")
-        if summary_path is not None:
-            summary_path.write_text(json.dumps(summary, indent=2))
-        tl.mark("summary")
-        tl.dump()
-        return summary
+        return wall
 
     def step(self, outbox: "Z.Inbox", actions: "Z.Inbox") -> None:
         w, s, tl = self.world, self.session, self.tl

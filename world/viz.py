@@ -25,7 +25,6 @@ per cause), ``channel/links`` labels ``"S->T BYTES B OUTCOME"``.
 from __future__ import annotations
 
 import json
-import signal
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -245,15 +244,6 @@ class Recorder:
                     self._send_blueprint(self._deferred_blueprint)
                 self.rec.flush()
                 self.rec.disconnect()
-
-    def close_on_signals(self) -> None:
-        """SIGTERM / SIGINT close the recording before the process exits."""
-        def handler(signum, frame):
-            self.close()
-            raise SystemExit(128 + signum)
-
-        signal.signal(signal.SIGTERM, handler)
-        signal.signal(signal.SIGINT, handler)
 
 
 @dataclass(frozen=True)
