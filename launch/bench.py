@@ -154,7 +154,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
     """One episode; the record holds the worst robot's numbers (the paper's convention)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
-    from comms.schema import KIND_MAP_DELTA, MAP_KINDS, Payload, RobotMessage
+    from comms.schema import DELTA_KINDS, MAP_KINDS, Payload, RobotMessage
     from world.world import WorldConfig
 
     gmap = _load_map(map_name)
@@ -167,7 +167,7 @@ def run_one(spec: BenchSpec, k: int, map_name: str, planner: str, n: int) -> dic
         for r in ep.robots:
             m = r.sent
             if m is not None and m.kind in MAP_KINDS and m.step == rec.step - 1:
-                if m.kind == KIND_MAP_DELTA:  # already compressed: its real size
+                if m.kind in DELTA_KINDS:  # already compressed: its real size
                     zup[r.robot] += len(m.encode())
                     continue
                 z = Payload.map(m.belief(), compress=True)
