@@ -16,7 +16,7 @@ SHIPPED = file_sha256(DEFAULT_CHECKPOINT)
 
 # result documents that state numbers of the shipped policy, each naming its sha256 (a prefix)
 CURRENT = [ROOT / "agent" / "checkpoints" / "README.md", ROOT / "docs" / "buildings" / "README.md",
-           ROOT / "docs" / "scaling" / "README.md"]
+           ROOT / "docs" / "scaling" / "README.md", ROOT / "docs" / "sweep" / "table.md"]
 
 
 @pytest.mark.parametrize("doc", CURRENT, ids=lambda p: str(p.relative_to(ROOT)))
@@ -26,12 +26,3 @@ def test_a_committed_result_names_the_shipped_checkpoint(doc):
     assert any(SHIPPED.startswith(h) for h in named), (
         f"{doc.relative_to(ROOT)} names no prefix of the shipped checkpoint's sha256 {SHIPPED[:16]}: remake it "
         "with the shipped policy, or say which checkpoint it was made with")
-
-
-def test_the_sweep_says_it_predates_the_shipped_policy():
-    """docs/sweep was made with an older policy: it names that checkpoint (not the shipped one), and
-    the page that shows its plot says it is older."""
-    table = (ROOT / "docs" / "sweep" / "table.md").read_text()
-    named = set(re.findall(r"\b[0-9a-f]{12,64}\b", table.split("\n\n")[0]))
-    assert any(not SHIPPED.startswith(h) for h in named) and "not the shipped one" in table
-    assert "made with the policy shipped before" in (ROOT / "docs" / "benchmarks.md").read_text()
