@@ -120,14 +120,18 @@ def test_bench_bad_arguments(tmp_path, args, needle):
 def test_a_planner_whose_logic_changed_is_benchmarked_again(monkeypatch):
     """Records are keyed by the planner's decision-logic version (from 2 on), so a bump is a new
     episode; version-1 planners keep their old keys."""
+    import dataclasses
+
     from agent import planners
     from launch.bench import BenchSpec, episode_key, episode_settings
 
     spec = BenchSpec(maps=["generated:1"], planners=["learned", "mtsp"], robots=[4])
     learned = episode_settings(spec, 0, "generated:1", "learned", 4, "abc")
     mtsp = episode_settings(spec, 0, "generated:1", "mtsp", 4, None)
-    assert learned["planner_version"] == planners.planner_version("learned") >= 2 and "planner_version" not in mtsp
-    import dataclasses
+    assert learned["planner_version"] == planners.planner_version("learned") >= 2
+    assert mtsp["planner_version"] == planners.planner_version("mtsp") >= 2
+    monkeypatch.setitem(planners.PLANNERS, "mtsp", dataclasses.replace(planners.PLANNERS["mtsp"], version=1))
+    assert "planner_version" not in episode_settings(spec, 0, "generated:1", "mtsp", 4, None)
 
     monkeypatch.setitem(planners.PLANNERS, "learned", dataclasses.replace(planners.PLANNERS["learned"], version=99))
     assert episode_key(episode_settings(spec, 0, "generated:1", "learned", 4, "abc")) != episode_key(learned)
