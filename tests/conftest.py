@@ -7,10 +7,18 @@ os.environ.setdefault("CI", "1")  # keeps Rerun's analytics quiet
 
 def pytest_configure(config) -> None:
     """The test process plans as a bwexplore process does: with one BLAS thread, set once at its
-    entry (agent.inference.limit_blas_threads; loading a policy no longer sets it)."""
+    entry (agent.inference.limit_blas_threads; loading a policy no longer sets it).
+
+    And torch in this process runs one intra-op thread, as the training rollout workers set for
+    theirs (RolloutWorker, SACWorker): before, the first in-process worker a test built set it as a
+    side effect, so a torch test ran 10-50x slower when it came before that one (its tiny tensors
+    spinning two threads on a busy 2-core machine: 25 imitation updates took 58 s, not 4 s)."""
+    import torch
+
     from agent.inference import limit_blas_threads
 
     limit_blas_threads()
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
