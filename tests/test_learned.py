@@ -92,6 +92,9 @@ def test_team_messages_route_and_gradients_reach_senders(observations):
 
 
 def test_checkpoint_round_trip_and_planner(tmp_path, dungeon):
+    # random weights, but the same ones every run: under some (seeds 0 and 7 of 12) both robots choose
+    # to stay, and three idle steps end the episode as nothing_left at step 4 (this test's rare failure)
+    torch.manual_seed(1)
     net = PolicyNet(SMALL)
     path = tmp_path / "p.pt"
     torch.save({"policy": net.state_dict(), "net_config": SMALL.to_dict()}, path)
@@ -209,10 +212,22 @@ def test_teacher_rollouts_store_soft_labels_and_the_loss_reads_each_robot_s_own(
     assert abs(stats["soft_ce"] - ref) < 1e-4
 
 
-def test_sac_updates_reduce_critic_loss():
+@pytest.fixture(scope="module")
+def small_maps(tmp_path_factory):
+    """A training map folder of one 50 m dungeon (125 x 125 cells): the critics read the whole
+    ground-truth graph, and on a 100 m map their attention made each SAC update a second or more."""
+    from world.maps import generate_dungeon
+
+    folder = tmp_path_factory.mktemp("small_maps")
+    generate_dungeon(1, size_m=50).to_paper_png(folder / "small.png")
+    return str(folder)
+
+
+def test_sac_updates_reduce_critic_loss(small_maps):
     from agent.training.sac import SACConfig, SACLearner, SACWorker
 
-    cfg = SACConfig(robots=2, max_steps=8, lr=3e-4, net=SMALL.to_dict(), workers=0)
+    cfg = SACConfig(robots=2, max_steps=8, lr=3e-4, net=SMALL.to_dict(), workers=0, maps=small_maps)
+    torch.manual_seed(0)  # the worker's sampling policy: the same transitions every run
     trans, info = SACWorker(asdict(cfg)).collect([(0, 1)])[0]
     assert len(trans) == info["steps"]
     torch.manual_seed(0)
@@ -407,17 +422,16 @@ def test_gpu_training_script_runs_its_tiny_cpu_path(tmp_path):
 
 def test_q4_learned_run_fits_a_51_byte_frame(tmp_path):
     """With --max-message-bytes 51 (one LoRa frame at its slowest data rate) a q4 learned team
-    delivers every message it sends (f32 would lose them all to the cap)."""
+    delivers every message it sends (f32 would lose them all to the cap). `sim` in this process."""
     import json
-    import subprocess
-    import sys
+
+    from clirun import cli
 
     out = {}
     for fmt in ("q4", "f32"):
         path = tmp_path / f"{fmt}.json"
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "learned", "--generate", "3",
-                            "--robots", "3", "--max-steps", "128", "--max-message-bytes", "51", "--message-format", fmt,
-                            "--summary-json", str(path)], capture_output=True, text=True, timeout=300)
+        r = cli("sim", "--planner", "learned", "--generate", "3", "--robots", "3", "--max-steps", "128",
+                "--max-message-bytes", "51", "--message-format", fmt, "--summary-json", path)
         assert r.returncode == 0, r.stderr
         out[fmt] = json.loads(path.read_text())
     q4 = out["q4"]["messages"]
@@ -822,9 +836,9 @@ def test_a_policy_given_a_message_reader_starts_deciding_as_before(observations,
 
 def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
     """Checked before any data loads, with a one-line error: a policy that reads message positions
-    fine-tuned without --message-positions (or with other --layers)."""
-    import subprocess
-    import sys
+    fine-tuned without --message-positions (or with other --layers). In this process (the CLI the
+    settings build): exit 2 is the one-line user error; an escaping exception would exit 1."""
+    from clirun import cli
 
     ck = tmp_path / "p.pt"
     cfg = NetConfig(layers=1, message_positions=True)
@@ -836,7 +850,7 @@ def test_train_refuses_an_init_its_network_cannot_hold(tmp_path):
                               (rd, ["--message-positions"], "--slot-reader"), (None, ["--slot-reader"], "--message-positions")):
         layers = [] if says == "--layers 1" else ["--layers", "1"]
         given = ["--init", str(init)] if init else []
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "train", *given, "--out", str(tmp_path / "o"),
-                            "--workers", "0", *layers, *extra], capture_output=True, text=True, timeout=120)
-        assert r.returncode != 0 and says in r.stderr + r.stdout, r.stderr[-800:]
-        assert "Traceback" not in r.stderr and not (tmp_path / "o" / "data").exists()
+        r = cli("train", *given, "--out", tmp_path / "o", "--workers", "0", *layers, *extra)
+        assert r.returncode == 2 and says in r.stderr, r.stderr[-800:]
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        assert not (tmp_path / "o" / "data").exists()
