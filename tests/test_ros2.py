@@ -140,10 +140,20 @@ def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     assert graph.points and all(on_free), on_free  # the nodes it knows free are free in the map's frame
 
 
-def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
+def small_map(tmp_path: Path) -> list[str]:
+    """A 60 m dungeon (1481 m2 free, a third of a generated 100 m one): a team reaches theta in about
+    55 simulated seconds instead of 220, so the run is mostly its processes' start-up."""
+    from world.maps import generate_dungeon
+
+    path = tmp_path / "dungeon-7-60m.png"
+    generate_dungeon(7, size_m=60).to_paper_png(path)
+    return ["--map", str(path)]
+
+
+def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: list[str] = ("--generate", "7")):
     """`ros2 sim` with 3 robots (secure, 9.6 kbps / 10 % loss) and 3 explore nodes (learned planner);
     a listener checks every robot's goals and maps. With ``kill``: SIGKILL that node once it has
-    sent a few goals."""
+    sent a few goals. ``world``: the sim's map flags."""
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid
     from std_msgs.msg import String
@@ -159,7 +169,7 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
         t.listen(OccupancyGrid, f"/robot{i}/map", latched())
     t.listen(String, "/world/status", latched())
     t.start()
-    sim = bw("ros2", "sim", "--robots", "3", "--generate", "7", "--seed", str(seed), "--users", str(users),
+    sim = bw("ros2", "sim", "--robots", "3", *world, "--seed", str(seed), "--users", str(users),
              "--listen", f"tcp/127.0.0.1:{port}", "--bandwidth", "9.6kbps", "--loss", "0.1", "--time-scale", "10",
              "--summary-json", str(out), env=env)
     # messages on new decisions only (as run sends one a step): no wall-clock re-sends to reorder the loss draws
@@ -194,8 +204,9 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None):
 def test_ros2_sim_team_explores_to_theta(tmp_path, ros_env):
     """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) reach theta;
     every robot published goals and maps; the simulator's channel applied the link. (D against
-    `run`: the benchmark-marked test below; one asynchronous episode's D is load-dependent.)"""
-    s = _team(tmp_path, ros_env, seed=0)
+    `run`: the benchmark-marked test below, on the full-size map; one asynchronous episode's D is
+    load-dependent.)"""
+    s = _team(tmp_path, ros_env, seed=0, world=small_map(tmp_path))
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
     assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
 
@@ -227,7 +238,7 @@ def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
 
 
 def test_killing_one_explore_node_the_others_finish(tmp_path, ros_env):
-    s = _team(tmp_path, ros_env, seed=1, kill=2)
+    s = _team(tmp_path, ros_env, seed=1, kill=2, world=small_map(tmp_path))
     assert s["lost_robots"] == [2]
     assert s["success"] and s["done_reason"] == "theta"
 
