@@ -73,8 +73,14 @@ def test_frontier_message_fits_learned_budget(dungeon):
 
 
 def test_bench_cli_resumes_and_is_reproducible(tmp_path):
+    from world.maps import generate_dungeon
+
+    maps = tmp_path / "maps"  # two 50 m dungeons: the oracle (on by default) solves each in about a second
+    maps.mkdir()
+    for k in range(2):
+        generate_dungeon(k, size_m=50).to_paper_png(maps / f"d{k}.png")
     out = tmp_path / "b"
-    cmd = [sys.executable, "-m", "launch.cli", "bench", "--generate", "2", "--robots", "2", "3", "--planners",
+    cmd = [sys.executable, "-m", "launch.cli", "bench", "--maps", str(maps), "--robots", "2", "3", "--planners",
            "frontier", "greedy", "--max-steps", "20", "--workers", "2", "--out", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
