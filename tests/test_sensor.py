@@ -38,15 +38,16 @@ def reference_scan(occ, r, c, R, points=(0.5,)):
 
 
 def segment_reaches(occ, r, c, tr, tc, py, px):
+    """The segment's samples k = 0..n, in order: it reaches the target when the first sample that is
+    in the target cell or in a wall is in the target cell (or none is). All samples at once, with
+    the same arithmetic as a loop over k (a loop in Python made each random map take 4 s)."""
     ty, tx = tr + py - (r + 0.5), tc + px - (c + 0.5)
     n = max(1, int(math.hypot(ty, tx) / 0.01))
-    for k in range(n + 1):
-        cr, cc = int(math.floor(r + 0.5 + ty * k / n)), int(math.floor(c + 0.5 + tx * k / n))
-        if (cr, cc) == (tr, tc):
-            return True
-        if occ[cr, cc]:
-            return False
-    return True
+    k = np.arange(n + 1)
+    cr, cc = np.floor(r + 0.5 + ty * k / n).astype(int), np.floor(c + 0.5 + tx * k / n).astype(int)
+    at = (cr == tr) & (cc == tc)
+    stop = at | occ[cr, cc]  # every sample lies between two points of the map: no index leaves it
+    return not stop.any() or bool(at[np.argmax(stop)])
 
 
 @pytest.mark.parametrize("seed", range(4))
