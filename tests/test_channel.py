@@ -110,18 +110,18 @@ def test_scenario_precedence_types_and_bench(tmp_path):
     import subprocess
     import sys
 
+    from clirun import cli  # sim runs in this process (the CLI the settings build), bench in its own
+
     f = tmp_path / "f.toml"
     f.write_text("robots = 2\nmax-steps = 2\n")
     for flag in ("-n", "--robots"):
         out = tmp_path / f"s{flag}.json"
-        r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", flag, "3", "--scenario", str(f), "--summary-json",
-                            str(out)], capture_output=True, text=True, timeout=120)
+        r = cli("sim", flag, "3", "--scenario", f, "--summary-json", out)
         assert r.returncode == 0, r.stderr
         s = json.loads(out.read_text())
         assert s["robots"] == 3 and s["steps"] <= 2  # the flag wins; the file's other value holds
     bad = tmp_path / "bad.toml"
     bad.write_text('robots = "abc"\n')
-    from clirun import cli
 
     r = cli("sim", "--scenario", bad)
     assert r.returncode == 2 and "robots = 'abc'" in r.stderr and "Traceback" not in r.stderr

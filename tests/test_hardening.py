@@ -36,10 +36,13 @@ def test_a_hostile_pickle_runs_nothing_and_is_a_one_line_error(tmp_path):
 
 
 def test_the_cli_refuses_a_hostile_checkpoint_before_running(tmp_path):
+    """In this process (the CLI the settings build): exit 2 is the one-line user error (an exception
+    escaping the command would exit 1)."""
+    from clirun import cli
+
     p, target = hostile_checkpoint(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--robots", "2", "--planner",
-                        "learned", "--checkpoint", str(p), "--max-steps", "2"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "refused" in r.stderr and "Traceback" not in r.stderr
+    r = cli("sim", "--generate", "1", "--robots", "2", "--planner", "learned", "--checkpoint", p, "--max-steps", "2")
+    assert r.returncode == 2 and "refused" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not target.exists()
 
 

@@ -1,6 +1,7 @@
 """MCAP export (launch/ros2_export.py): a real recorded run, converted, read back with the mcap
 reader and the ROS 2 (CDR) decoder of mcap_ros2, checked against the same seeded episode rerun here."""
 
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -252,15 +253,18 @@ def test_export_is_deterministic_and_reading_in_windows_changes_nothing(exported
     assert (tmp_path / "again.mcap").read_bytes() == (d / "run.mcap").read_bytes()
 
 
-def test_sim_mcap_and_export_cli(tmp_path):
+def test_sim_mcap_and_export_cli(tmp_path, exported):
+    from clirun import cli
+
     r = bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--mcap", "sim.mcap", cwd=tmp_path)
     schemas, msgs = read_mcap(tmp_path / "sim.mcap")
     assert set(schemas) == {p.format(i=i) for p in TOPIC_TYPES for i in range(2)}
     assert "mcap: sim.mcap" in r.stdout
-    bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--record", "sim.rrd", cwd=tmp_path)
-    r = bwexplore("export", "sim.rrd", "--mcap", "again.mcap", cwd=tmp_path)
-    assert read_mcap(tmp_path / "again.mcap")[0] == schemas and "ROS 2 messages" in r.stdout
-    from clirun import cli
+    # `export` of a `sim --record` recording (the module's, also 2 robots), in this process
+    shutil.copy(exported[0] / "run.rrd", tmp_path / "sim.rrd")
+    r = cli("export", "sim.rrd", "--mcap", "again.mcap", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert read_mcap(tmp_path / "again.mcap")[0] == schemas and "ROS 2 messages" in r.stderr  # the runner's output
 
     for args, needle in ((["export", "sim.rrd", "--mcap", "x.txt"], "must end in .mcap"),
                          (["export", "sim.rrd", "--mcap", "no/such/dir/x.mcap"], "does not exist"),

@@ -79,10 +79,10 @@ def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
         frames.append(f)
     bright = [int((f.min(axis=2) > 200).sum()) for f in (frames[0], frames[-1])]
     assert bright[1] > 1.5 * bright[0], bright  # the unexplored part is dimmed: the explored area grows
-    gif = tmp_path / "run.gif"
-    assert bw("render", str(path), "--out", str(gif)).returncode == 0 and gif.stat().st_size > 1000
-    from clirun import cli
+    from clirun import cli  # the GIF and the error from the CLI in this process
 
+    gif = tmp_path / "run.gif"
+    assert cli("render", path, "--out", gif).returncode == 0 and gif.stat().st_size > 1000
     bad = cli("render", tmp_path / "none.rrd")
     assert bad.returncode == 2 and "not found" in bad.stderr
 

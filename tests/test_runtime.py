@@ -83,8 +83,10 @@ def test_distributed_equals_in_process(tmp_path, planner, steps, extra):
     assert r.returncode == 0, r.stderr + r.stdout
     d = json.loads(out.read_text())
     if planner == "learned":  # the commands as a newcomer types them: sim and run give the same run
-        r = bw("sim", *args, "--summary-json", str(tmp_path / "s.json"), "--quiet")
-        assert r.returncode == 0, r.stderr + r.stdout
+        from clirun import cli  # sim plans in one process: this one, as well as a new one
+
+        r = cli("sim", *args, "--summary-json", tmp_path / "s.json", "--quiet")
+        assert r.returncode == 0, r.stderr
         s = json.loads((tmp_path / "s.json").read_text())
     else:
         cfg = EpisodeConfig(n_robots=3, seed=2, world=WorldConfig(max_steps=steps), link=LinkConfig(loss=0.1, latency_s=0.05))
