@@ -12,6 +12,7 @@ from dataclasses import dataclass
 class Result:
     returncode: int
     stderr: str  # everything the command printed (the runner mixes stdout and stderr)
+    stderr_only: str = ""  # what it printed on stderr alone
 
 
 @contextmanager
@@ -31,4 +32,4 @@ def cli(*args: str, cwd=None) -> Result:
 
     with _cwd(cwd or os.getcwd()):
         r = CliRunner().invoke(app, [str(a) for a in args])
-    return Result(r.exit_code, r.output)
+    return Result(r.exit_code, r.output, r.stderr)

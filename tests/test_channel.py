@@ -79,9 +79,8 @@ def test_size_range_queue_malformed_and_spoofing():
 
 def test_scenarios_load_and_flags_override(tmp_path):
     import json
-    import subprocess
-    import sys
 
+    from clirun import cli  # sim in this process (the CLI the settings build)
     from launch.options import list_scenarios, load_scenario
 
     names = [n for n, _, _ in list_scenarios()]
@@ -90,14 +89,13 @@ def test_scenarios_load_and_flags_override(tmp_path):
         assert "Source" in note and settings
     assert load_scenario("subt-radio")["range"] == 40.0
     out = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--max-steps", "5", "--scenario",
-                        "subt-radio", "--loss", "0.5", "--summary-json", str(out)], capture_output=True, text=True, timeout=120)
+    r = cli("sim", "--generate", "1", "--max-steps", "5", "--scenario", "subt-radio", "--loss", "0.5",
+            "--summary-json", out)
     assert r.returncode == 0, r.stderr
     ch = json.loads(out.read_text())["channel"]
     assert ch["range_m"] == 40.0 and ch["loss"] == 0.5  # file value, and the flag winning over it
     bad = tmp_path / "bad.toml"
     bad.write_text("lossy = 3\n")
-    from clirun import cli
 
     r = cli("sim", "--scenario", bad)
     assert r.returncode == 2 and "lossy" in r.stderr
@@ -137,21 +135,21 @@ def test_scenario_precedence_types_and_bench(tmp_path):
 
 
 def test_a_preset_whose_cap_drops_the_planners_messages_is_warned_about_before_the_run(tmp_path):
+    """sim in this process (tests/clirun.py), its stderr read alone."""
     import json
-    import subprocess
-    import sys
+
+    from clirun import cli
 
     out = tmp_path / "s.json"
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "learned", "--scenario", "lora",
-                        "--generate", "2", "--robots", "2", "--max-steps", "3", "--summary-json", str(out)],
-                       capture_output=True, text=True, timeout=120)
+    r = cli("sim", "--planner", "learned", "--scenario", "lora", "--generate", "2", "--robots", "2", "--max-steps", "3",
+            "--summary-json", out)
     assert r.returncode == 0, r.stderr
-    assert "warning" in r.stderr and "222 B" in r.stderr  # said before the run, with the cap
+    assert "warning" in r.stderr_only and "222 B" in r.stderr_only  # said before the run, with the cap
     s = json.loads(out.read_text())
     assert s["messages"]["delivered"] == 2 and s["messages"]["dropped"]["size"] > 0  # all but step 0 (positions only)
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--planner", "frontier", "--scenario", "lora-sf12",
-                        "--generate", "2", "--robots", "2", "--max-steps", "3"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "warning" not in r.stderr  # a 4-byte goal fits a 51-byte LoRa frame
+    r = cli("sim", "--planner", "frontier", "--scenario", "lora-sf12", "--generate", "2", "--robots", "2",
+            "--max-steps", "3")
+    assert r.returncode == 0 and "warning" not in r.stderr_only, r.stderr  # a 4-byte goal fits a 51-byte LoRa frame
 
 
 @pytest.mark.parametrize("fmt,size", [("f32", 297), ("f16", 139), ("q8", 77), ("q4", 45)])

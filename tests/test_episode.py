@@ -53,11 +53,12 @@ def test_conflict_later_arrival_takes_nearest_free_neighbour(dungeon):
 
 
 def test_sim_cli_writes_summary(tmp_path):
+    from clirun import cli  # in this process (a new one's sim: test_sim_progress_line_on_a_terminal_only)
+
     out = tmp_path / "s.json"
     img = tmp_path / "e.png"
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "2", "--robots", "3", "--seed", "1",
-                        "--max-steps", "30", "--summary-json", str(out), "--image", str(img)],
-                       capture_output=True, text=True, timeout=120)
+    r = cli("sim", "--generate", "2", "--robots", "3", "--seed", "1", "--max-steps", "30", "--summary-json", out,
+            "--image", img)
     assert r.returncode == 0, r.stderr
     s = json.loads(out.read_text())
     for k in ("success", "explored_rate", "steps", "distance_max_m", "distance_per_robot_m",

@@ -93,7 +93,14 @@ def test_ctrl_c_during_start_up_is_one_line_not_a_traceback():
 
     code = "import sys; sys.argv = ['bwexplore', 'run', '--generate', '1', '--robots', '2']; " \
            "from launch.entry import main; main()"
-    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def default_sigint() -> None:  # in the child before exec: SIGINT as a shell gives it (a test run
+        # started in the background by a script ignores SIGINT, and so would the child: it ran to the end)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=default_sigint)
     time.sleep(0.2)  # inside the imports (they take well over a second here)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)

@@ -299,9 +299,11 @@ def test_tls_across_hosts_hides_the_traffic(two_hosts, tmp_path, scheme):
             shutil.copy(tmp_path / "certs" / "ca.pem", no_cert / "ca.pem")
             shutil.copy(other / "robot0.pem", no_cert / "robot0.pem")  # signed by the other authority
             shutil.copy(other / "robot0.key", no_cert / "robot0.key")
-            for name, folder in (("wrong-ca", other), ("foreign-robot-cert", no_cert)):
-                bad = procs.start(name, robot_ns, [*robot, "--tls", str(folder)], ("robot0", creds["robot0"]))
-                assert bad.wait(timeout=90) != 0, procs.logs()
+            # both at once (each is refused a few seconds after the router said no: no need to wait in turn)
+            bad = {name: procs.start(name, robot_ns, [*robot, "--tls", str(folder)], ("robot0", creds["robot0"]))
+                   for name, folder in (("wrong-ca", other), ("foreign-robot-cert", no_cert))}
+            for name, p in bad.items():
+                assert p.wait(timeout=90) != 0, procs.logs()
                 assert "refused the session" in procs.log(name, 1000), procs.log(name)
         r0 = procs.start("robot0", robot_ns, [*robot, *tls], ("robot0", creds["robot0"]))
         assert world.wait(timeout=180) == 0, procs.logs()
