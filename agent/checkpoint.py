@@ -61,14 +61,21 @@ def read_checkpoint(path: str | Path, what: str = "policy checkpoint") -> dict:
     return blob
 
 
-def save_policy(path: str | Path, policy: dict, net_config: dict, trained: dict) -> Path:
-    """The one writer of a policy file: ``{"policy": state dict, "net_config": ..., "trained": what
-    made it}``, tensors and plain data only (so ``read_checkpoint`` reads it back), written whole or
-    not at all (a temporary file, then a rename)."""
+def save_whole(obj, path: str | Path) -> Path:
+    """``torch.save(obj, path)`` written whole or not at all: to a temporary file beside it, then
+    renamed over it (atomic on one file system), so a run killed while writing leaves the previous
+    file, never half of a new one, and resumes from it. Every file bwexplore's training writes
+    (checkpoints, data shards, policies) goes through here."""
     import torch
 
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"policy": policy, "net_config": net_config, "trained": trained}, tmp)
+    torch.save(obj, tmp)
     tmp.replace(path)
     return path
+
+
+def save_policy(path: str | Path, policy: dict, net_config: dict, trained: dict) -> Path:
+    """The one writer of a policy file: ``{"policy": state dict, "net_config": ..., "trained": what
+    made it}``, tensors and plain data only (so ``read_checkpoint`` reads it back), written whole."""
+    return save_whole({"policy": policy, "net_config": net_config, "trained": trained}, path)

@@ -139,3 +139,18 @@ def test_signal_policy_raises_within_its_block_and_restores_the_old_handlers():
     with signals.closing_on_signals(True):
         assert all(signal.getsignal(s) is not h for s, h in zip(stop, old))
     assert [signal.getsignal(s) for s in stop] == old
+
+
+def test_a_checkpoint_write_that_fails_leaves_the_previous_file_whole(tmp_path):
+    """save_whole writes beside the file and renames: a write that dies half-way (here: an object
+    torch cannot pickle, after the header is out) leaves what a resumed run reads unchanged."""
+    import torch
+
+    from agent.checkpoint import read_checkpoint, save_whole
+
+    path = tmp_path / "ckpt.pt"
+    save_whole({"iteration": 3, "w": torch.ones(4)}, path)
+    with pytest.raises(Exception):
+        save_whole({"iteration": 4, "w": torch.zeros(4), "hook": lambda: None}, path)
+    blob = read_checkpoint(path)
+    assert blob["iteration"] == 3 and torch.equal(blob["w"], torch.ones(4))

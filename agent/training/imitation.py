@@ -30,7 +30,7 @@ from agent.graph import POS_SCALE_M, team_positions
 from agent.training.config import ImitationConfig  # noqa: F401  (re-exported: the run's settings)
 from agent.inference import export_npz, file_sha256, limit_blas_threads
 from agent.training.metrics import append_metrics_row
-from agent.checkpoint import read_checkpoint, save_policy
+from agent.checkpoint import read_checkpoint, save_policy, save_whole
 from agent.training.common import RolloutPool, training_map
 from agent.training.resume import check_same_run, with_resolved_maps
 from agent.networks import (NetConfig, PolicyNet, collate, fake_quantise, sent_vectors, team_messages,
@@ -431,11 +431,9 @@ class ImitationTrainer:
                     self.ema[k].copy_(v)
 
     def _save(self) -> None:
-        tmp = self.out / "ckpt.pt.tmp"
-        torch.save({"policy": self.net.state_dict(), "optimizer": self.opt.state_dict(), "iteration": self.iteration,
+        save_whole({"policy": self.net.state_dict(), "optimizer": self.opt.state_dict(), "iteration": self.iteration,
                     "best": self.best, "config": asdict(self.cfg), "ema": self.ema, "net_config": self.cfg.net,
-                    "wall_s": self.wall_before + time.time() - self.t_start}, tmp)
-        tmp.replace(self.out / "ckpt.pt")
+                    "wall_s": self.wall_before + time.time() - self.t_start}, self.out / "ckpt.pt")
 
     def _map(self, jobs: list, use_student: bool) -> list:
         """The jobs' rollouts with the acting weights (on the CPU, where rollouts run)."""
@@ -454,8 +452,7 @@ class ImitationTrainer:
         results = self._map(jobs, use_student=it > 0 or bool(self.cfg.init))
         new = [s for samples, _ in results for s in samples]
         shard = self.out / "data" / f"iter_{it:03d}.pt"
-        torch.save(new, shard.with_suffix(".tmp"))  # whole or not at all: a run killed while writing
-        shard.with_suffix(".tmp").replace(shard)   # resumes by collecting this iteration again
+        save_whole(new, shard)  # a run killed while writing resumes by collecting this iteration again
         self.data += new
         eps = [r for _, r in results]
         # team steps whose positions do not read back (stale views): trained without messages

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from agent.checkpoint import read_checkpoint, save_policy
+from agent.checkpoint import read_checkpoint, save_policy, save_whole
 from agent.inference import limit_blas_threads
 from agent.networks import (GraphBatch, NetConfig, PolicyNet, QNet, collate, sent_vectors, team_messages,
                             where_heard)
@@ -154,9 +154,7 @@ class ReplayShards:
         files = self._files()
         k = files[-1][0] + 1 if files else 0
         final = self.folder / f"shard_{k:06d}_{len(transitions)}.pt"
-        tmp = final.with_suffix(".tmp")
-        torch.save(transitions, tmp)
-        tmp.replace(final)
+        save_whole(transitions, final)
         kept = 0
         for _, n, f in reversed(self._files()):  # newest first: keep shards until the window is covered
             if kept >= self.capacity:
@@ -366,8 +364,7 @@ def train_sac(cfg: SACConfig) -> None:
         tqdm.write(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}))
         shards.append(new_trans)  # only this round's transitions are written (the buffer is never rewritten)
         blob = learner.state() | {"updates": done_updates, "config": asdict(cfg)}
-        torch.save(blob, out / "ckpt.pt.tmp")
-        (out / "ckpt.pt.tmp").replace(ck)
+        save_whole(blob, ck)
         save_policy(out / "policy.pt", learner.actor.state_dict(), cfg.net, {"method": "SAC fine-tune", "updates": done_updates})
         round_ += 1
     bar.close()
