@@ -285,3 +285,47 @@ def load_map_like_generated(seed: int, folder):
     path = folder / f"office_{seed:05d}.yaml"
     generate_office(seed).write(path)
     return load_map(path)
+
+
+def test_every_node_joins_by_an_edge_seen_from_both_ends(tmp_path):
+    """The rays from the two ends of a segment past a door jamb cross different cells. Nodes once
+    joined where only the far end saw the way, and in generated office 42 a learned robot that came
+    in by such an edge never saw it from inside: it stayed in that room 125 of 128 steps and the
+    team ran out of steps. Now, from the start node, the edges whose two ends see each other and
+    the way (each robot's own sensor: ``cast_rays``) reach nearly every node of the map."""
+    from world.geometry import cast_rays, segment_free
+
+    m = load_map_like_generated(42, tmp_path)
+    w = World(m, 4)
+    cells, neigh = w.lattice.node_cells(), w.lattice.neighbour_table()
+    occupied = m.grid != 0
+    rng = WorldConfig().sensor_range_m / m.cell_size
+    placed = np.flatnonzero(cells[:, 0] >= 0)
+
+    def seen_from(j: int) -> np.ndarray:  # the cells a robot on node j sees free, in map coordinates
+        win, (r0, c0) = cast_rays(occupied, tuple(cells[j]), rng)
+        out = np.zeros(m.shape, bool)
+        rr, cc = np.nonzero(win == 0)
+        keep = (rr + r0 >= 0) & (rr + r0 < m.shape[0]) & (cc + c0 >= 0) & (cc + c0 < m.shape[1])
+        out[rr[keep] + r0, cc[keep] + c0] = True
+        return out
+
+    sight = {j: seen_from(j) for j in placed}
+
+    def sees(a: int, b: int) -> bool:  # the edge a -> b (robots' own test of it) on what a robot on a sees
+        known = np.where(sight[a], 0, 1).astype(np.int8)  # 0 free, 1 not seen free
+        return segment_free(known, *(int(v) for v in cells[a]), *(int(v) for v in cells[b]))
+
+    start = w.nodes[0]
+    reached, todo = {start}, [start]
+    while todo:
+        u = todo.pop()
+        for v in neigh[u]:
+            if v >= 0 and cells[v, 0] >= 0 and v not in reached and sees(u, v) and sees(v, u):
+                reached.add(int(v))
+                todo.append(int(v))
+    # 169 of 182 (the rest: lattice points no join reached, in clutter; the world's graph keeps
+    # them); before the two-way rule, 94 of 181
+    assert len(reached) >= 0.9 * len(placed), (len(reached), len(placed))
+    s = Episode(m, lambda i: make_planner("learned"), EpisodeConfig(n_robots=4, seed=42)).run()
+    assert s["success"], (s["done_reason"], s["explored_rate"], s["distance_per_robot_m"])

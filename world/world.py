@@ -19,10 +19,11 @@ from world.placement import place_nodes
 from world.sensing import RangeSensor, Scan
 from world.truth import TruthGraph
 
-WORLD_VERSION = 5  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end;
+WORLD_VERSION = 6  # 2: nodes placed on the map (world.placement), theta of the explorable area, idle teams end;
 # 3: only edges the sensor can see join the graph, door jambs under half wall given back;
 # 4: jambs only beside a wall that stays (pillars kept), the team seeded from the start square's node;
-# 5: start nodes in straight sight of the start cell first (``start_nodes``)
+# 5: start nodes in straight sight of the start cell first (``start_nodes``);
+# 6: a node joins only where it and the node it joins see each other (``world.placement._sees``)
 MAX_NODE_ID = 65535  # messages carry a node id as u16
 IDLE_STEPS_DONE = 3  # steps in which every live robot chose to stay and nothing new was seen: the team is done
 
