@@ -26,10 +26,12 @@ def _cwd(path):
 
 
 def cli(*args: str, cwd=None) -> Result:
+    """``bwexplore ARGS`` as the console script takes them (``bench --robots 2 3``: the values after
+    a list flag joined, as ``launch.cli.main`` does), run by typer's runner in this process."""
     from typer.testing import CliRunner
 
-    from launch.cli import app
+    from launch.cli import _join_list_flags, app
 
     with _cwd(cwd or os.getcwd()):
-        r = CliRunner().invoke(app, [str(a) for a in args])
+        r = CliRunner().invoke(app, _join_list_flags([str(a) for a in args]))
     return Result(r.exit_code, r.output, r.stderr)

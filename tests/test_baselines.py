@@ -73,6 +73,12 @@ def test_frontier_message_fits_learned_budget(dungeon):
 
 
 def test_bench_cli_resumes_and_is_reproducible(tmp_path):
+    """The first bench runs as a command of its own with a pool of two workers; the resumed, the
+    fresh and the changed runs are the CLI in this process with one worker (no pool forked from
+    the test process), so the fresh folder's CSV equal to the first also says the pool changes no
+    number."""
+    from clirun import cli
+
     from world.maps import generate_dungeon
 
     maps = tmp_path / "maps"  # two 50 m dungeons: the oracle (on by default) solves each in about a second
@@ -80,9 +86,9 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
     for k in range(2):
         generate_dungeon(k, size_m=50).to_paper_png(maps / f"d{k}.png")
     out = tmp_path / "b"
-    cmd = [sys.executable, "-m", "launch.cli", "bench", "--maps", str(maps), "--robots", "2", "3", "--planners",
-           "frontier", "greedy", "--max-steps", "20", "--workers", "2", "--out", str(out)]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    args = ["bench", "--maps", str(maps), "--robots", "2", "3", "--planners", "frontier", "greedy", "--max-steps", "20"]
+    r = subprocess.run([sys.executable, "-m", "launch.cli", *args, "--workers", "2", "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     csv1 = (out / "episodes.csv").read_text()
     assert len(csv1.strip().splitlines()) == 1 + 2 * 2 * 2
@@ -90,17 +96,18 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
     assert (out / "distance.png").stat().st_size > 1000 and (out / "bytes.png").stat().st_size > 1000
     files = sorted((out / "episodes").glob("*.json"))
     stamp = {f: f.stat().st_mtime_ns for f in files}
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0
+    r = cli(*args, "--workers", "1", "--out", out)
+    assert r.returncode == 0, r.stderr
     assert all(f.stat().st_mtime_ns == stamp[f] for f in files)  # nothing re-run
     # reproducible: a fresh folder gives the same CSV except wall-clock columns
     out2 = tmp_path / "c"
-    subprocess.run(cmd[:-1] + [str(out2)], capture_output=True, text=True, timeout=300, check=True)
+    r = cli(*args, "--workers", "1", "--out", out2)
+    assert r.returncode == 0, r.stderr
     def strip(text: str) -> list[dict]:  # drop the wall-clock columns
         return [{k: v for k, v in row.items() if k not in ("T_ms", "wall_s")} for row in csv.DictReader(io.StringIO(text))]
     assert strip((out2 / "episodes.csv").read_text()) == strip(csv1)
     # a changed setting never reuses an episode made with another one, and the table says what ran
-    r = subprocess.run(cmd + ["--loss", "0.5"], capture_output=True, text=True, timeout=300)
+    r = cli(*args, "--workers", "1", "--out", out, "--loss", "0.5")
     assert r.returncode == 0, r.stderr
     assert len(list((out / "episodes").glob("*.json"))) == 2 * len(files)  # all re-run, none reused
     table = (out / "table.md").read_text()

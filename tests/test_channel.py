@@ -105,10 +105,8 @@ def test_scenario_precedence_types_and_bench(tmp_path):
     """Flags given on the command line (short or long) win over the file; file values are typed like
     flags; bench takes every link flag and --scenario."""
     import json
-    import subprocess
-    import sys
 
-    from clirun import cli  # sim runs in this process (the CLI the settings build), bench in its own
+    from clirun import cli  # sim and bench run in this process (the CLI the settings build)
 
     f = tmp_path / "f.toml"
     f.write_text("robots = 2\nmax-steps = 2\n")
@@ -123,12 +121,11 @@ def test_scenario_precedence_types_and_bench(tmp_path):
 
     r = cli("sim", "--scenario", bad)
     assert r.returncode == 2 and "robots = 'abc'" in r.stderr and "Traceback" not in r.stderr
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "bench", "--generate", "1", "--robots", "2", "--planners",
-                        "greedy", "--max-steps", "3", "--scenario", "wifi", "--jitter", "3", "--queue", "4",
-                        "--max-message-bytes", "300", "--burst", "100", "--workers", "1", "--out", str(tmp_path / "b")],
-                       capture_output=True, text=True, timeout=120)
+    r = cli("bench", "--generate", "1", "--robots", "2", "--planners", "greedy", "--max-steps", "3", "--scenario", "wifi",
+            "--jitter", "3", "--queue", "4", "--max-message-bytes", "300", "--burst", "100", "--workers", "1",
+            "--no-oracle", "--out", tmp_path / "b")  # the oracle (a plan on the true map) has its own tests
     assert r.returncode == 0, r.stderr
-    assert "mtsp" not in r.stderr  # greedy's messages fit the 300 B cap: no warning
+    assert "mtsp" not in r.stderr_only  # greedy's messages fit the 300 B cap: no warning
     head = (tmp_path / "b" / "table.md").read_text().splitlines()[0]
     for part in ("bandwidth_bps=20000000.0", "jitter_s=0.003", "queue=4", "max_message_bytes=300", "burst_bytes=100"):
         assert part in head, head

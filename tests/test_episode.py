@@ -121,9 +121,11 @@ def test_parallel_env_api():
 def test_sim_progress_line_on_a_terminal_only():
     import shutil
 
+    from clirun import cli  # not a terminal: the runner's streams, in this process
+
     cmd = [sys.executable, "-m", "launch.cli", "sim", "--generate", "2", "--robots", "2", "--max-steps", "4"]
-    piped = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
-    assert piped.returncode == 0 and "\rstep" not in piped.stderr  # quiet in logs and pipes
+    piped = cli(*cmd[3:])
+    assert piped.returncode == 0 and "\rstep" not in piped.stderr, piped.stderr  # quiet in logs and pipes
     if shutil.which("script") is None:
         pytest.skip("util-linux `script` (a pseudo-terminal) is not installed")
     tty = subprocess.run(["script", "-qec", " ".join(cmd), "/dev/null"], capture_output=True, text=True, timeout=60)

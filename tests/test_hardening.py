@@ -69,18 +69,18 @@ def test_a_world_on_a_port_in_use_fails_in_one_line():
         assert len(r.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 30
 
 
-def test_an_explicit_record_beats_rerun_off_in_the_environment(tmp_path):
-    """RERUN=off (Rerun's documented switch) used to crash the recording with "No application id found"."""
-    import os
-
+def test_an_explicit_record_beats_rerun_off_in_the_environment(tmp_path, monkeypatch):
+    """RERUN=off (Rerun's documented switch) used to crash the recording with "No application id found".
+    The CLI in this process with RERUN=off in its environment: the recorder it starts is a process
+    of its own, which would inherit the switch."""
+    from clirun import cli
     from launch.recording import verify
 
     rrd = tmp_path / "r.rrd"
-    r = subprocess.run([sys.executable, "-m", "launch.cli", "sim", "--generate", "1", "--robots", "2", "--max-steps", "3",
-                        "--record", str(rrd), "--quiet"], capture_output=True, text=True, timeout=180,
-                       env={**os.environ, "RERUN": "off"})
+    monkeypatch.setenv("RERUN", "off")
+    r = cli("sim", "--generate", "1", "--robots", "2", "--max-steps", "3", "--record", rrd, "--quiet")
     assert r.returncode == 0, r.stderr
-    assert "RERUN=off in the environment ignored" in r.stderr
+    assert "RERUN=off in the environment ignored" in r.stderr_only
     ok, out = verify(rrd)  # a complete recording, read back
     assert ok, out
 

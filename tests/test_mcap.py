@@ -47,8 +47,11 @@ def grid_of(msg) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
+    from clirun import cli  # in this process; `run --mcap` below is the console script
+
     d = tmp_path_factory.mktemp("mcap")
-    bwexplore("sim", *SIM, "--record", "run.rrd", cwd=d)
+    r = cli("sim", *SIM, "--record", "run.rrd", cwd=d)
+    assert r.returncode == 0, r.stderr
     stats = export_mcap(d / "run.rrd", d / "run.mcap")
     schemas, msgs = read_mcap(d / "run.mcap")
     return d, stats, schemas, msgs
@@ -256,10 +259,11 @@ def test_export_is_deterministic_and_reading_in_windows_changes_nothing(exported
 def test_sim_mcap_and_export_cli(tmp_path, exported):
     from clirun import cli
 
-    r = bwexplore("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--mcap", "sim.mcap", cwd=tmp_path)
+    r = cli("sim", "--robots", "2", "--generate", "3", "--max-steps", "5", "--mcap", "sim.mcap", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
     schemas, msgs = read_mcap(tmp_path / "sim.mcap")
     assert set(schemas) == {p.format(i=i) for p in TOPIC_TYPES for i in range(2)}
-    assert "mcap: sim.mcap" in r.stdout
+    assert "mcap: sim.mcap" in r.stderr  # the runner's output
     # `export` of a `sim --record` recording (the module's, also 2 robots), in this process
     shutil.copy(exported[0] / "run.rrd", tmp_path / "sim.rrd")
     r = cli("export", "sim.rrd", "--mcap", "again.mcap", cwd=tmp_path)

@@ -30,10 +30,12 @@ def entities(table):
 
 @pytest.fixture(scope="module")
 def sim_recording(tmp_path_factory):
+    from clirun import cli  # in this process (the recorder is its own process all the same)
+
     d = tmp_path_factory.mktemp("rec")
     path, out = d / "sim.rrd", d / "s.json"
-    r = bw("sim", "--generate", "2", "--robots", "2", "--max-steps", "12", "--loss", "0.3", "--record", str(path),
-           "--summary-json", str(out))
+    r = cli("sim", "--generate", "2", "--robots", "2", "--max-steps", "12", "--loss", "0.3", "--record", str(path),
+            "--summary-json", str(out))
     assert r.returncode == 0, r.stderr
     import json
 
@@ -65,9 +67,11 @@ def test_sim_recording_verifies_and_has_one_row_per_step(sim_recording):
 
 
 def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
+    from clirun import cli  # the video, the GIF and the error from the CLI in this process
+
     path, summary = sim_recording
     out = tmp_path / "run.mp4"
-    r = bw("render", str(path), "--out", str(out))
+    r = cli("render", path, "--out", out)
     assert r.returncode == 0, r.stderr
     cap = cv2.VideoCapture(str(out))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == summary["steps"] + 1
@@ -79,8 +83,6 @@ def test_render_video_has_a_frame_per_step(sim_recording, tmp_path):
         frames.append(f)
     bright = [int((f.min(axis=2) > 200).sum()) for f in (frames[0], frames[-1])]
     assert bright[1] > 1.5 * bright[0], bright  # the unexplored part is dimmed: the explored area grows
-    from clirun import cli  # the GIF and the error from the CLI in this process
-
     gif = tmp_path / "run.gif"
     assert cli("render", path, "--out", gif).returncode == 0 and gif.stat().st_size > 1000
     bad = cli("render", tmp_path / "none.rrd")
@@ -129,6 +131,7 @@ def test_run_record_works_without_the_venv_on_path(tmp_path):
 
 RECORDING_PRODUCER = """
 import sys
+import time
 from agent.episode import Episode, EpisodeConfig
 from agent.planners.greedy import GreedyPlanner
 from launch.recording import EpisodeRecorder
@@ -139,8 +142,9 @@ ep = Episode(generate_dungeon(1), lambda i: GreedyPlanner(), EpisodeConfig(n_rob
 rec = EpisodeRecorder(RecorderConfig(path=sys.argv[1]), 3).attach(ep, {})
 try:
     ep.run()
-    while True:  # keep producing frames (of the finished episode) until a signal ends us
-        rec.log(ep, [])
+    while True:  # keep producing frames (of the finished episode) until a signal ends us, at about a
+        rec.log(ep, [])  # simulation's pace: flat out, it queued hundreds of MB that the signal's flush
+        time.sleep(0.02)  # then wrote (and verify read) for seconds
 finally:
     rec.close()
 """
@@ -257,8 +261,10 @@ def test_goal_boxes_count_as_many_as_goals(tmp_path):
     """A robot without a goal draws no box: Rerun counts a box batch by its half sizes, so they are
     in each row beside the centres (checked to fail with the half sizes logged static: rows without
     a goal then kept one half size, a box at the origin)."""
+    from clirun import cli
+
     path = tmp_path / "f.rrd"
-    r = bw("sim", "--generate", "2", "--robots", "2", "--planner", "frontier", "--max-steps", "6", "--record", str(path))
+    r = cli("sim", "--generate", "2", "--robots", "2", "--planner", "frontier", "--max-steps", "6", "--record", path)
     assert r.returncode == 0, r.stderr
     t = read_columns(path, ["/robots/**"])
     centers = t.column("/robots/0/goal:Boxes2D:centers").to_pylist()

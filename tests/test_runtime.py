@@ -322,7 +322,9 @@ def test_a_crashing_robot_fails_the_run_with_its_error(tmp_path):
     with pytest.raises(RuntimeError, match=r"robot \d crashed \(exit 1\).*not a bwexplore policy checkpoint"):
         launch(s, Z.free_port(), Faults(), timeout_s=120, workdir=tmp_path / "run")
     assert time.monotonic() - t0 < 30  # not after the world's 60 s start-up timeout
-    r = bw("run", "--robots", "2", "--generate", "1", "--checkpoint", str(bad), timeout=60)
+    from clirun import cli  # the refusal before any process starts: the CLI in this process
+
+    r = cli("run", "--robots", "2", "--generate", "1", "--checkpoint", bad)
     assert r.returncode == 2 and "not a bwexplore policy checkpoint" in r.stderr and "Traceback" not in r.stderr
 
 

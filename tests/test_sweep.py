@@ -2,8 +2,6 @@
 
 import csv
 import json
-import subprocess
-import sys
 
 from comms.link import LinkConfig
 from launch.sweep import SweepSpec, Variant, link_grid, pareto_front, run_sweep, wilson
@@ -22,7 +20,9 @@ def test_grid_statistics_and_front():
     assert Variant.parse("learned@event:100:16").label == "learned:f32@event:100:16"
 
 
-def test_sweep_resumes_and_keys_every_setting(tmp_path):
+def test_sweep_resumes_and_keys_every_setting(tmp_path, monkeypatch):
+    import launch.sweep
+
     links = link_grid(LinkConfig(), [None], [0.0, 0.5], [0.0], [None], [None])
     spec = SweepSpec(["generated:5"], [Variant("frontier"), Variant("greedy")], [2], links, max_steps=12)
     rows = run_sweep(spec, tmp_path, workers=1, progress=False)
@@ -33,6 +33,9 @@ def test_sweep_resumes_and_keys_every_setting(tmp_path):
         assert [r["planner"] for r in csv.DictReader(f)] == ["frontier", "greedy", "frontier", "greedy"]
     records = sorted((tmp_path / "episodes").glob("*.json"))
     assert len(records) == 4
+    # the plots are checked above; the runs below check which episodes run again, not the plots
+    # again (three more renderings of them cost most of this test's time)
+    monkeypatch.setattr(launch.sweep, "plot", lambda summary, out: None)
     stamp = {p: p.stat().st_mtime_ns for p in records}
     again = run_sweep(spec, tmp_path, workers=1, progress=False)  # everything reused, nothing rerun
     assert again == rows and {p: p.stat().st_mtime_ns for p in records} == stamp
@@ -49,14 +52,17 @@ def test_sweep_resumes_and_keys_every_setting(tmp_path):
 
 
 def test_cli_rejects_bad_values_before_running(tmp_path):
-    def cli(*args):
-        return subprocess.run([sys.executable, "-m", "launch.cli", "sweep", *args], capture_output=True, text=True,
-                              timeout=120)
+    """In this process (the CLI the settings build): exit 2 is the one-line user error (an exception
+    escaping the command would exit 1), and nothing ran."""
+    from clirun import cli
 
-    r = cli("--generate", "1", "--loss", "0,2", "--out", str(tmp_path / "a"))
-    assert r.returncode != 0 and "loss" in r.stderr.lower() and "Traceback" not in r.stderr
-    r = cli("--generate", "1", "--planners", "frontier:q8", "--out", str(tmp_path / "b"))
-    assert r.returncode != 0 and "message-format" in r.stderr and "Traceback" not in r.stderr
-    r = cli("--generate", "1", "--bandwidth", "fast", "--out", str(tmp_path / "c"))
-    assert r.returncode != 0 and "bandwidth" in r.stderr.lower() and "Traceback" not in r.stderr
+    def sweep(*args):
+        return cli("sweep", *args)
+
+    r = sweep("--generate", "1", "--loss", "0,2", "--out", str(tmp_path / "a"))
+    assert r.returncode == 2 and "loss" in r.stderr.lower() and "Traceback" not in r.stderr, r.stderr
+    r = sweep("--generate", "1", "--planners", "frontier:q8", "--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "message-format" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    r = sweep("--generate", "1", "--bandwidth", "fast", "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and "bandwidth" in r.stderr.lower() and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "a" / "episodes").exists()
