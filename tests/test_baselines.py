@@ -72,7 +72,7 @@ def test_frontier_message_fits_learned_budget(dungeon):
     assert per_msg <= 256
 
 
-def test_bench_cli_resumes_and_is_reproducible(tmp_path):
+def test_bench_cli_resumes_and_is_reproducible(tmp_path, monkeypatch):
     """The first bench runs as a command of its own with a pool of two workers; the resumed, the
     fresh and the changed runs are the CLI in this process with one worker (no pool forked from
     the test process), so the fresh folder's CSV equal to the first also says the pool changes no
@@ -96,6 +96,9 @@ def test_bench_cli_resumes_and_is_reproducible(tmp_path):
     assert (out / "distance.png").stat().st_size > 1000 and (out / "bytes.png").stat().st_size > 1000
     files = sorted((out / "episodes").glob("*.json"))
     stamp = {f: f.stat().st_mtime_ns for f in files}
+    import launch.bench
+
+    monkeypatch.setattr(launch.bench, "plot", lambda *a, **k: None)  # the plots are checked above, not below
     r = cli(*args, "--workers", "1", "--out", out)
     assert r.returncode == 0, r.stderr
     assert all(f.stat().st_mtime_ns == stamp[f] for f in files)  # nothing re-run

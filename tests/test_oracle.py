@@ -76,6 +76,9 @@ def test_oracle_is_no_longer_than_a_real_planner(small, result, planner):
 def test_bench_oracle_columns_and_cache(tmp_path, small, result, monkeypatch):
     import launch.bench as bench
 
+    # the tables and CSVs are read below; the plots of these six runs are not (test_baselines'
+    # bench test checks them), and drawing them cost about half of this test's time
+    monkeypatch.setattr(bench, "plot", lambda *a, **k: None)
     mp = tmp_path / "small.png"
     small.to_paper_png(mp)
     out = tmp_path / "b"
