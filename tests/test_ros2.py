@@ -203,23 +203,29 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: 
 
 def test_ros2_sim_team_explores_to_theta(tmp_path, ros_env):
     """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) reach theta;
-    every robot published goals and maps; the simulator's channel applied the link. (D against
-    `run`: the benchmark-marked test below, on the full-size map; one asynchronous episode's D is
-    load-dependent.)"""
+    every robot published goals and maps; the simulator's channel applied the link; the lockstep
+    clock never gave up on a live node. (D against `run`: the benchmark-marked test below, on the
+    full-size map: one asynchronous episode's D spreads wider than 15 % of run's.)"""
     s = _team(tmp_path, ros_env, seed=0, world=small_map(tmp_path))
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
+    assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0
     assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
 
 
 @pytest.mark.benchmark
 def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
     """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
-    same episode as `run`, tests/test_runtime.py). They differ because here robots decide
-    asynchronously, each when it arrives, scan along the way, not only at nodes, and which
-    messages the 10 % loss takes depends on the order they reach the channel: with messages on
-    new decisions only, one episode's D ranged over 0.81-1.27x run's in 19 episodes on this map
-    (4 seeds), mean 0.99x (tools/ros2_vs_run.py --send-period 100000), so one episode is held to
-    35 %, not the 15 % the mean meets."""
+    same episode as `run`, tests/test_runtime.py). The simulator's lockstep clock (the default)
+    holds while a node decides and the node decides on the map from its goal, so D no longer
+    follows the machine's load (before, the clock ran on past a 2 s wall wait: 1.25x and 1.34x
+    run's with every process on one core). They still differ because robots decide
+    asynchronously, each when it arrives, without `run`'s step-end wait for the slowest, scan along
+    the way, not only at nodes, need not avoid each other's nodes, and which team message reaches
+    whom by a decision, and which the 10 % loss takes, depends on the order of arrivals: one
+    episode's D ranged over 0.80-1.19x run's in 12 lockstep episodes on this map (seeds 0-2, every
+    process on one core, load 7-12; tools/ros2_vs_run.py --send-period 1000; 0.88-1.07x in the 3
+    with the node's map wait and the message hold too), mean 0.97x, so one episode is held to 25 %
+    here, not the 15 % the mean meets; that is why this is no default-suite test."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig
@@ -233,7 +239,7 @@ def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
                   EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
                                 link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
     assert ref["success"]
-    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.35 * ref["distance_max_m"], \
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.25 * ref["distance_max_m"], \
         (s["distance_max_m"], ref["distance_max_m"])
 
 
@@ -327,3 +333,97 @@ def test_the_goal_is_replaced_once_the_map_shows_its_utility_gone():
     ex.on_map(truth)  # SLAM has since seen the whole room
     ex.apply_map()
     assert ex.due(0.6) == "utility_gone"
+
+
+def _bare_sim(**sim):
+    """A `ros2 sim` world without ROS or Zenoh (its clock and motion only), on the 60 m dungeon."""
+    from comms.link import LinkConfig
+    from launch.ros2.settings import SimSettings
+    from launch.ros2.sim import RosSim
+    from world.maps import generate_dungeon
+    from world.world import WorldConfig
+
+    logs: list[str] = []
+    rs = RosSim(generate_dungeon(7, size_m=60), 3, WorldConfig(), LinkConfig(), 0, SimSettings(time_scale=10, **sim),
+                ["tcp/127.0.0.1:1"], None, log=logs.append)
+    return rs, logs
+
+
+def _free_goal_near(rs, i: int, metres: float) -> tuple[float, float]:
+    """A free cell straight in line of sight of robot i, about ``metres`` away (internal metres)."""
+    from world.geometry import segment_free
+
+    r0, c0 = rs.cell_of(rs.robots[i].xy)
+    k = int(metres / rs.cs)
+    for dr, dc in [(0, 1), (1, 0), (0, -1), (-1, 0)]:
+        rr, cc = r0 + dr * k, c0 + dc * k
+        if 0 <= rr < rs.free.shape[0] and 0 <= cc < rs.free.shape[1] and rs.free[rr, cc] \
+                and segment_free(rs.world.grid, r0, c0, rr, cc):
+            return (cc + 0.5) * rs.cs, (rr + 0.5) * rs.cs
+    raise AssertionError("no free cell in line of sight")
+
+
+def test_the_lockstep_clock_holds_for_a_deciding_node_and_never_hangs():
+    """Lockstep: while an arrived robot's node decides, simulated time stands still however long
+    (wall) it takes, up to --decision-wait; a tick never runs past an arrival (a slow tick on a
+    loaded machine does not move team mates on past it); a lost node or one with nothing left is
+    not waited for; a goal where the robot stands takes no time (no zero-length hang). Realtime
+    never holds. (Checked to fail with ``holding`` returning False.)"""
+    rs, logs = _bare_sim(decision_wait_s=5.0)
+    for i in (1, 2):  # team mates on long legs, robot 0 on a short one
+        rs.set_goal(i, _free_goal_near(rs, i, 8.0))
+    rs.set_goal(0, _free_goal_near(rs, 0, 2.0))
+    rs.robots[0].goals_in = rs.robots[0].messages_in = 1
+    dt = rs.tick_s(2.0, 100.0)  # a 2 s wall tick at 10x: 20 simulated s, but robot 0 arrives first
+    assert dt == pytest.approx(rs.until_next_arrival_s()) and dt < 20
+    before = [r.distance_m for r in rs.robots]
+    rs.move(dt)
+    assert not rs.robots[0].path and rs.robots[0].awaiting_since is not None  # arrived, at the tick's end
+    assert all(rs.robots[i].path for i in (1, 2))
+    moved = [r.distance_m - b for r, b in zip(rs.robots, before)]
+    assert moved[1] == pytest.approx(moved[0]) and moved[2] == pytest.approx(moved[0])
+    t0 = rs.robots[0].awaiting_since
+    assert rs.tick_s(0.5, t0 + 4.9) == 0.0  # its node still deciding: no simulated time passes
+    rs.robots[0].status = {"state": "nothing_left"}
+    assert rs.tick_s(0.5, t0 + 1.0) > 0  # nothing left: not waited for
+    rs.robots[0].status = {}
+    rs.robots[0].alive = False
+    assert rs.tick_s(0.5, t0 + 1.0) > 0  # lost (its liveliness lapsed): not waited for
+    rs.robots[0].alive = True
+    assert rs.tick_s(0.5, t0 + 5.1) > 0 and rs.hold_timeouts == 1 and "no goal" in logs[-1]  # bounded
+    rs.robots[0].awaiting_since, rs.robots[0].goals_in = None, 2  # its goal came, its message not yet
+    rs.robots[0].decided_at = t0 + 6.0
+    assert rs.tick_s(0.5, t0 + 6.1) == 0.0
+    rs.robots[0].messages_in = 2
+    assert rs.tick_s(0.5, t0 + 6.2) > 0
+    rs.set_goal(0, tuple(rs.robots[0].xy))  # a goal where it stands
+    rs.move(rs.tick_s(0.5, t0 + 6.3))
+    assert not rs.robots[0].path and rs.robots[0].awaiting_since is None
+    free, _ = _bare_sim(clock="realtime")
+    free.robots[0].awaiting_since = 0.0
+    assert free.tick_s(0.5, 0.1) == pytest.approx(5.0)  # realtime: the wall clock times --time-scale
+
+
+def test_an_arrived_node_decides_on_the_map_that_shows_the_goal():
+    """On reaching its goal the node waits (up to --map-wait) for a map stamped at or after the
+    pose that reached it, so it decides on the view from the goal, as `run`'s robots do."""
+    from launch.ros2.explore import Explorer, TeamMember
+    from launch.ros2.msgs import PlanningFrame
+    from launch.ros2.settings import ExploreSettings
+    from world.geometry import FREE, OCCUPIED, UNKNOWN
+
+    frame = PlanningFrame((0.0, 0.0), (50, 50), 0.4)
+    seen = np.full((50, 50), UNKNOWN, np.int8)
+    seen[1:-1, 1:25] = FREE
+    seen[[0, -1], :] = OCCUPIED
+    ex = Explorer(TeamMember(0, 1, planner="greedy"), ExploreSettings(map_wait_s=2.0), frame)
+    ex.on_map(seen, stamp=10.0)
+    ex.on_pose(3.0, 10.0, stamp=10.0)
+    d = ex.decide(0.0)
+    ex.on_pose(*d.goal_xy, stamp=20.0)  # at the goal; the latest map is from before
+    assert ex.due(1.0) is None and ex.due(2.9) is None
+    ex.on_map(seen, stamp=20.0)  # the map with the view from the goal
+    assert ex.due(3.0) == "arrived"
+    ex.decide(3.0)
+    ex.on_pose(*ex.goal.goal_xy, stamp=30.0)
+    assert ex.due(3.1) is None and ex.due(5.2) == "arrived"  # no such map: decided on the old one after 2 s

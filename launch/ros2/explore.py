@@ -63,6 +63,10 @@ class Explorer:
     step: int = field(default=0, init=False)
     map_fresh: bool = field(default=False, init=False)  # a map came since the last decision
     map_applied: bool = field(default=True, init=False)  # the latest map is in the belief and graph
+    why: dict[str, int] = field(default_factory=dict, init=False)  # decisions per trigger (``due``'s reasons)
+    map_stamp: float = field(default=-math.inf, init=False)  # header stamp of the latest map (s)
+    pose_stamp: float = field(default=math.inf, init=False)  # header stamp of the latest pose (s)
+    near: tuple[float, float] | None = field(default=None, init=False)  # (now, pose stamp) on first reaching the goal
 
     def __post_init__(self) -> None:
         spec = WorldConfig().lattice_spec
@@ -73,8 +77,9 @@ class Explorer:
         self.node_cells = lattice.node_cells()
 
     # ---------------------------------------------------------------- inputs
-    def on_map(self, belief: np.ndarray) -> None:
+    def on_map(self, belief: np.ndarray, stamp: float = math.inf) -> None:
         self.belief_in = belief
+        self.map_stamp = stamp
         self.map_fresh = True
         self.map_applied = False
 
@@ -86,8 +91,9 @@ class Explorer:
             self.agent.sense(Scan(self.belief_in, (0, 0), self.frame.xy_to_cell(*self.pose)), self.current_node(), self.step)
             self.map_applied = True
 
-    def on_pose(self, x: float, y: float) -> None:
+    def on_pose(self, x: float, y: float, stamp: float = math.inf) -> None:
         self.pose = (x, y)
+        self.pose_stamp = stamp
 
     def on_messages(self, msgs: list[RobotMessage]) -> None:
         self.pending.extend(m for m in msgs if m.sender != self.team.robot)
@@ -117,15 +123,25 @@ class Explorer:
             return "recheck" if (self.map_fresh or self.pending) and now - self.goal_since > 1.0 else None
         gx, gy = self.goal.goal_xy
         if math.hypot(self.pose[0] - gx, self.pose[1] - gy) <= self.settings.arrive_m:
-            return "arrived"
+            return "arrived" if self.map_shows_goal(now) else None
         if self.goal_had_utility and self.agent.graph.utility[self.goal.node] == 0:
             return "utility_gone"
         if now - self.goal_since > self.settings.goal_timeout_s:
             return "timeout"
         return None
 
+    def map_shows_goal(self, now: float) -> bool:
+        """Whether the map holds the view from the goal just reached: stamped at or after the first
+        pose there, or ``map_wait_s`` has passed (a SLAM map that comes late or not at all). Deciding
+        on the map from before the goal, as a node that decides as soon as the pose arrives often
+        did, gives other decisions than `run`'s robots, which sense at a node before deciding."""
+        if self.near is None:
+            self.near = (now, self.pose_stamp)
+        return self.map_stamp >= self.near[1] or now - self.near[0] >= self.settings.map_wait_s
+
     def decide(self, now: float) -> Decision:
         self.step += 1
+        self.near = None
         node = self.current_node()
         window = self.belief_in
         self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step)
@@ -151,7 +167,7 @@ class Explorer:
                 ("nothing_left" if g is not None and g.nothing_left else "exploring"),
                 "step": self.step, "goal": list(g.goal_xy) if g else None, "decisions": self.agent.decisions,
                 "known_free_cells": int((self.agent.belief.grid == FREE).sum()),
-                "team_heard": sorted(int(k) for k in self.agent.others)}
+                "team_heard": sorted(int(k) for k in self.agent.others), "why": dict(self.why)}
 
 
 def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettings, radio_cfg,
@@ -187,12 +203,13 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             state["explorer"] = Explorer(team, settings, state["frame"])
             log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
                 f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g})")
-        state["explorer"].on_map(M.resample(msg, state["frame"]))
+        state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
 
     pose_type = {"pose": PoseStamped, "pose_cov": PoseWithCovarianceStamped, "odom": Odometry}[topics.pose_type]
     poses: list = []
     node.create_subscription(OccupancyGrid, topics.topic(topics.map_topic), on_map, latched)
-    node.create_subscription(pose_type, topics.topic(topics.pose_topic), lambda m: poses.append(M.pose_xy(m)), 10)
+    node.create_subscription(pose_type, topics.topic(topics.pose_topic), lambda m: poses.append((*M.pose_xy(m), M.stamp_seconds(m))),
+                             10)
 
     def publish_info(ex: Explorer, now: float) -> None:
         st = ex.status()
@@ -225,8 +242,12 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             why = ex.due(now)
             changed = False
             if why is not None:
+                ex.why[why] = ex.why.get(why, 0) + 1
                 d = ex.decide(now)
                 goal_pub.publish(M.pose_stamped(*d.goal_xy, topics.frame, time.time()))
+                # the status at once: a simulator holding its clock for this robot's goal learns "nothing
+                # left" now, not at the next 1 s report
+                status_pub.publish(String(data=json.dumps(ex.status())))
                 changed = True
             if ex.ready and ex.step > 0 and (changed or now - state["last_send"] >= settings.send_period_s):
                 radio.send(ex.message())

@@ -137,6 +137,13 @@ def pose_stamped(x: float, y: float, frame_id: str, seconds: float, yaw: float =
     return msg
 
 
+def stamp_seconds(msg) -> float:
+    """A message's header stamp in seconds; an unstamped one (0) is ``inf``: of unknown time, it
+    counts as new (a SLAM node that does not stamp its maps is not waited for)."""
+    t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    return t if t > 0 else math.inf
+
+
 def pose_xy(msg) -> tuple[float, float]:
     """(x, y) of a PoseStamped, a PoseWithCovarianceStamped or an Odometry."""
     pose = msg.pose

@@ -9,6 +9,8 @@ from comms.spec import SpecError, check_fields, opt
 
 POSE_TYPES = ("pose", "pose_cov", "odom")  # geometry_msgs/PoseStamped, PoseWithCovarianceStamped (AMCL), nav_msgs/Odometry
 
+CLOCKS = ("lockstep", "realtime")  # `ros2 sim --clock`: wait for the nodes' decisions, or run on the wall clock
+
 
 def _extent(text):
     if text is None:
@@ -65,6 +67,10 @@ class ExploreSettings:
                                 "pixel is a wall).")
     arrive_m: float = opt(0.6, flag="--arrive", unit="m", lo=0, lo_open=True,
                           help="A goal counts as reached within this distance: the node decides its next one.")
+    map_wait_s: float = opt(2.0, flag="--map-wait", unit="s", lo=0, hi=60,
+                            help="On reaching a goal, wait up to this long for a map stamped at or after the pose that "
+                                 "reached it (the map with the view from the goal, as `run`'s robots sense at a node "
+                                 "before deciding), then decide on the map there is; 0: decide at once.")
     goal_timeout_s: float = opt(60.0, flag="--goal-timeout", unit="s", lo=0, lo_open=True,
                                 help="Decide again after this long on one goal (a goal Nav2 cannot reach).")
     send_period_s: float = opt(1.0, flag="--send-period", unit="s", lo=0, lo_open=True,
@@ -87,11 +93,19 @@ class SimSettings:
                             help="Simulated seconds before the episode is cut off.")
     scan_every_m: float = opt(0.8, flag="--scan-every", unit="m", lo=0, lo_open=True,
                               help="A scan each time a robot has moved this far (and on arrival).")
-    decision_wait_s: float = opt(2.0, flag="--decision-wait", unit="s", lo=0,
-                                 help="Wall seconds the simulated clock waits for a robot that has arrived to get its "
-                                      "next goal (its node deciding), so decision time on a loaded machine is not "
-                                      "simulated time; 0: the clock never waits, as on real robots.")
+    clock: str = opt("lockstep", flag="--clock", choices=CLOCKS,
+                     help="lockstep: simulated time holds while a live robot's node is deciding (it has arrived and "
+                          "has no next goal, or its goal came without the decision's team message), and no tick runs "
+                          "past the next arrival, so how long nodes take to decide on a loaded machine is no "
+                          "simulated time; realtime: the clock runs on the wall clock times --time-scale whatever "
+                          "the nodes do, as a real robot's would.")
+    decision_wait_s: float = opt(30.0, flag="--decision-wait", unit="s", lo=0, lo_open=True, hi=3600,
+                                 help="With --clock lockstep: wall seconds the clock holds at most for one robot's "
+                                      "next goal while its node is alive (a node that is killed is let go when its "
+                                      "liveliness lapses, --lease); past it the clock runs on and the summary "
+                                      "counts the hold as timed out.")
     publish_period_s: float = opt(0.5, flag="--publish-period", unit="s", lo=0.05,
                                   help="Wall seconds between map publications (maps go out only when they changed).")
+
     def __post_init__(self) -> None:
         check_fields(self)

@@ -50,6 +50,9 @@ class SimRobot:
     joined: bool = False
     dirty: bool = True  # its map changed since it was last published
     awaiting_since: float | None = None  # wall time it arrived and has had no new goal since
+    goals_in: int = 0  # goal_pose messages its node sent
+    messages_in: int = 0  # team messages its node sent (one per decision, and on --send-period)
+    decided_at: float = 0.0  # wall time of its node's latest goal
     status: dict = field(default_factory=dict)
 
 
@@ -98,8 +101,11 @@ class RosSim:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.t_sim = 0.0
         self.nothing_left_since: float | None = None
+        self.hold_timeouts = 0  # lockstep holds let go after decision_wait_s with the node still alive
+        self.hold_timed_out: dict[int, float] = {}  # robot -> the arrival whose hold timed out (logged once)
         self.settings_doc = {"map": gmap.name, "robots": n, "seed": seed, "threshold": world_cfg.threshold,
-                             **link.describe(), "speed_mps": sim.speed_mps, "time_scale": sim.time_scale}
+                             **link.describe(), "speed_mps": sim.speed_mps, "time_scale": sim.time_scale,
+                             "clock": sim.clock}
 
     # ---------------------------------------------------------------- world
     def cell_of(self, xy) -> tuple[int, int]:
@@ -152,7 +158,8 @@ class RosSim:
                 continue
             budget = self.sim.speed_mps * dt
             moved_from = r.distance_m
-            while budget > 1e-9 and r.path:
+            # a leg of no length is done at once, even in a tick of no time (a lockstep tick ends at arrivals)
+            while r.path and (budget > 1e-9 or float(np.hypot(*(r.path[0] - r.xy))) <= 1e-9):
                 d = r.path[0] - r.xy
                 L = float(np.hypot(*d))
                 # never past the next scan point: scans fall every scan_every_m along the path, however
@@ -172,13 +179,52 @@ class RosSim:
                 if r.distance_m > moved_from:  # a goal where it stood is no wait
                     r.awaiting_since = time.perf_counter()
 
-    def deciding(self, wall_now: float) -> bool:
-        """The simulated clock waits while a robot that has arrived awaits its next goal (up to
-        ``decision_wait_s`` of wall time): the time a node takes to decide, on however loaded a
-        machine, is not simulated time in which its team mates move on (a real robot's clock would
-        not stop; ``--decision-wait 0`` runs it so)."""
-        return any(r.alive and r.awaiting_since is not None and r.status.get("state") != "nothing_left"
-                   and wall_now - r.awaiting_since < self.sim.decision_wait_s for r in self.robots)
+    def awaiting(self) -> list[int]:
+        """Live robots whose node's decision the lockstep clock waits for: one that has arrived and
+        has no next goal yet, or one whose node's latest goal came without the team message that
+        goes with it (a decision's message is sent at its decision's time, as in `run`'s steps, not
+        whenever the link carries it). A node with nothing left sends no goal."""
+        return [i for i, r in enumerate(self.robots) if r.alive and r.status.get("state") != "nothing_left"
+                and (r.awaiting_since is not None or r.messages_in < r.goals_in)]
+
+    def holding(self, wall_now: float) -> bool:
+        """``--clock lockstep``: simulated time holds while a robot awaits its node's decision, so
+        the wall time the node takes to decide (however loaded the machine) is no simulated time in
+        which its team mates move on, as in `run`'s steps. A node that is killed is let go when its
+        liveliness lapses (``_drain_liveliness``); a live one that stays silent past
+        ``decision_wait_s`` of wall time is let go too, and counted, so the clock never hangs.
+        ``--clock realtime`` never holds: a real robot's clock does not stop."""
+        if self.sim.clock != "lockstep":
+            return False
+        hold = False
+        for i in self.awaiting():
+            r = self.robots[i]
+            since = r.awaiting_since if r.awaiting_since is not None else r.decided_at
+            if wall_now - since < self.sim.decision_wait_s:
+                hold = True
+            elif self.hold_timed_out.get(i) != since:
+                self.hold_timed_out[i] = since
+                self.hold_timeouts += 1
+                self.log(f"ros2 sim: robot {i}'s node sent no goal or message within {self.sim.decision_wait_s:g} "
+                         f"wall s (t = {self.t_sim:.1f} s); the clock runs on")
+        return hold
+
+    def until_next_arrival_s(self) -> float:
+        """Simulated seconds until the first moving robot reaches the end of its path (inf if none)."""
+        left = [sum(float(np.hypot(*(b - a))) for a, b in zip([r.xy, *r.path[:-1]], r.path))
+                for r in self.robots if r.alive and r.path]
+        return min(left) / self.sim.speed_mps if left else float("inf")
+
+    def tick_s(self, wall_dt: float, wall_now: float) -> float:
+        """Simulated seconds this tick advances. Lockstep: none while holding, and never past the
+        next arrival, so a robot arrives (and the clock holds for it) at its own time, not at the
+        end of however long a tick a loaded machine gave; team mates do not move on meanwhile."""
+        if self.holding(wall_now):
+            return 0.0
+        dt = wall_dt * self.sim.time_scale
+        if self.sim.clock == "lockstep":
+            dt = min(dt, self.until_next_arrival_s())
+        return dt
 
     def done_reason(self, wall_now: float) -> str | None:
         if self.world.success:
@@ -224,9 +270,12 @@ class RosSim:
         status_pub = node.create_publisher(String, "/world/status", latched)
 
         def on_goal(i: int, msg) -> None:
-            if self.robots[i].alive:
+            r = self.robots[i]
+            if r.alive:
                 self.set_goal(i, frame.to_internal(*M.pose_xy(msg)))
-                self.robots[i].awaiting_since = None
+                r.awaiting_since = None
+                r.goals_in += 1
+                r.decided_at = time.perf_counter()
 
         def on_status(i: int, msg) -> None:
             try:
@@ -287,19 +336,21 @@ class RosSim:
                 while reason is None:
                     rclpy.spin_once(node, timeout_sec=0.02)
                     now = time.perf_counter()
-                    dt = 0.0 if self.deciding(now) else (now - last) * self.sim.time_scale
+                    self._take_messages()  # sent at the time they came (the hold's, if it holds)
+                    dt = self.tick_s(now - last, now)
                     last = now
                     self.t_sim += dt
-                    self._relay(s)
+                    self._deliver(s)
                     waiting = [r.awaiting_since for r in self.robots]
                     self.move(dt)
                     self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
-                    for i, r in enumerate(self.robots):  # a robot that just arrived: its map before its pose,
-                        if r.dirty and r.awaiting_since is not None and waiting[i] is None:  # so it decides on it
-                            map_pubs[i].publish(M.occupancy_grid(r.belief.grid, frame, "map", time.time()))
-                            r.dirty = False
+                    stamp = time.time()
+                    for i, r in enumerate(self.robots):  # a robot that just arrived: its map (changed or not)
+                        if r.awaiting_since is not None and waiting[i] is None:  # before its pose, stamped as
+                            map_pubs[i].publish(M.occupancy_grid(r.belief.grid, frame, "map", stamp))  # the pose,
+                            r.dirty = False  # so its node decides on the view from the goal (its --map-wait)
                     for i in range(self.n):
-                        publish_pose(i, time.time())
+                        publish_pose(i, stamp)
                     if now - last_pub >= self.sim.publish_period_s:
                         publish_maps(time.time())
                         last_pub = now
@@ -372,13 +423,20 @@ class RosSim:
             elif keep is not None:
                 keep.append(ev)
 
-    def _relay(self, s) -> None:
+    def _take_messages(self) -> None:
+        """The nodes' messages that came since the last tick go into the channel at the current
+        simulated time, in robot order (the order they came in over Zenoh is the wall clock's, and
+        which ones the link's loss draws take depends on it)."""
         msgs: list = []
         self._drain_liveliness(msgs)
-        for _, key, data in msgs:
+        for _, key, data in sorted(msgs, key=lambda m: (self._robot_of(m[1]) or 0)):  # stable: each robot's in order
             i = self._robot_of(key)
             if i is not None and self.robots[i].alive:
+                self.robots[i].messages_in += 1
                 self.channel.send(i, data, self.t_sim)
+
+    def _deliver(self, s) -> None:
+        """What the link has delivered by now goes to the robots' inboxes."""
         for r, deliveries in self.channel.advance(self.t_sim).items():
             s.put(Z.key_inbox(r), encode_inbox(0, [d.data for d in deliveries]))
         self.channel.drain_events()
@@ -391,6 +449,7 @@ class RosSim:
                 "explored_rate": round(w.explored_rate, 4), "explorable_area_m2": round(w.explorable_count * self.cs ** 2, 1),
                 "sim_time_s": round(self.t_sim, 2), "wall_time_s": round(wall_s, 2),
                 "distance_per_robot_m": d, "distance_max_m": max(d), "goals_per_robot": [r.goals for r in self.robots],
-                "lost_robots": [i for i, r in enumerate(self.robots) if not r.alive],
+                "lost_robots": [i for i, r in enumerate(self.robots) if not r.alive], "clock_hold_timeouts": self.hold_timeouts,
+                "decisions_by_trigger": [r.status.get("why", {}) for r in self.robots],
                 "messages": c.summary(), "upload_bytes": [k.upload_bytes for k in c.counters],
                 "download_bytes": [k.download_bytes for k in c.counters]}
