@@ -24,10 +24,10 @@ WORKERS=$(( CORES > 3 ? CORES - 2 : 1 ))
 INIT=()
 [ -f agent/checkpoints/learned.pt ] && INIT=(--init agent/checkpoints/learned.pt)
 if [ "$TINY" = 1 ]; then
-  # the same code path, small enough for a CPU: 1 iteration, 2 episodes, a 1-layer network, no Ray
+  # the same code path, small enough for a CPU: 1 iteration, 2 episodes, 1 evaluation map, a 1-layer network, no Ray
   # (and the experimental options, so their path is checked too)
   exec bwexplore train --out "$OUT" --device "$DEV" --workers 0 --robots 2 --robots-max 3 --iterations 1 \
-    --episodes 2 --epochs 1 --batch-teams 4 --batches-per-iter 4 --layers 1 --intent-weight 0.5 --coverage-weight 0.5 --ema 0.9 --message-positions "${MAPS[@]}"
+    --episodes 2 --eval-maps 1 --epochs 1 --batch-teams 4 --batches-per-iter 4 --layers 1 --intent-weight 0.5 --coverage-weight 0.5 --ema 0.9 --message-positions "${MAPS[@]}"
 fi
 echo "device $DEV, $WORKERS rollout workers on $CORES cores, output $OUT" >&2
 # 10-minute budget on 16 cores + one GPU: 3 DAgger iterations of 240 mixed-size episodes each

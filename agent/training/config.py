@@ -88,7 +88,9 @@ class ImitationConfig:
     message_format: str = opt("f32", flag="--message-format", choices=("f32", "f16", "q8", "q4"),
                               help="Quantisation-aware training: receivers hear the team's vectors as f16, q8 or q4 decodes "
                                    "them (straight-through gradients), as deployed with the same --message-format.")
-    eval_maps: int = 6
+    eval_maps: int = opt(6, flag="--eval-maps", lo=1,
+                         help="Held-out generated dungeons (seeds 8000+) each iteration's greedy evaluation runs, at each "
+                              "end of the team-size range.")
     max_steps: int = 128
     workers: int = opt(2, flag="--workers", lo=0, help="Ray rollout actors (0 = rollouts in this process, no Ray).")
     ray_address: str | None = opt(None, flag="--address",
