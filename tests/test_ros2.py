@@ -363,6 +363,13 @@ def _free_goal_near(rs, i: int, metres: float) -> tuple[float, float]:
     raise AssertionError("no free cell in line of sight")
 
 
+def rs_message(sender: int, step: int) -> bytes:
+    """A robot's team message of decision ``step`` (a beacon: its header alone)."""
+    from comms.schema import KIND_BEACON, RobotMessage
+
+    return RobotMessage(sender, step, 0.0, 0.0, 0, KIND_BEACON).encode()
+
+
 def test_the_lockstep_clock_holds_for_a_deciding_node_and_never_hangs():
     """Lockstep: while an arrived robot's node decides, simulated time stands still however long
     (wall) it takes, up to --decision-wait; a tick never runs past an arrival (a slow tick on a
@@ -373,7 +380,7 @@ def test_the_lockstep_clock_holds_for_a_deciding_node_and_never_hangs():
     for i in (1, 2):  # team mates on long legs, robot 0 on a short one
         rs.set_goal(i, _free_goal_near(rs, i, 8.0))
     rs.set_goal(0, _free_goal_near(rs, 0, 2.0))
-    rs.robots[0].goals_in = rs.robots[0].messages_in = 1
+    rs.robots[0].goals_in = rs.robots[0].message_step = 1
     dt = rs.tick_s(2.0, 100.0)  # a 2 s wall tick at 10x: 20 simulated s, but robot 0 arrives first
     assert dt == pytest.approx(rs.until_next_arrival_s()) and dt < 20
     before = [r.distance_m for r in rs.robots]
@@ -394,8 +401,12 @@ def test_the_lockstep_clock_holds_for_a_deciding_node_and_never_hangs():
     rs.robots[0].awaiting_since, rs.robots[0].goals_in = None, 2  # its goal came, its message not yet
     rs.robots[0].decided_at = t0 + 6.0
     assert rs.tick_s(0.5, t0 + 6.1) == 0.0
-    rs.robots[0].messages_in = 2
-    assert rs.tick_s(0.5, t0 + 6.2) > 0
+    rs._drain_liveliness = lambda keep=None: keep.append((None, Z.key_outbox(0), rs_message(0, 1)))  # a re-send of
+    rs._take_messages()  # decision 1's message (--send-period): not the one decision 2 waits for
+    assert rs.robots[0].message_step == 1 and rs.tick_s(0.5, t0 + 6.15) == 0.0
+    rs._drain_liveliness = lambda keep=None: keep.append((None, Z.key_outbox(0), rs_message(0, 2)))
+    rs._take_messages()  # decision 2's message: the clock goes on
+    assert rs.robots[0].message_step == 2 and rs.tick_s(0.5, t0 + 6.2) > 0
     rs.set_goal(0, tuple(rs.robots[0].xy))  # a goal where it stands
     rs.move(rs.tick_s(0.5, t0 + 6.3))
     assert not rs.robots[0].path and rs.robots[0].awaiting_since is None

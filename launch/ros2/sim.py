@@ -26,7 +26,7 @@ import zenoh
 from agent.belief import Belief
 from comms import zenoh_io as Z
 from comms.link import Channel, LinkConfig
-from comms.schema import encode_inbox
+from comms.schema import MessageError, decode_message, encode_inbox
 from comms.security import secure_router
 from launch.ros2.settings import SimSettings
 from world.core import seeds_for
@@ -51,7 +51,7 @@ class SimRobot:
     dirty: bool = True  # its map changed since it was last published
     awaiting_since: float | None = None  # wall time it arrived and has had no new goal since
     goals_in: int = 0  # goal_pose messages its node sent
-    messages_in: int = 0  # team messages its node sent (one per decision, and on --send-period)
+    message_step: int = 0  # the latest decision step among its node's team messages (a --send-period re-send repeats it)
     decided_at: float = 0.0  # wall time of its node's latest goal
     status: dict = field(default_factory=dict)
 
@@ -183,9 +183,11 @@ class RosSim:
         """Live robots whose node's decision the lockstep clock waits for: one that has arrived and
         has no next goal yet, or one whose node's latest goal came without the team message that
         goes with it (a decision's message is sent at its decision's time, as in `run`'s steps, not
-        whenever the link carries it). A node with nothing left sends no goal."""
+        whenever the link carries it; matched by the message's decision step, so a --send-period
+        re-send of the last one does not stand in for the next). A node with nothing left sends no
+        goal."""
         return [i for i, r in enumerate(self.robots) if r.alive and r.status.get("state") != "nothing_left"
-                and (r.awaiting_since is not None or r.messages_in < r.goals_in)]
+                and (r.awaiting_since is not None or r.message_step < r.goals_in)]
 
     def holding(self, wall_now: float) -> bool:
         """``--clock lockstep``: simulated time holds while a robot awaits its node's decision, so
@@ -412,6 +414,7 @@ class RosSim:
                     self.robots[i].joined = True
                     if not self.robots[i].alive:
                         self.log(f"ros2 sim: robot {i} is back")
+                        self.robots[i].goals_in = self.robots[i].message_step = 0  # a new node counts from 1
                     self.robots[i].alive = True
                     self.channel.set_alive(i, True)
                 elif self.robots[i].joined:
@@ -432,7 +435,11 @@ class RosSim:
         for _, key, data in sorted(msgs, key=lambda m: (self._robot_of(m[1]) or 0)):  # stable: each robot's in order
             i = self._robot_of(key)
             if i is not None and self.robots[i].alive:
-                self.robots[i].messages_in += 1
+                try:  # the decision it goes with (its node's k-th decision sends step k, re-sends repeat it)
+                    step = decode_message(data).step
+                except MessageError:
+                    step = 0  # malformed: the link carries it and the receivers drop it; it answers no hold
+                self.robots[i].message_step = max(self.robots[i].message_step, step)
                 self.channel.send(i, data, self.t_sim)
 
     def _deliver(self, s) -> None:
