@@ -12,14 +12,16 @@ from the start:
    (a door seen at a grazing angle from far away shows a streak of floor, not the line to a node
    behind it; and the rays from the two ends of a segment past a door jamb cross different cells,
    so a robot that came in through a door seen from the corridor side may not see it from inside:
-   on generated office 42 one robot stayed in such a room for 125 of 128 steps). First nodes start on their lattice points,
-   so on the paper's maps (5 m blocks) the search joins the paper's graph and adds nothing.
+   on generated office 42 one robot stayed in such a room for 125 of 128 steps). First nodes start
+   on their lattice points, so on the paper's maps (5 m blocks) the search joins the paper's graph
+   and adds nothing.
 2. **Place where it stalls.** When no more nodes join, every square near the joined graph that
    still has free cells no joined node in or around it (the 3 x 3 squares) sees gets a node: its
    first slot if that one has not joined, else its second (a corridor beside a room in one square).
    The node stands on the square's free cell that sees the most of those unseen cells, then the
    one clearest of walls (capped at ``cap_m``), then the one nearest the lattice point, among the
-   cells that see a joined node of the stencil and are seen by it, with the way, as in 1. The search then goes on from the new node.
+   cells that see a joined node of the stencil and are seen by it, with the way, as in 1. The
+   search then goes on from the new node.
 
 Nodes that joined never move. The placement is a property of the map, computed once by the world
 from the true map (like the lattice's size) and handed to every robot with its first scan. A robot
@@ -77,12 +79,13 @@ def _served(grid, r, c, v, cells, neighbours, joined, nsq) -> bool:
 
 
 @nb.njit(cache=True, nogil=True)
-def _sees(occupied, ar, ac, br, bc, offsets, lengths, stamp, tag, buf, seen) -> bool:
+def _sees(occupied, ar, ac, br, bc, offsets, lengths, stamp, buf, seen) -> bool:
     """Does a robot standing on cell (ar, ac) see cell (br, bc) and every cell of the segment to it
     with the world's sensor? Not symmetric: the rays from each end cross different cells beside a
-    door jamb. ``seen`` is an all-ones int8 grid, left as it was found (``stamp`` too)."""
+    door jamb. ``seen`` is an all-ones int8 grid and ``stamp`` all -1 (any other tag marks a cell
+    cast), both left as found."""
     flat = seen.reshape(-1)
-    n = visible_cells_from(occupied, ar, ac, offsets, lengths, stamp, tag, buf)
+    n = visible_cells_from(occupied, ar, ac, offsets, lengths, stamp, 0, buf)
     for t in range(n):
         flat[buf[t]] = 0
     ok = seen[br, bc] == 0 and segment_free(seen, ar, ac, br, bc)
@@ -141,35 +144,35 @@ def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbou
     ok = np.zeros((r1 - r0, c1 - c0), np.bool_)
     _observable(grid != 0, r0, r1, c0, c1, v, cells, neighbours, joined, offsets, lengths, stamp, buf, seen, ok)
     occ = grid != 0
-    nsq = n_rows * n_cols
+    # each observable cell's score, once: unserved cells it sees, then clearance, then nearness
+    n_seen = np.zeros((r1 - r0, c1 - c0), np.int64)
+    cl = np.zeros((r1 - r0, c1 - c0))
+    d2 = np.zeros((r1 - r0, c1 - c0), np.int64)
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            if free[r, c] and ok[r - r0, c - c0]:
+                for t in range(nu):
+                    if segment_free(grid, r, c, ur[t], uc[t]):
+                        n_seen[r - r0, c - c0] += 1
+                cl[r - r0, c - c0] = min(clear[r, c], cap)
+                d2[r - r0, c - c0] = (r - lr) * (r - lr) + (c - lc) * (c - lc)
     while True:  # the best cell that also sees a joined node back (a robot finds the edge from either end)
         best_n, best_c, best_d2, br, bc = 0, -1.0, 1 << 30, -1, -1
         for r in range(r0, r1):
             for c in range(c0, c1):
                 if not free[r, c] or not ok[r - r0, c - c0]:
                     continue
-                n_seen = 0
-                for t in range(nu):
-                    if segment_free(grid, r, c, ur[t], uc[t]):
-                        n_seen += 1
-                cl = min(clear[r, c], cap)
-                d2 = (r - lr) * (r - lr) + (c - lc) * (c - lc)
-                if n_seen > best_n or (n_seen == best_n and n_seen > 0 and _better(cl, d2, best_c, best_d2)):
-                    best_n, best_c, best_d2, br, bc = n_seen, cl, d2, r, c
+                n, clr, dd = n_seen[r - r0, c - c0], cl[r - r0, c - c0], d2[r - r0, c - c0]
+                if n > best_n or (n == best_n and n > 0 and _better(clr, dd, best_c, best_d2)):
+                    best_n, best_c, best_d2, br, bc = n, clr, dd, r, c
         if br < 0:
             return -1, -1
-        for k in range(-1, neighbours.shape[1]):
-            for slot in range(2):
-                j = (v if k < 0 else neighbours[v, k])
-                if j < 0:
-                    continue
-                j = j % nsq + slot * nsq
-                if j >= joined.shape[0] or not joined[j]:
-                    continue
-                tag = -2 - j  # never a node id: the stamps of _observable's casts stay apart
-                if _sees(occ, cells[j, 0], cells[j, 1], br, bc, offsets, lengths, stamp, tag, buf, seen) and \
-                        _sees(occ, br, bc, cells[j, 0], cells[j, 1], offsets, lengths, stamp, tag, buf, seen):
-                    return br, bc
+        for k in range(-1, neighbours.shape[1]):  # v itself, then its stencil (both slots, as the table lists them)
+            j = v if k < 0 else neighbours[v, k]
+            if j >= 0 and joined[j] and \
+                    _sees(occ, cells[j, 0], cells[j, 1], br, bc, offsets, lengths, stamp, buf, seen) and \
+                    _sees(occ, br, bc, cells[j, 0], cells[j, 1], offsets, lengths, stamp, buf, seen):
+                return br, bc
         ok[br - r0, bc - c0] = False
 
 
@@ -220,7 +223,7 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
                 stamp[buf[t]] = -1
             for t in range(ahead):  # ... that see u back: a robot finds the edge from either end
                 v = candidates[t]
-                if _sees(occ, cells[v, 0], cells[v, 1], cells[u, 0], cells[u, 1], offsets, lengths, stamp, v, buf, seen):
+                if _sees(occ, cells[v, 0], cells[v, 1], cells[u, 0], cells[u, 1], offsets, lengths, stamp, buf, seen):
                     joined[v] = True
                     queue[tail] = v
                     tail += 1
