@@ -139,7 +139,10 @@ class Explorer:
             self.near = (now, self.pose_stamp)
         return self.map_stamp >= self.near[1] or now - self.near[0] >= self.settings.map_wait_s
 
-    def decide(self, now: float) -> Decision:
+    def decide(self, now: float, why: str | None = None) -> Decision:
+        """The next goal; ``why`` (``due``'s reason) is counted in the status."""
+        if why is not None:
+            self.why[why] = self.why.get(why, 0) + 1
         self.step += 1
         self.near = None
         node = self.current_node()
@@ -242,8 +245,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             why = ex.due(now)
             changed = False
             if why is not None:
-                ex.why[why] = ex.why.get(why, 0) + 1
-                d = ex.decide(now)
+                d = ex.decide(now, why)
                 goal_pub.publish(M.pose_stamped(*d.goal_xy, topics.frame, time.time()))
                 # the status at once: a simulator holding its clock for this robot's goal learns "nothing
                 # left" now, not at the next 1 s report

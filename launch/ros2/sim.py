@@ -435,12 +435,13 @@ class RosSim:
         for _, key, data in sorted(msgs, key=lambda m: (self._robot_of(m[1]) or 0)):  # stable: each robot's in order
             i = self._robot_of(key)
             if i is not None and self.robots[i].alive:
-                try:  # the decision it goes with (its node's k-th decision sends step k, re-sends repeat it)
-                    step = decode_message(data).step
-                except MessageError:
-                    step = 0  # malformed: the link carries it and the receivers drop it; it answers no hold
-                self.robots[i].message_step = max(self.robots[i].message_step, step)
-                self.channel.send(i, data, self.t_sim)
+                try:  # decoded once, here and for the channel: the decision it goes with (its node's k-th
+                    msg = decode_message(data)  # decision sends step k, re-sends repeat it), even if the
+                except MessageError:  # link then drops it for its size
+                    msg = None  # malformed: the channel counts it dropped; it answers no hold
+                if msg is not None:
+                    self.robots[i].message_step = max(self.robots[i].message_step, msg.step)
+                self.channel.send(i, data, self.t_sim, msg)
 
     def _deliver(self, s) -> None:
         """What the link has delivered by now goes to the robots' inboxes."""
