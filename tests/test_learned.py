@@ -233,7 +233,7 @@ def test_sac_updates_reduce_critic_loss(small_maps):
     torch.manual_seed(0)
     learner = SACLearner(cfg)
     before = learner.critic_loss(trans)
-    for _ in range(30):
+    for _ in range(15):  # seeded: 0.25x the loss after 15 updates (0.10x after 30), against 0.5x asked
         learner.update(trans)
     assert learner.critic_loss(trans) < 0.5 * before
 
