@@ -119,24 +119,35 @@ def test_parallel_env_api():
 
 
 def test_sim_progress_line_on_a_terminal_only():
+    """On a pseudo-terminal (util-linux `script`) sim and run draw the progress line, sim --quiet
+    does not; piped (the runner's streams, in this process) nothing is drawn. The three terminal
+    commands run side by side, and the piped one here meanwhile: none waits for another."""
     import shutil
 
     from clirun import cli  # not a terminal: the runner's streams, in this process
 
     cmd = [sys.executable, "-m", "launch.cli", "sim", "--generate", "2", "--robots", "2", "--max-steps", "4"]
-    piped = cli(*cmd[3:])
-    assert piped.returncode == 0 and "\rstep" not in piped.stderr, piped.stderr  # quiet in logs and pipes
-    if shutil.which("script") is None:
-        pytest.skip("util-linux `script` (a pseudo-terminal) is not installed")
-    tty = subprocess.run(["script", "-qec", " ".join(cmd), "/dev/null"], capture_output=True, text=True, timeout=60)
-    assert tty.returncode == 0 and "step    4/4" in tty.stdout and "explored" in tty.stdout
-    quiet = subprocess.run(["script", "-qec", " ".join(cmd + ["--quiet"]), "/dev/null"], capture_output=True, text=True,
-                           timeout=60)
-    assert quiet.returncode == 0 and "step    4/4" not in quiet.stdout
     run = [sys.executable, "-m", "launch.cli", "run", "--generate", "2", "--robots", "2", "--max-steps", "4", "--planner",
            "greedy"]
-    tty = subprocess.run(["script", "-qec", " ".join(run), "/dev/null"], capture_output=True, text=True, timeout=120)
-    assert tty.returncode == 0 and "step    4/4" in tty.stdout and "missed deadlines 0" in tty.stdout  # from the world
+    ttys = {}
+    if shutil.which("script") is not None:
+        ttys = {name: subprocess.Popen(["script", "-qec", " ".join(c), "/dev/null"], stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                for name, c in (("sim", cmd), ("quiet", cmd + ["--quiet"]), ("run", run))}
+    try:
+        piped = cli(*cmd[3:])
+        assert piped.returncode == 0 and "\rstep" not in piped.stderr, piped.stderr  # quiet in logs and pipes
+        if not ttys:
+            pytest.skip("util-linux `script` (a pseudo-terminal) is not installed")
+        out = {name: p.communicate(timeout=120)[0] for name, p in ttys.items()}
+    finally:
+        for p in ttys.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert ttys["sim"].returncode == 0 and "step    4/4" in out["sim"] and "explored" in out["sim"]
+    assert ttys["quiet"].returncode == 0 and "step    4/4" not in out["quiet"]
+    assert ttys["run"].returncode == 0 and "step    4/4" in out["run"] and "missed deadlines 0" in out["run"]  # from the world
 
 
 @pytest.mark.parametrize("planner,presumes", [("greedy", True), ("mtsp", False)])
