@@ -170,7 +170,7 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: 
     t.listen(String, "/world/status", latched())
     t.start()
     sim = bw("ros2", "sim", "--robots", "3", *world, "--seed", str(seed), "--users", str(users),
-             "--listen", f"tcp/127.0.0.1:{port}", "--bandwidth", "9.6kbps", "--loss", "0.1", "--time-scale", "10",
+             "--listen", f"tcp/127.0.0.1:{port}", "--bandwidth", "9.6kbps", "--loss", "0.1", "--time-scale", "50",
              "--summary-json", str(out), env=env)
     # messages on new decisions only (as run sends one a step): no wall-clock re-sends to reorder the loss draws
     nodes = [bw("ros2", "explore", "--robot", str(i), "--robots", "3", "--seed", str(seed), "--connect",
@@ -204,28 +204,26 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: 
 def test_ros2_sim_team_explores_to_theta(tmp_path, ros_env):
     """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) reach theta;
     every robot published goals and maps; the simulator's channel applied the link; the lockstep
-    clock never gave up on a live node. (D against `run`: the benchmark-marked test below, on the
-    full-size map: one asynchronous episode's D spreads wider than 15 % of run's.)"""
+    clock ran in syncs and never gave up on a live node. (D against `run`, and the same episode
+    for the same seed: the benchmark-marked test below, on the full-size map.)"""
     s = _team(tmp_path, ros_env, seed=0, world=small_map(tmp_path))
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
-    assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0
+    assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0 and s["syncs"] > 10
     assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
 
 
 @pytest.mark.benchmark
 def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
     """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
-    same episode as `run`, tests/test_runtime.py). The simulator's lockstep clock (the default)
-    holds while a node decides and the node decides on the map from its goal, so D no longer
-    follows the machine's load (before, the clock ran on past a 2 s wall wait: 1.25x and 1.34x
-    run's with every process on one core). They still differ because robots decide
-    asynchronously, each when it arrives, without `run`'s step-end wait for the slowest, scan along
-    the way, not only at nodes, need not avoid each other's nodes, and which team message reaches
-    whom by a decision, and which the 10 % loss takes, depends on the order of arrivals: one
-    episode's D ranged over 0.80-1.19x run's in 12 lockstep episodes on this map (seeds 0-2, every
-    process on one core, load 7-12; tools/ros2_vs_run.py --send-period 1000; 0.88-1.07x in the 3
-    with the node's map wait and the message hold too), mean 0.97x, so one episode is held to 25 %
-    here, not the 15 % the mean meets; that is why this is no default-suite test."""
+    same episode as `run`, tests/test_runtime.py), and the lockstep simulator gives the same
+    episode twice for one seed (its syncs: every node acts on the same inputs at the same simulated
+    times, however loaded the machine). They differ because robots decide asynchronously, each when
+    it arrives, without `run`'s step-end wait for the slowest, scan along the way, not only at
+    nodes, replace a goal whose utility is gone before reaching it, and which team message reaches
+    whom by a decision depends on the order of arrivals. Over seeds 0-5 on this map
+    (tools/ros2_vs_run.py --send-period 1000) the ratio was 0.94, 0.84, 1.21, 0.70, 0.57, 0.97
+    (run's D spreads over 176-320 m, the simulator's over 182-220 m): seed 0's episode is within
+    15 %, which is no property of every seed; this holds that episode, and the determinism."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig
@@ -235,11 +233,16 @@ def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
     s = _team(tmp_path, ros_env, seed=0)
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
     assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
+    (tmp_path / "again").mkdir()
+    again = _team(tmp_path / "again", ros_env, seed=0)
+    same = ("distance_per_robot_m", "goals_per_robot", "decisions_by_trigger", "upload_bytes", "download_bytes",
+            "messages", "sim_time_s", "syncs")
+    assert {k: again[k] for k in same} == {k: s[k] for k in same}
     ref = Episode(generate_dungeon(7), lambda i: make_planner("learned"),
                   EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
                                 link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
     assert ref["success"]
-    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.25 * ref["distance_max_m"], \
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.15 * ref["distance_max_m"], \
         (s["distance_max_m"], ref["distance_max_m"])
 
 
@@ -363,56 +366,46 @@ def _free_goal_near(rs, i: int, metres: float) -> tuple[float, float]:
     raise AssertionError("no free cell in line of sight")
 
 
-def rs_message(sender: int, step: int) -> bytes:
-    """A robot's team message of decision ``step`` (a beacon: its header alone)."""
-    from comms.schema import KIND_BEACON, RobotMessage
+def test_a_lockstep_sync_ends_when_every_live_node_has_acted_and_never_hangs():
+    """Lockstep: a sync is a publish period or less (an arrival is a sync of its own); it ends only
+    when every live node's status names it and the goals and team messages that status counts
+    have come (they travel apart from it); a lost node is not waited for, a silent live one only
+    up to --decision-wait (counted); a node reads its part of the announcement. (Checked to fail with ``unanswered`` ignoring the goal and message counts.)"""
+    import msgpack
 
-    return RobotMessage(sender, step, 0.0, 0.0, 0, KIND_BEACON).encode()
+    from launch.ros2.radio import Radio, RadioConfig
 
-
-def test_the_lockstep_clock_holds_for_a_deciding_node_and_never_hangs():
-    """Lockstep: while an arrived robot's node decides, simulated time stands still however long
-    (wall) it takes, up to --decision-wait; a tick never runs past an arrival (a slow tick on a
-    loaded machine does not move team mates on past it); a lost node or one with nothing left is
-    not waited for; a goal where the robot stands takes no time (no zero-length hang). Realtime
-    never holds. (Checked to fail with ``holding`` returning False.)"""
-    rs, logs = _bare_sim(decision_wait_s=5.0)
-    for i in (1, 2):  # team mates on long legs, robot 0 on a short one
-        rs.set_goal(i, _free_goal_near(rs, i, 8.0))
-    rs.set_goal(0, _free_goal_near(rs, 0, 2.0))
-    rs.robots[0].goals_in = rs.robots[0].message_step = 1
-    dt = rs.tick_s(2.0, 100.0)  # a 2 s wall tick at 10x: 20 simulated s, but robot 0 arrives first
-    assert dt == pytest.approx(rs.until_next_arrival_s()) and dt < 20
-    before = [r.distance_m for r in rs.robots]
-    rs.move(dt)
-    assert not rs.robots[0].path and rs.robots[0].awaiting_since is not None  # arrived, at the tick's end
-    assert all(rs.robots[i].path for i in (1, 2))
-    moved = [r.distance_m - b for r, b in zip(rs.robots, before)]
-    assert moved[1] == pytest.approx(moved[0]) and moved[2] == pytest.approx(moved[0])
-    t0 = rs.robots[0].awaiting_since
-    assert rs.tick_s(0.5, t0 + 4.9) == 0.0  # its node still deciding: no simulated time passes
-    rs.robots[0].status = {"state": "nothing_left"}
-    assert rs.tick_s(0.5, t0 + 1.0) > 0  # nothing left: not waited for
-    rs.robots[0].status = {}
-    rs.robots[0].alive = False
-    assert rs.tick_s(0.5, t0 + 1.0) > 0  # lost (its liveliness lapsed): not waited for
-    rs.robots[0].alive = True
-    assert rs.tick_s(0.5, t0 + 5.1) > 0 and rs.hold_timeouts == 1 and "no goal" in logs[-1]  # bounded
-    rs.robots[0].awaiting_since, rs.robots[0].goals_in = None, 2  # its goal came, its message not yet
-    rs.robots[0].decided_at = t0 + 6.0
-    assert rs.tick_s(0.5, t0 + 6.1) == 0.0
-    rs._drain_liveliness = lambda keep=None: keep.append((None, Z.key_outbox(0), rs_message(0, 1)))  # a re-send of
-    rs._take_messages()  # decision 1's message (--send-period): not the one decision 2 waits for
-    assert rs.robots[0].message_step == 1 and rs.tick_s(0.5, t0 + 6.15) == 0.0
-    rs._drain_liveliness = lambda keep=None: keep.append((None, Z.key_outbox(0), rs_message(0, 2)))
-    rs._take_messages()  # decision 2's message: the clock goes on
-    assert rs.robots[0].message_step == 2 and rs.tick_s(0.5, t0 + 6.2) > 0
-    rs.set_goal(0, tuple(rs.robots[0].xy))  # a goal where it stands
-    rs.move(rs.tick_s(0.5, t0 + 6.3))
-    assert not rs.robots[0].path and rs.robots[0].awaiting_since is None
-    free, _ = _bare_sim(clock="realtime")
-    free.robots[0].awaiting_since = 0.0
-    assert free.tick_s(0.5, 0.1) == pytest.approx(5.0)  # realtime: the wall clock times --time-scale
+    rs, logs = _bare_sim(decision_wait_s=5.0, publish_period_s=2.0)
+    rs.set_goal(0, _free_goal_near(rs, 0, 1.2))  # a short leg: it arrives before the period is up
+    rs.set_goal(1, _free_goal_near(rs, 1, 8.0))
+    assert rs.sync_dt() == pytest.approx(rs.until_next_arrival_s()) and rs.sync_dt() < 2.0
+    rs.move(rs.sync_dt())
+    assert not rs.robots[0].path and rs.robots[0].arrived and rs.robots[1].path  # arrived at the sync's end
+    assert rs.sync_dt() == pytest.approx(2.0)  # no arrival within a period: a period
+    k = 4
+    for r in rs.robots:
+        r.status, r.goals_in, r.msgs_in = {"sync": k, "goals": 2, "sent": 3}, 2, 3
+    assert rs.unanswered(k) == [] and rs.answered(k, 0.0, 1.0)
+    rs.robots[0].status = {"sync": k - 1, "goals": 2, "sent": 3}  # still on the last sync
+    rs.robots[1].goals_in = 1  # its status came before its goal
+    rs.robots[2].msgs_in = 2  # ... before its team message
+    assert rs.unanswered(k) == [0, 1, 2] and not rs.answered(k, 0.0, 4.9)
+    rs.robots[0].alive = False  # lost (its liveliness lapsed): not waited for
+    rs.robots[1].goals_in, rs.robots[2].msgs_in = 2, 3
+    assert rs.unanswered(k) == [] and rs.hold_timeouts == 0
+    rs.robots[0].alive, rs.robots[1].status = True, {}  # a silent live node: let go after --decision-wait
+    assert not rs.answered(k, 0.0, 4.9) and rs.answered(k, 0.0, 5.1)
+    assert rs.hold_timeouts == 1 and "did not act on sync 4" in logs[-1]
+    rs.t_sim, rs.robots[2].map_stamp, rs.robots[2].pose_stamp, rs.robots[2].inboxes = 12.5, 100.25, 101.5, 7
+    radio = Radio(2, 3, RadioConfig())
+    radio.q.put(("control", rs.tick_message(k)))
+    radio.q.put(("control", msgpack.packb(["done", 0])))
+    radio.poll()
+    assert radio.sync.k == k and radio.sync.t_s == 12.5 and (radio.sync.map_stamp, radio.sync.pose_stamp) == (100.25, 101.5)
+    assert radio.sync.inboxes == 7 and radio.done
+    radio.q.put(("control", rs.tick_message(k - 1)))  # an older one re-sent: the latest is kept
+    radio.poll()
+    assert radio.sync.k == k
 
 
 def test_an_arrived_node_decides_on_the_map_that_shows_the_goal():

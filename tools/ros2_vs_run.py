@@ -88,7 +88,7 @@ def main() -> None:
                               EpisodeConfig(n_robots=a.robots, seed=seed, world=WorldConfig(), link=link)).run()
                 for _ in range(a.repeat):
                     t0 = time.perf_counter()
-                    r = ros2_episode(world, seed, a.robots, link_flags, a.time_scale, 60 + len(rows) % 30, node_args,
+                    r = ros2_episode(world, seed, a.robots, link_flags, a.time_scale, 30 + len(rows) % 30, node_args,
                                      sim_args)
                     ratio = r["distance_max_m"] / ref["distance_max_m"]
                     rows.append(ratio)

@@ -196,7 +196,9 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
     goal_pub = node.create_publisher(PoseStamped, topics.topic(topics.goal_topic), 10)
     marker_pub = node.create_publisher(MarkerArray, topics.topic("exploration/markers"), 1)
     status_pub = node.create_publisher(String, topics.topic("exploration/status"), latched)
-    state: dict = {"explorer": None, "frame": None, "sent": None, "last_send": 0.0, "last_info": 0.0}
+    state: dict = {"explorer": None, "frame": None, "last_send": -math.inf, "last_info": 0.0, "goals": 0, "acted": 0,
+                   "pose": None}
+    inbox: list = []  # team messages not yet handed to the explorer
 
     def on_map(msg: OccupancyGrid) -> None:
         if state["frame"] is None:
@@ -209,14 +211,17 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
 
     pose_type = {"pose": PoseStamped, "pose_cov": PoseWithCovarianceStamped, "odom": Odometry}[topics.pose_type]
-    poses: list = []
     node.create_subscription(OccupancyGrid, topics.topic(topics.map_topic), on_map, latched)
-    node.create_subscription(pose_type, topics.topic(topics.pose_topic), lambda m: poses.append((*M.pose_xy(m), M.stamp_seconds(m))),
-                             10)
+    node.create_subscription(pose_type, topics.topic(topics.pose_topic),
+                             lambda m: state.update(pose=(*M.pose_xy(m), M.stamp_seconds(m))), 10)
+
+    def status(ex: Explorer) -> String:
+        """The explorer's status, with what a lockstep simulator waits for: the latest sync this node
+        acted on, and the goals and team messages it had sent by then."""
+        return String(data=json.dumps({**ex.status(), "sync": state["acted"], "goals": state["goals"], "sent": radio.sent}))
 
     def publish_info(ex: Explorer, now: float) -> None:
-        st = ex.status()
-        status_pub.publish(String(data=json.dumps(st)))
+        status_pub.publish(status(ex))
         fr = state["frame"]
         xy = [fr.to_map(p) for p in ex.agent.node_xy[ex.agent.graph.node_free]]
         front = np.argwhere(ex.agent.graph.frontier)
@@ -229,32 +234,54 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             items.append(M.marker("goal", 3, Marker.SPHERE_LIST, [ex.goal.goal_xy], topics.frame, now, 0.6, (1.0, 0.1, 0.1)))
         marker_pub.publish(M.markers(items))
 
+    def act(ex: Explorer, now: float, sync: int | None = None) -> None:
+        """Take in what came, decide if due (``now``: the node's clock, a lockstep simulator's time in
+        its syncs), publish the goal, send the team message when it changed or is due."""
+        ex.on_messages(inbox)
+        inbox.clear()
+        if state["pose"] is not None:
+            ex.on_pose(*state["pose"])
+            state["pose"] = None
+        if ex.step > 0:
+            ex.apply_map()  # the goal's utility follows the map as it comes
+        why = ex.due(now)
+        changed = False
+        if why is not None:
+            d = ex.decide(now, why)
+            goal_pub.publish(M.pose_stamped(*d.goal_xy, topics.frame, time.time()))
+            state["goals"] += 1
+            changed = True
+        if ex.ready and ex.step > 0 and (changed or now - state["last_send"] >= settings.send_period_s):
+            radio.send(ex.message())
+            state["last_send"] = now
+        if sync is not None:
+            state["acted"] = sync
+        if changed or sync is not None:
+            # the status at once: a simulator waiting on this robot learns its answer (and "nothing
+            # left") now, not at the next 1 s report
+            status_pub.publish(status(ex))
+
+    def sync_inputs_came(ex: Explorer | None, sy) -> bool:
+        """Whether everything a lockstep sync announced for this robot has come (maps, poses and
+        inboxes travel on their own topics and keys, so they can come in any order), and the
+        simulator's goal subscription is matched (a goal published before it is would be lost)."""
+        if ex is None or radio.inboxes < sy.inboxes or ex.map_stamp < sy.map_stamp or goal_pub.get_subscription_count() < 1:
+            return False
+        pose_stamp = state["pose"][2] if state["pose"] is not None else ex.pose_stamp
+        return pose_stamp != math.inf and pose_stamp >= sy.pose_stamp
+
     with Radio(team.robot, team.robots, radio_cfg) as radio:
         def tick() -> None:
-            now = time.monotonic()
+            """The node's own clock: decisions on the wall clock (a real robot, or a simulator whose
+            clock runs free); under a lockstep simulator, only the radio's upkeep and the markers."""
+            inbox.extend(radio.poll())
+            radio.tick()
             ex: Explorer | None = state["explorer"]
-            msgs = radio.poll()
             if ex is None:
                 return
-            ex.on_messages(msgs)
-            if poses:
-                ex.on_pose(*poses[-1])
-                poses.clear()
-            if ex.step > 0:
-                ex.apply_map()  # the goal's utility follows the map as it comes
-            why = ex.due(now)
-            changed = False
-            if why is not None:
-                d = ex.decide(now, why)
-                goal_pub.publish(M.pose_stamped(*d.goal_xy, topics.frame, time.time()))
-                # the status at once: a simulator holding its clock for this robot's goal learns "nothing
-                # left" now, not at the next 1 s report
-                status_pub.publish(String(data=json.dumps(ex.status())))
-                changed = True
-            if ex.ready and ex.step > 0 and (changed or now - state["last_send"] >= settings.send_period_s):
-                radio.send(ex.message())
-                state["last_send"] = now
-            radio.tick()
+            now = time.monotonic()
+            if radio.sync is None:
+                act(ex, now)
             if now - state["last_info"] >= 1.0:
                 publish_info(ex, time.time())
                 state["last_info"] = now
@@ -262,7 +289,11 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         node.create_timer(settings.decide_period_s, tick)
         try:
             while rclpy.ok() and not radio.done:
-                rclpy.spin_once(node, timeout_sec=0.2)
+                rclpy.spin_once(node, timeout_sec=0.005 if radio.sync is not None else 0.2)
+                inbox.extend(radio.poll())
+                sy = radio.sync
+                if sy is not None and sy.k > state["acted"] and sync_inputs_came(state["explorer"], sy):
+                    act(state["explorer"], sy.t_s, sy.k)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         final = state["explorer"].status() if state["explorer"] is not None else {"robot": team.robot, "state": "waiting"}

@@ -34,12 +34,26 @@ class RadioConfig:
     lease_s: float = 3.0
 
 
+@dataclass(frozen=True)
+class Sync:
+    """A lockstep simulator's sync, as this robot reads it: act at simulated time ``t_s`` once the
+    map and pose stamped ``map_stamp`` / ``pose_stamp`` (or later) and ``inboxes`` inboxes have come."""
+
+    k: int
+    t_s: float
+    map_stamp: float
+    pose_stamp: float
+    inboxes: int
+
+
 class Radio:
     def __init__(self, robot: int, n: int, cfg: RadioConfig):
         self.robot, self.n, self.cfg = robot, n, cfg
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.done = False
         self.sent = self.heard = self.malformed = 0
+        self.inboxes = 0  # inbox samples taken off the queue (malformed ones too)
+        self.sync: Sync | None = None  # world mode, a lockstep simulator: its latest sync
         self.shaper = Channel(n, cfg.link, seed=cfg.seed * 1000 + robot) if cfg.mode == "peer" else None
         self.t0 = time.monotonic()
         self.router_seen = time.monotonic()  # world mode: when the simulator's router was last connected
@@ -102,7 +116,9 @@ class Radio:
                 except Exception:  # noqa: BLE001 -- not ours
                     continue
                 self.done = self.done or (isinstance(v, list) and v[:1] == ["done"])
+                self._note_sync(v)
                 continue
+            self.inboxes += 1
             try:
                 _, raw = decode_inbox(data)
                 for b in raw:
@@ -112,6 +128,18 @@ class Radio:
                         self.heard += 1
             except MessageError:
                 self.malformed += 1
+
+    def _note_sync(self, v) -> None:
+        """``["tick", k, t, [[map_stamp, pose_stamp, inboxes] per robot]]``: the latest sync is kept
+        (a re-sent one, for a node that came back, is the same)."""
+        try:
+            tag, k, t, per_robot = v
+            m, p, n = per_robot[self.robot]
+            sync = Sync(int(k), float(t), float(m), float(p), int(n))
+        except (TypeError, ValueError, IndexError):
+            return
+        if tag == "tick" and (self.sync is None or sync.k > self.sync.k):
+            self.sync = sync
 
     def counts(self) -> dict:
         out = {"sent": self.sent, "heard": self.heard, "malformed": self.malformed}

@@ -55,7 +55,9 @@ class TopicSettings:
 
 @dataclass(frozen=True)
 class ExploreSettings:
-    """When the exploration node decides and talks (decisions are asynchronous, as on a real robot)."""
+    """When the exploration node decides and talks (decisions are asynchronous, as on a real robot).
+    Its seconds are its clock's: the wall clock on a real robot, the simulated time under a lockstep
+    `ros2 sim` (whose syncs drive the node)."""
 
     extent: tuple[float, float, float, float] | None = opt(
         None, flag="--extent", unit="m", cli_type=str, parse=_extent, show=lambda e: ",".join(f"{v:g}" for v in e),
@@ -88,24 +90,25 @@ class SimSettings:
 
     speed_mps: float = opt(1.0, flag="--speed", unit="m/s", lo=0, lo_open=True, help="Robot speed (simulated time).")
     time_scale: float = opt(1.0, flag="--time-scale", lo=0, lo_open=True, hi=100,
-                            help="Simulated seconds per wall-clock second (8: eight times faster than real time).")
+                            help="Simulated seconds per wall-clock second (8: eight times faster than real time); "
+                                 "with --clock lockstep the most: slower while the nodes decide.")
     max_time_s: float = opt(1800.0, flag="--max-time", unit="s", lo=0, lo_open=True,
                             help="Simulated seconds before the episode is cut off.")
     scan_every_m: float = opt(0.8, flag="--scan-every", unit="m", lo=0, lo_open=True,
                               help="A scan each time a robot has moved this far (and on arrival).")
     clock: str = opt("lockstep", flag="--clock", choices=CLOCKS,
-                     help="lockstep: simulated time holds while a live robot's node is deciding (it has arrived and "
-                          "has no next goal, or its goal came without the decision's team message), and no tick runs "
-                          "past the next arrival, so how long nodes take to decide on a loaded machine is no "
-                          "simulated time; realtime: the clock runs on the wall clock times --time-scale whatever "
+                     help="lockstep: the clock runs in syncs (every --publish-period of simulated time, and at each "
+                          "arrival); each ends when every live node has acted on it, so the nodes decide on the same "
+                          "inputs at the same simulated times however loaded the machine is, and the same seed gives "
+                          "the same episode; realtime: the clock runs on the wall clock times --time-scale whatever "
                           "the nodes do, as a real robot's would.")
     decision_wait_s: float = opt(30.0, flag="--decision-wait", unit="s", lo=0, lo_open=True, hi=3600,
-                                 help="With --clock lockstep: wall seconds the clock holds at most for one robot's "
-                                      "next goal while its node is alive (a node that is killed is let go when its "
-                                      "liveliness lapses, --lease); past it the clock runs on and the summary "
-                                      "counts the hold as timed out.")
+                                 help="With --clock lockstep: wall seconds a sync waits at most for a live node to act "
+                                      "on it (a node that is killed is let go when its liveliness lapses, --lease); "
+                                      "past it the clock runs on and the summary counts it in clock_hold_timeouts.")
     publish_period_s: float = opt(0.5, flag="--publish-period", unit="s", lo=0.05,
-                                  help="Wall seconds between map publications (maps go out only when they changed).")
+                                  help="Simulated seconds between map publications (maps go out only when they "
+                                       "changed); with --clock lockstep, between syncs.")
 
     def __post_init__(self) -> None:
         check_fields(self)

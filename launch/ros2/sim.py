@@ -49,10 +49,12 @@ class SimRobot:
     alive: bool = True
     joined: bool = False
     dirty: bool = True  # its map changed since it was last published
-    awaiting_since: float | None = None  # wall time it arrived and has had no new goal since
+    arrived: bool = False  # it reached the end of its path in the last tick (its map goes out, changed or not)
     goals_in: int = 0  # goal_pose messages its node sent
-    message_step: int = 0  # the latest decision step among its node's team messages (a --send-period re-send repeats it)
-    decided_at: float = 0.0  # wall time of its node's latest goal
+    msgs_in: int = 0  # team messages its node sent (on its outbox key)
+    inboxes: int = 0  # inboxes the channel put to it
+    map_stamp: float = 0.0  # header stamp (s) of the latest map published for it
+    pose_stamp: float = 0.0  # header stamp (s) of the latest pose published for it
     status: dict = field(default_factory=dict)
 
 
@@ -101,8 +103,9 @@ class RosSim:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.t_sim = 0.0
         self.nothing_left_since: float | None = None
-        self.hold_timeouts = 0  # lockstep holds let go after decision_wait_s with the node still alive
-        self.hold_timed_out: dict[int, float] = {}  # robot -> the arrival whose hold timed out (logged once)
+        self.hold_timeouts = 0  # lockstep syncs let go after decision_wait_s with a node still alive and silent
+        self.syncs = 0
+        self.pending: list = []  # (robot, message bytes) come since the last sync, in the order they came
         self.settings_doc = {"map": gmap.name, "robots": n, "seed": seed, "threshold": world_cfg.threshold,
                              **link.describe(), "speed_mps": sim.speed_mps, "time_scale": sim.time_scale,
                              "clock": sim.clock}
@@ -176,40 +179,7 @@ class RosSim:
                     self.scan(i)
             if not r.path:
                 self.scan(i)  # on arrival
-                if r.distance_m > moved_from:  # a goal where it stood is no wait
-                    r.awaiting_since = time.perf_counter()
-
-    def awaiting(self) -> list[int]:
-        """Live robots whose node's decision the lockstep clock waits for: one that has arrived and
-        has no next goal yet, or one whose node's latest goal came without the team message that
-        goes with it (a decision's message is sent at its decision's time, as in `run`'s steps, not
-        whenever the link carries it; matched by the message's decision step, so a --send-period
-        re-send of the last one does not stand in for the next). A node with nothing left sends no
-        goal."""
-        return [i for i, r in enumerate(self.robots) if r.alive and r.status.get("state") != "nothing_left"
-                and (r.awaiting_since is not None or r.message_step < r.goals_in)]
-
-    def holding(self, wall_now: float) -> bool:
-        """``--clock lockstep``: simulated time holds while a robot awaits its node's decision, so
-        the wall time the node takes to decide (however loaded the machine) is no simulated time in
-        which its team mates move on, as in `run`'s steps. A node that is killed is let go when its
-        liveliness lapses (``_drain_liveliness``); a live one that stays silent past
-        ``decision_wait_s`` of wall time is let go too, and counted, so the clock never hangs.
-        ``--clock realtime`` never holds: a real robot's clock does not stop."""
-        if self.sim.clock != "lockstep":
-            return False
-        hold = False
-        for i in self.awaiting():
-            r = self.robots[i]
-            since = r.awaiting_since if r.awaiting_since is not None else r.decided_at
-            if wall_now - since < self.sim.decision_wait_s:
-                hold = True
-            elif self.hold_timed_out.get(i) != since:
-                self.hold_timed_out[i] = since
-                self.hold_timeouts += 1
-                self.log(f"ros2 sim: robot {i}'s node sent no goal or message within {self.sim.decision_wait_s:g} "
-                         f"wall s (t = {self.t_sim:.1f} s); the clock runs on")
-        return hold
+                r.arrived = r.arrived or r.distance_m > moved_from  # a goal where it stood is no arrival
 
     def until_next_arrival_s(self) -> float:
         """Simulated seconds until the first moving robot reaches the end of its path (inf if none)."""
@@ -217,16 +187,40 @@ class RosSim:
                 for r in self.robots if r.alive and r.path]
         return min(left) / self.sim.speed_mps if left else float("inf")
 
-    def tick_s(self, wall_dt: float, wall_now: float) -> float:
-        """Simulated seconds this tick advances. Lockstep: none while holding, and never past the
-        next arrival, so a robot arrives (and the clock holds for it) at its own time, not at the
-        end of however long a tick a loaded machine gave; team mates do not move on meanwhile."""
-        if self.holding(wall_now):
-            return 0.0
-        dt = wall_dt * self.sim.time_scale
-        if self.sim.clock == "lockstep":
-            dt = min(dt, self.until_next_arrival_s())
-        return dt
+    def sync_dt(self) -> float:
+        """``--clock lockstep``: simulated seconds to the next sync: a publish period, or less, so a
+        robot's arrival is a sync of its own (it decides there, at its own time, as on a real robot)."""
+        return min(self.sim.publish_period_s, self.until_next_arrival_s())
+
+    def tick_message(self, k: int) -> bytes:
+        """Sync ``k`` for every node: the simulated time, and per robot what it must have before it
+        acts: the stamps of its latest map and pose, and how many inboxes the channel put to it."""
+        return msgpack.packb(["tick", k, self.t_sim, [[r.map_stamp, r.pose_stamp, r.inboxes] for r in self.robots]])
+
+    def unanswered(self, k: int) -> list[int]:
+        """Live robots whose node has not yet acted on sync ``k``: its status names an earlier sync,
+        or the goals and team messages it says it sent by then have not all come (they travel on
+        other topics and keys than the status, so they can come after it)."""
+        out = []
+        for i, r in enumerate(self.robots):
+            st = r.status
+            if r.alive and not (st.get("sync", 0) >= k and r.goals_in >= st.get("goals", 0) and r.msgs_in >= st.get("sent", 0)):
+                out.append(i)
+        return out
+
+    def answered(self, k: int, since: float, wall_now: float) -> bool:
+        """Whether sync ``k`` may end: every live node has acted on it. A node that is killed is let
+        go when its liveliness lapses (``_drain_liveliness``); a live one silent past
+        ``decision_wait_s`` wall seconds is let go too, and counted, so the clock never hangs."""
+        late = self.unanswered(k)
+        if not late:
+            return True
+        if wall_now - since < self.sim.decision_wait_s:
+            return False
+        self.hold_timeouts += 1
+        self.log(f"ros2 sim: robots {late} did not act on sync {k} within {self.sim.decision_wait_s:g} wall s "
+                 f"(t = {self.t_sim:.1f} s); the clock runs on")
+        return True
 
     def done_reason(self, wall_now: float) -> str | None:
         if self.world.success:
@@ -237,6 +231,8 @@ class RosSim:
             return "max_time"
         live = [r for r in self.robots if r.alive]
         if live and all(r.status.get("state") == "nothing_left" and not r.path for r in live):
+            if self.sim.clock == "lockstep":
+                return "nothing_left"  # the statuses are the nodes' answers to this sync: no wall wait
             if self.nothing_left_since is None:
                 self.nothing_left_since = wall_now
             elif wall_now - self.nothing_left_since >= NOTHING_LEFT_HOLD_S:
@@ -275,9 +271,7 @@ class RosSim:
             r = self.robots[i]
             if r.alive:
                 self.set_goal(i, frame.to_internal(*M.pose_xy(msg)))
-                r.awaiting_since = None
                 r.goals_in += 1
-                r.decided_at = time.perf_counter()
 
         def on_status(i: int, msg) -> None:
             try:
@@ -285,29 +279,65 @@ class RosSim:
             except ValueError:
                 pass
 
+        goal_subs = []
         for i in range(self.n):
-            node.create_subscription(PoseStamped, f"/robot{i}/goal_pose", lambda m, i=i: on_goal(i, m), 10)
+            goal_subs.append(node.create_subscription(PoseStamped, f"/robot{i}/goal_pose", lambda m, i=i: on_goal(i, m), 10))
             node.create_subscription(String, f"/robot{i}/exploration/status", lambda m, i=i: on_status(i, m), latched)
 
         def publish_pose(i: int, now: float) -> None:
             x, y = frame.to_map(self.robots[i].xy)
             ps = M.pose_stamped(x, y, "map", now)
-            pose_pubs[i].publish(ps)
             od = Odometry()
             od.header = ps.header
             od.child_frame_id = f"robot{i}/base_link"
             od.pose.pose = ps.pose
+            last_pose[i] = (ps, od)
+            pose_pubs[i].publish(ps)
             odom_pubs[i].publish(od)
+            self.robots[i].pose_stamp = M.stamp_seconds(ps)
 
-        def publish_maps(now: float, force: bool = False) -> None:
-            for i, r in enumerate(self.robots):
-                if r.dirty or force:
-                    map_pubs[i].publish(M.occupancy_grid(r.belief.grid, frame, "map", now))
-                    r.dirty = False
+        last_pose: dict = {}
+
+        def publish_again() -> None:
+            """The last poses once more (a sync re-announced for a node that came back: it missed them)."""
+            for i, (ps, od) in last_pose.items():
+                pose_pubs[i].publish(ps)
+                odom_pubs[i].publish(od)
+
+        def matched(i: int) -> bool:
+            """Robot i's node is up on ROS too: it hears its pose (or odometry) and its goals reach us."""
+            return (pose_pubs[i].get_subscription_count() + odom_pubs[i].get_subscription_count() > 0
+                    and goal_subs[i].get_publisher_count() > 0)
+
+        def publish_map(i: int, now: float) -> None:
+            r = self.robots[i]
+            grid = M.occupancy_grid(r.belief.grid, frame, "map", now)
+            map_pubs[i].publish(grid)
+            r.map_stamp = M.stamp_seconds(grid)
+            r.dirty = r.arrived = False
+
+        def publish_world(now: float) -> None:
             union = np.where(self.world.explored, 0, -1).astype(np.int8)
             explored_pub.publish(M.occupancy_grid(union, frame, "map", now))
             pts = [frame.to_map(r.xy) for r in self.robots if r.alive]
             robots_pub.publish(M.markers([M.marker("robots", 0, Marker.SPHERE_LIST, pts, "map", now, 1.0, (0.1, 0.8, 0.2))]))
+
+        world_due = [0.0]
+
+        def publish(maps: bool) -> None:
+            """Robots that just arrived: their maps (changed or not), before their poses and stamped
+            as them, so a node decides on the view from its goal; with ``maps``, every changed map.
+            The world's topics (no node reads them) at most every --publish-period of wall time."""
+            stamp = time.time()
+            for i, r in enumerate(self.robots):
+                if r.arrived or (maps and r.dirty):
+                    publish_map(i, stamp)
+            for i in range(self.n):
+                publish_pose(i, stamp)
+            now = time.perf_counter()
+            if maps and now >= world_due[0]:
+                publish_world(stamp)
+                world_due[0] = now + self.sim.publish_period_s
 
         conf = Z.make_config("router", listen=self.listen, lease_ms=int(self.lease_s * 1000))
         if self.users is not None:
@@ -323,40 +353,17 @@ class RosSim:
             world_map.publish(M.occupancy_grid(self.gmap.grid.astype(np.int8), frame, "map", time.time()))
             for i in range(self.n):
                 self.scan(i)
-                publish_pose(i, time.time())
-            publish_maps(time.time(), force=True)
+            publish(maps=True)
             status_pub.publish(String(data=json.dumps({"state": "waiting", "robots": self.n})))
             self.log(f"ros2 sim: {self.gmap.name}, {self.n} robots; waiting for their explore nodes "
                      f"(Zenoh {', '.join(self.listen)})")
             try:
-                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S)
-                self.log(f"ros2 sim: {self.n} robots up; exploring")
-                start = time.perf_counter()
-                for r in self.robots:
-                    r.awaiting_since = start  # the clock starts with the first goals
-                last_pub = last = start
-                while reason is None:
-                    rclpy.spin_once(node, timeout_sec=0.02)
-                    now = time.perf_counter()
-                    self._take_messages()  # sent at the time they came (the hold's, if it holds)
-                    dt = self.tick_s(now - last, now)
-                    last = now
-                    self.t_sim += dt
-                    self._deliver(s)
-                    waiting = [r.awaiting_since for r in self.robots]
-                    self.move(dt)
-                    self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
-                    stamp = time.time()
-                    for i, r in enumerate(self.robots):  # a robot that just arrived: its map (changed or not)
-                        if r.awaiting_since is not None and waiting[i] is None:  # before its pose, stamped as
-                            map_pubs[i].publish(M.occupancy_grid(r.belief.grid, frame, "map", stamp))  # the pose,
-                            r.dirty = False  # so its node decides on the view from the goal (its --map-wait)
-                    for i in range(self.n):
-                        publish_pose(i, stamp)
-                    if now - last_pub >= self.sim.publish_period_s:
-                        publish_maps(time.time())
-                        last_pub = now
-                    reason = self.done_reason(now)
+                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched)
+                self.log(f"ros2 sim: {self.n} robots up; exploring ({self.sim.clock} clock)")
+                if self.sim.clock == "lockstep":
+                    reason = self._lockstep(node, rclpy, s, publish, publish_again)
+                else:
+                    reason = self._realtime(node, rclpy, s, publish)
             except KeyboardInterrupt:
                 reason = "interrupted"
             finally:
@@ -372,11 +379,77 @@ class RosSim:
         rclpy.try_shutdown()
         return summary
 
-    def _wait_for_nodes(self, node, rclpy, timeout_s: float) -> None:
+    def _lockstep(self, node, rclpy, s, publish, publish_again) -> str:
+        """``--clock lockstep``: the clock runs in syncs. Each sync advances simulated time (a publish
+        period, or to the next arrival), moves and scans, delivers what the link let through by
+        then, publishes the maps and poses, and announces itself with what each node must have; it
+        ends when every live node has acted on it (its status names the sync, and its goals and team
+        messages have come), and the messages sent in it enter the link then, in robot order. So
+        the nodes decide on the same inputs at the same simulated times however loaded the machine
+        is, and an episode is the same for the same seed. Never faster than --time-scale."""
+        start = time.perf_counter()
+        k = 0
+        while True:
+            k += 1
+            dt = 0.0 if k == 1 else self.sync_dt()
+            self.t_sim += dt
+            self.move(dt)
+            self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
+            self._deliver(s)
+            publish(maps=True)
+            tick = self.tick_message(k)
+            s.put(Z.KEY_CONTROL, tick)
+            since = last_put = time.perf_counter()
+            while True:
+                rclpy.spin_once(node, timeout_sec=0.002)
+                self._drain_events()
+                now = time.perf_counter()
+                if self.answered(k, since, now):
+                    break
+                if now - last_put >= 1.0:  # a node that came back since: it has not heard this sync
+                    publish_again()
+                    s.put(Z.KEY_CONTROL, tick)
+                    last_put = now
+            self.syncs = k
+            self._send_pending()
+            reason = self.done_reason(time.perf_counter())
+            if reason is not None:
+                return reason
+            due = start + (self.t_sim + self.sync_dt()) / self.sim.time_scale
+            while time.perf_counter() < due:  # no faster than --time-scale (the nodes are idle: spin meanwhile)
+                rclpy.spin_once(node, timeout_sec=max(0.0, min(0.05, due - time.perf_counter())))
+                self._drain_events()
+
+    def _realtime(self, node, rclpy, s, publish) -> str:
+        """``--clock realtime``: simulated time is the wall clock times --time-scale, whatever the
+        nodes do, as a real robot's would be; messages enter the link when they come."""
+        last_pub = last = time.perf_counter()
+        while True:
+            rclpy.spin_once(node, timeout_sec=0.02)
+            now = time.perf_counter()
+            self._drain_events()
+            self._send_pending()
+            dt = (now - last) * self.sim.time_scale
+            last = now
+            self.t_sim += dt
+            self._deliver(s)
+            self.move(dt)
+            self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
+            maps = now - last_pub >= self.sim.publish_period_s / self.sim.time_scale
+            publish(maps=maps)
+            if maps:
+                last_pub = now
+            reason = self.done_reason(now)
+            if reason is not None:
+                return reason
+
+    def _wait_for_nodes(self, node, rclpy, timeout_s: float, matched=lambda i: True) -> None:
+        """Until every robot's node is up: on Zenoh (its liveliness) and on ROS (``matched``: a pose
+        published before its subscription matched would be lost, and the clock wait for it)."""
         t_end = time.monotonic() + timeout_s
-        while not all(r.joined for r in self.robots):
+        while not all(r.joined and matched(i) for i, r in enumerate(self.robots)):
             if time.monotonic() > t_end:
-                up = [i for i, r in enumerate(self.robots) if r.joined]
+                up = [i for i, r in enumerate(self.robots) if r.joined and matched(i)]
                 raise TimeoutError(f"only robots {up} of {self.n} came up within {timeout_s:g} s")
             rclpy.spin_once(node, timeout_sec=0.05)
             self._drain_liveliness()
@@ -400,53 +473,58 @@ class RosSim:
             return None
         return i if 0 <= i < self.n else None
 
-    def _drain_liveliness(self, keep: list | None = None) -> None:
+    def _drain_liveliness(self) -> None:
+        """Liveliness events only (while waiting for the nodes to come up)."""
+        self._drain_events()
+
+    def _drain_events(self) -> None:
+        """Liveliness changes, and the nodes' team messages (counted, and held for ``_send_pending``)."""
         while True:
             try:
                 ev = self.events.get_nowait()
             except queue.Empty:
                 return
-            if ev[0] == "alive":
-                i = self._robot_of(ev[1])
-                if i is None:
-                    continue
-                if ev[2]:
-                    self.robots[i].joined = True
-                    if not self.robots[i].alive:
-                        self.log(f"ros2 sim: robot {i} is back")
-                        self.robots[i].goals_in = self.robots[i].message_step = 0  # a new node counts from 1
-                    self.robots[i].alive = True
-                    self.channel.set_alive(i, True)
-                elif self.robots[i].joined:
-                    self.robots[i].alive = False
-                    self.robots[i].path = []
-                    self.channel.set_alive(i, False)
-                    self.world.alive[i] = False
-                    self.log(f"ros2 sim: robot {i} lost (its node's liveliness lapsed) at t = {self.t_sim:.1f} s")
-            elif keep is not None:
-                keep.append(ev)
+            i = self._robot_of(ev[1])
+            if i is None:
+                continue
+            r = self.robots[i]
+            if ev[0] == "msg":
+                if r.alive:
+                    r.msgs_in += 1
+                    self.pending.append((i, ev[2]))
+            elif ev[2]:
+                r.joined = True
+                if not r.alive:
+                    self.log(f"ros2 sim: robot {i} is back")
+                    r.goals_in = r.msgs_in = r.inboxes = 0  # a new node counts from 0
+                    r.status = {}
+                r.alive = True
+                self.channel.set_alive(i, True)
+            elif r.joined:
+                r.alive = False
+                r.path = []
+                self.channel.set_alive(i, False)
+                self.world.alive[i] = False
+                self.log(f"ros2 sim: robot {i} lost (its node's liveliness lapsed) at t = {self.t_sim:.1f} s")
 
-    def _take_messages(self) -> None:
-        """The nodes' messages that came since the last tick go into the channel at the current
+    def _send_pending(self) -> None:
+        """The team messages that came since the last sync enter the channel at the current
         simulated time, in robot order (the order they came in over Zenoh is the wall clock's, and
-        which ones the link's loss draws take depends on it)."""
-        msgs: list = []
-        self._drain_liveliness(msgs)
-        for _, key, data in sorted(msgs, key=lambda m: (self._robot_of(m[1]) or 0)):  # stable: each robot's in order
-            i = self._robot_of(key)
-            if i is not None and self.robots[i].alive:
-                try:  # decoded once, here and for the channel: the decision it goes with (its node's k-th
-                    msg = decode_message(data)  # decision sends step k, re-sends repeat it), even if the
-                except MessageError:  # link then drops it for its size
-                    msg = None  # malformed: the channel counts it dropped; it answers no hold
-                if msg is not None:
-                    self.robots[i].message_step = max(self.robots[i].message_step, msg.step)
+        which ones the link's loss draws take depends on it), each robot's in its own order."""
+        for i, data in sorted(self.pending, key=lambda m: m[0]):  # stable
+            if self.robots[i].alive:
+                try:
+                    msg = decode_message(data)  # decoded once, here and for the channel
+                except MessageError:
+                    msg = None  # malformed: the channel counts it dropped
                 self.channel.send(i, data, self.t_sim, msg)
+        self.pending = []
 
     def _deliver(self, s) -> None:
         """What the link has delivered by now goes to the robots' inboxes."""
         for r, deliveries in self.channel.advance(self.t_sim).items():
             s.put(Z.key_inbox(r), encode_inbox(0, [d.data for d in deliveries]))
+            self.robots[r].inboxes += 1
         self.channel.drain_events()
 
     def summary(self, reason: str | None, wall_s: float) -> dict:
@@ -458,6 +536,7 @@ class RosSim:
                 "sim_time_s": round(self.t_sim, 2), "wall_time_s": round(wall_s, 2),
                 "distance_per_robot_m": d, "distance_max_m": max(d), "goals_per_robot": [r.goals for r in self.robots],
                 "lost_robots": [i for i, r in enumerate(self.robots) if not r.alive], "clock_hold_timeouts": self.hold_timeouts,
+                "syncs": self.syncs,
                 "decisions_by_trigger": [r.status.get("why", {}) for r in self.robots],
                 "messages": c.summary(), "upload_bytes": [k.upload_bytes for k in c.counters],
                 "download_bytes": [k.download_bytes for k in c.counters]}
