@@ -123,7 +123,10 @@ def chrome(profile: Path):
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
-    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1200,760",  # software rendering costs per pixel: keep the page small
+    # software rendering costs per pixel: keep the page small (900 x 570 draws the world panel at
+    # about 330 x 330 px: some 20,000 free-map pixels and 600 of each robot's colour, against the
+    # 3,000 and 40 asked; 1200 x 760 took 3-5 s longer on two loaded cores)
+    for a in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=900,570",
               "--force-device-scale-factor=1", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
               "--js-flags=--no-wasm-tier-up",  # 40 MB of wasm: skip the optimising recompile on a small CPU
               "--no-first-run", "--disable-extensions", "--mute-audio", f"--user-data-dir={profile}"):
@@ -180,14 +183,14 @@ def test_sim_with_web_viewer_draws_in_a_browser_and_leaves_nothing(tmp_path):
                             env=os.environ | {"PYTHONPATH": str(ROOT)})
     try:
         out = Output(proc.stdout)
-        url = out.wait_for(r"^viewer: open (http://127\.0\.0\.1:\d+/\S+)$", 60).group(1)
-        assert f":{port}/" in url and f"%3A{port + 1}%2Fproxy" in url
-        phase("viewer address printed")
-        pids = viewer_pids(port)
-        assert len(pids) == 1 and listening(port) and listening(port + 1)  # the checks below can fail
-        driver = chrome(tmp_path / "chrome-profile")
+        driver = chrome(tmp_path / "chrome-profile")  # while the sim starts
         phase("chromium started")
         try:
+            url = out.wait_for(r"^viewer: open (http://127\.0\.0\.1:\d+/\S+)$", 60).group(1)
+            assert f":{port}/" in url and f"%3A{port + 1}%2Fproxy" in url
+            phase("viewer address printed")
+            pids = viewer_pids(port)
+            assert len(pids) == 1 and listening(port) and listening(port + 1)  # the checks below can fail
             driver.set_script_timeout(30)
             # the printed address, as a person opens it (plus: WebGL, as the software rasteriser here has no WebGPU)
             driver.get(url + "&renderer=webgl")
