@@ -241,12 +241,14 @@ def test_a_robot_with_a_wrong_password_says_why_in_one_line(tmp_path):
 
 def test_malformed_and_forged_messages_are_dropped_not_fatal(tmp_path):
     """Without access control (--insecure), a rogue session floods a robot's outbox key with
-    garbage and forged messages; the channel drops and counts them and the run completes."""
+    garbage and forged messages, from its router's start to the run's end (not a fixed 3 s, which
+    outlasted the run); the channel drops and counts them and the run completes."""
     p, port, out = rogue_run(tmp_path, secure=False)
     try:
         with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as rogue:
             forged = RobotMessage.learned(1, 0, 0.0, 0.0, 0, np.zeros(64, np.float32)).encode()
-            for _ in range(60):
+            t_end = time.monotonic() + 240
+            while p.poll() is None and time.monotonic() < t_end:
                 rogue.put(Z.key_outbox(0), b"\x92\x01garbage")
                 rogue.put(Z.key_outbox(0), forged)  # claims robot 1 on robot 0's key
                 time.sleep(0.05)
