@@ -60,6 +60,8 @@ def main() -> None:
     ap.add_argument("--clock", default=None, help="the simulator's --clock (lockstep, its default, or realtime)")
     ap.add_argument("--send-period", type=float, default=None,
                     help="the explore nodes' --send-period in seconds (a large one: messages only on new decisions)")
+    ap.add_argument("--sim-args", default="", help="more `ros2 sim` flags, e.g. '--scan-every 1000' (scans on arrival only)")
+    ap.add_argument("--node-args", default="", help="more `ros2 explore` flags")
     a = ap.parse_args()
     from agent.episode import Episode, EpisodeConfig
     from agent.inference import limit_blas_threads
@@ -72,8 +74,8 @@ def main() -> None:
 
     link_flags = (["--bandwidth", a.bandwidth] if a.bandwidth else []) + ["--loss", str(a.loss)]
     link = LinkConfig(bandwidth_bps=parse_rate(a.bandwidth), loss=a.loss)
-    node_args = ["--send-period", str(a.send_period)] if a.send_period else []
-    sim_args = ["--clock", a.clock] if a.clock else []
+    node_args = (["--send-period", str(a.send_period)] if a.send_period else []) + a.node_args.split()
+    sim_args = (["--clock", a.clock] if a.clock else []) + a.sim_args.split()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for gen in a.maps:

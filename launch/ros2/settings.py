@@ -9,7 +9,7 @@ from comms.spec import SpecError, check_fields, opt
 
 POSE_TYPES = ("pose", "pose_cov", "odom")  # geometry_msgs/PoseStamped, PoseWithCovarianceStamped (AMCL), nav_msgs/Odometry
 
-CLOCKS = ("lockstep", "realtime")  # `ros2 sim --clock`: wait for the nodes' decisions, or run on the wall clock
+CLOCKS = ("lockstep", "steps", "realtime")  # `ros2 sim --clock`: syncs (at arrivals, or at step ends), or the wall clock
 
 
 def _extent(text):
@@ -100,8 +100,9 @@ class SimSettings:
                      help="lockstep: the clock runs in syncs (every --publish-period of simulated time, and at each "
                           "arrival); each ends when every live node has acted on it, so the nodes decide on the same "
                           "inputs at the same simulated times however loaded the machine is, and the same seed gives "
-                          "the same episode; realtime: the clock runs on the wall clock times --time-scale whatever "
-                          "the nodes do, as a real robot's would.")
+                          "the same episode; steps: syncs only when every moving robot has arrived, so all decide "
+                          "at once, as `run`'s steps (to compare the nodes with `run`); realtime: the clock runs on "
+                          "the wall clock times --time-scale whatever the nodes do, as a real robot's would.")
     decision_wait_s: float = opt(30.0, flag="--decision-wait", unit="s", lo=0, lo_open=True, hi=3600,
                                  help="With --clock lockstep: wall seconds a sync waits at most for a live node to act "
                                       "on it (a node that is killed is let go when its liveliness lapses, --lease); "

@@ -49,7 +49,7 @@ class SimRobot:
     alive: bool = True
     joined: bool = False
     dirty: bool = True  # its map changed since it was last published
-    arrived: bool = False  # it reached the end of its path in the last tick (its map goes out, changed or not)
+    arrived: bool = False  # it reached the end of its path in the last tick or sync (its map goes out, changed or not)
     goals_in: int = 0  # goal_pose messages its node sent
     msgs_in: int = 0  # team messages its node sent (on its outbox key)
     inboxes: int = 0  # inboxes the channel put to it
@@ -161,7 +161,7 @@ class RosSim:
                 continue
             budget = self.sim.speed_mps * dt
             moved_from = r.distance_m
-            # a leg of no length is done at once, even in a tick of no time (a lockstep tick ends at arrivals)
+            # a leg of no length is done at once, even in a tick of no time (a lockstep sync ends at arrivals)
             while r.path and (budget > 1e-9 or float(np.hypot(*(r.path[0] - r.xy))) <= 1e-9):
                 d = r.path[0] - r.xy
                 L = float(np.hypot(*d))
@@ -181,15 +181,22 @@ class RosSim:
                 self.scan(i)  # on arrival
                 r.arrived = r.arrived or r.distance_m > moved_from  # a goal where it stood is no arrival
 
+    def path_times_s(self) -> list[float]:
+        """Simulated seconds each moving robot has left to the end of its path."""
+        return [sum(float(np.hypot(*(b - a))) for a, b in zip([r.xy, *r.path[:-1]], r.path)) / self.sim.speed_mps
+                for r in self.robots if r.alive and r.path]
+
     def until_next_arrival_s(self) -> float:
         """Simulated seconds until the first moving robot reaches the end of its path (inf if none)."""
-        left = [sum(float(np.hypot(*(b - a))) for a, b in zip([r.xy, *r.path[:-1]], r.path))
-                for r in self.robots if r.alive and r.path]
-        return min(left) / self.sim.speed_mps if left else float("inf")
+        return min(self.path_times_s(), default=float("inf"))
 
     def sync_dt(self) -> float:
-        """``--clock lockstep``: simulated seconds to the next sync: a publish period, or less, so a
-        robot's arrival is a sync of its own (it decides there, at its own time, as on a real robot)."""
+        """Simulated seconds to the next sync. ``lockstep``: a publish period, or less, so a robot's
+        arrival is a sync of its own (it decides there, at its own time, as on a real robot).
+        ``steps``: until the last moving robot has arrived (a publish period when none moves), so
+        every robot decides at once, on its map from its goal, as `run`'s steps do."""
+        if self.sim.clock == "steps":
+            return max(self.path_times_s(), default=self.sim.publish_period_s)
         return min(self.sim.publish_period_s, self.until_next_arrival_s())
 
     def tick_message(self, k: int) -> bytes:
@@ -231,7 +238,7 @@ class RosSim:
             return "max_time"
         live = [r for r in self.robots if r.alive]
         if live and all(r.status.get("state") == "nothing_left" and not r.path for r in live):
-            if self.sim.clock == "lockstep":
+            if self.sim.clock != "realtime":
                 return "nothing_left"  # the statuses are the nodes' answers to this sync: no wall wait
             if self.nothing_left_since is None:
                 self.nothing_left_since = wall_now
@@ -360,7 +367,7 @@ class RosSim:
             try:
                 self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched)
                 self.log(f"ros2 sim: {self.n} robots up; exploring ({self.sim.clock} clock)")
-                if self.sim.clock == "lockstep":
+                if self.sim.clock != "realtime":
                     reason = self._lockstep(node, rclpy, s, publish, publish_again)
                 else:
                     reason = self._realtime(node, rclpy, s, publish)
@@ -380,8 +387,8 @@ class RosSim:
         return summary
 
     def _lockstep(self, node, rclpy, s, publish, publish_again) -> str:
-        """``--clock lockstep``: the clock runs in syncs. Each sync advances simulated time (a publish
-        period, or to the next arrival), moves and scans, delivers what the link let through by
+        """``--clock lockstep`` (and ``steps``): the clock runs in syncs. Each sync advances simulated
+        time (``sync_dt``), moves and scans, delivers what the link let through by
         then, publishes the maps and poses, and announces itself with what each node must have; it
         ends when every live node has acted on it (its status names the sync, and its goals and team
         messages have come), and the messages sent in it enter the link then, in robot order. So
@@ -396,9 +403,11 @@ class RosSim:
             self.move(dt)
             self.channel.set_positions({i: tuple(r.xy) for i, r in enumerate(self.robots)})
             self._deliver(s)
+            if self.sim.clock == "steps":  # every robot is at its step's end: each map goes out, stamped as its pose
+                for r in self.robots:
+                    r.arrived = r.alive
             publish(maps=True)
-            tick = self.tick_message(k)
-            s.put(Z.KEY_CONTROL, tick)
+            s.put(Z.KEY_CONTROL, self.tick_message(k))
             since = last_put = time.perf_counter()
             while True:
                 rclpy.spin_once(node, timeout_sec=0.002)
@@ -408,7 +417,7 @@ class RosSim:
                     break
                 if now - last_put >= 1.0:  # a node that came back since: it has not heard this sync
                     publish_again()
-                    s.put(Z.KEY_CONTROL, tick)
+                    s.put(Z.KEY_CONTROL, self.tick_message(k))  # anew: its inbox count starts from 0
                     last_put = now
             self.syncs = k
             self._send_pending()
