@@ -28,25 +28,18 @@ class TlsError(ValueError):
     """TLS files or endpoints that cannot be used; the message says which and why."""
 
 
+def _named(name: str) -> property:
+    """A file of the folder by its fixed name (one place for each name)."""
+    return property(lambda self: self.folder / name, doc=name)
+
+
 @dataclass(frozen=True)
 class TlsFiles:
     folder: Path
-
-    @property
-    def ca(self) -> Path:
-        return self.folder / "ca.pem"
-
-    @property
-    def ca_key(self) -> Path:
-        return self.folder / "ca.key"
-
-    @property
-    def cert(self) -> Path:
-        return self.folder / "router.pem"
-
-    @property
-    def key(self) -> Path:
-        return self.folder / "router.key"
+    ca = _named("ca.pem")
+    ca_key = _named("ca.key")
+    cert = _named("router.pem")
+    key = _named("router.key")
 
     def robot_cert(self, i: int) -> Path:
         return self.folder / f"robot{i}.pem"

@@ -285,11 +285,11 @@ def hostile_wire_bytes(tmp: Path):
     try:
         wait_for_port(port)
         with Z.open_session(Z.make_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as rogue:
-            forged = RobotMessage.learned(1, 0, 0.0, 0.0, 0, np.zeros(64, np.float32)).encode()
-            for _ in range(60):
-                rogue.put(Z.key_outbox(0), b"\x92\x01garbage")
-                rogue.put(Z.key_outbox(0), forged)  # claims robot 1 on robot 0's key
-                time.sleep(0.05)
+            # garbage, and a well-formed message that claims robot 1 on robot 0's key, taking turns
+            payloads = (b"\x92\x01garbage", RobotMessage.learned(1, 0, 0.0, 0.0, 0, np.zeros(64, np.float32)).encode())
+            for k in range(120):
+                rogue.put(Z.key_outbox(0), payloads[k % 2])
+                time.sleep(0.025)
         _, err = p.communicate(timeout=240)
     finally:
         if p.poll() is None:
