@@ -126,9 +126,12 @@ def _sweep_values(text: str, flag: str, parse) -> list:
     return out
 
 
+# sweep takes these link settings as lists (link_grid); every other link setting is one value for all cells
+SWEPT_LINK_FIELDS = ("bandwidth_bps", "loss", "latency_s", "gilbert", "range_m")
+
+
 @user_errors
-@takes(RunSettings, include=("world", "link.jitter_s", "link.burst_bytes", "link.max_message_bytes", "link.queue",
-                             "team.checkpoint"))
+@takes(RunSettings, include=("world", "link", "team.checkpoint"), exclude=tuple(f"link.{f}" for f in SWEPT_LINK_FIELDS))
 @takes(MapSet, into="ms")
 def sweep(
     s: RunSettings,
