@@ -200,7 +200,9 @@ def make_planner(name: str, checkpoint: str | None = None, message_ablation: str
         options["message_ablation"] = message_ablation
     if message_format != "f32":
         options["message_format"] = message_format
-    return PLANNERS[name].factory(**options)
+    planner = PLANNERS[name].factory(**options)
+    planner.name = name  # the registry's name is what summaries and records report (a class may serve two entries)
+    return planner
 
 
 def message_bytes(name: str, map_shape: tuple[int, int], message_format: str = "f32", truth=None) -> int:
