@@ -201,49 +201,54 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: 
     return json.loads(out.read_text())
 
 
-def test_ros2_sim_team_explores_to_theta(tmp_path, ros_env):
-    """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) reach theta;
-    every robot published goals and maps; the simulator's channel applied the link; the lockstep
-    clock ran in syncs and never gave up on a live node. (D against `run`, and the same episode
-    for the same seed: the benchmark-marked test below, on the full-size map.)"""
-    s = _team(tmp_path, ros_env, seed=0, world=small_map(tmp_path))
-    assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
-    assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0 and s["syncs"] > 10
-    assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
-
-
-@pytest.mark.benchmark
-def test_ros2_sim_team_d_is_near_run(tmp_path, ros_env):
-    """D near the step-synchronous run's on the same map, seed and link (`sim` here: it gives the
-    same episode as `run`, tests/test_runtime.py), and the lockstep simulator gives the same
-    episode twice for one seed (its syncs: every node acts on the same inputs at the same simulated
-    times, however loaded the machine). They differ because robots decide asynchronously, each when
-    it arrives, without `run`'s step-end wait for the slowest, scan along the way, not only at
-    nodes, replace a goal whose utility is gone before reaching it, and which team message reaches
-    whom by a decision depends on the order of arrivals. Over seeds 0-5 on this map
-    (tools/ros2_vs_run.py --send-period 1000) the ratio was 0.94, 0.84, 1.21, 0.70, 0.57, 0.97
-    (run's D spreads over 176-320 m, the simulator's over 182-220 m): seed 0's episode is within
-    15 %, which is no property of every seed; this holds that episode, and the determinism."""
+def _run_reference(seed: int) -> dict:
+    """The step-synchronous episode on the team test's map, seed and link: in-process `sim`, which
+    gives `run`'s episode (tests/test_runtime.py: distributed == in-process)."""
     from agent.episode import Episode, EpisodeConfig
     from agent.planners import make_planner
     from comms.link import LinkConfig
     from world.maps import generate_dungeon
     from world.world import WorldConfig
 
+    return Episode(generate_dungeon(7), lambda i: make_planner("learned"),
+                   EpisodeConfig(n_robots=3, seed=seed, world=WorldConfig(),
+                                 link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
+
+
+def test_ros2_sim_team_explores_to_theta_near_run(tmp_path, ros_env):
+    """3 `ros2 sim` robots and 3 explore nodes (learned, secure, 9.6 kbps / 10 % loss) on generated
+    map 7 reach theta; every robot published goals and maps; the simulator's channel applied the
+    link; the lockstep clock ran in syncs and never gave up on a live node; and D is within 15 % of
+    `run`'s on the same map, seed and link.
+
+    The lockstep clock makes the episode a function of the seed (the benchmark test below runs it
+    twice), so this ratio is the same on any machine. It is seed 0's, fixed before measuring; D
+    against run is no bound for every seed: they differ because robots decide asynchronously, each
+    when it arrives, without `run`'s step-end wait for the slowest, scan along the way, not only at
+    nodes, replace a goal whose utility is gone before reaching it, and which team message reaches
+    whom by a decision depends on the order of arrivals. Over seeds 0-5 on this map
+    (tools/ros2_vs_run.py --send-period 1000) the ratio was 0.94, 0.84, 1.21, 0.70, 0.57, 0.97
+    (run's D spreads over 176-320 m, the simulator's over 182-220 m)."""
     s = _team(tmp_path, ros_env, seed=0)
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
+    assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0 and s["syncs"] > 10
     assert s["messages"]["dropped"]["loss"] > 0  # the simulator's channel applied the link
+    ref = _run_reference(seed=0)
+    assert ref["success"]
+    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.15 * ref["distance_max_m"], \
+        (s["distance_max_m"], ref["distance_max_m"])
+
+
+@pytest.mark.benchmark
+def test_ros2_sim_gives_the_same_episode_twice(tmp_path, ros_env):
+    """The lockstep simulator gives the same episode twice for one seed (its syncs: every node acts
+    on the same inputs at the same simulated times, however loaded the machine)."""
+    s = _team(tmp_path, ros_env, seed=0)
     (tmp_path / "again").mkdir()
     again = _team(tmp_path / "again", ros_env, seed=0)
     same = ("distance_per_robot_m", "goals_per_robot", "decisions_by_trigger", "upload_bytes", "download_bytes",
             "messages", "sim_time_s", "syncs")
     assert {k: again[k] for k in same} == {k: s[k] for k in same}
-    ref = Episode(generate_dungeon(7), lambda i: make_planner("learned"),
-                  EpisodeConfig(n_robots=3, seed=0, world=WorldConfig(),
-                                link=LinkConfig(bandwidth_bps=9600.0, loss=0.1))).run()
-    assert ref["success"]
-    assert abs(s["distance_max_m"] - ref["distance_max_m"]) <= 0.15 * ref["distance_max_m"], \
-        (s["distance_max_m"], ref["distance_max_m"])
 
 
 def test_killing_one_explore_node_the_others_finish(tmp_path, ros_env):
