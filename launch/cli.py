@@ -24,7 +24,7 @@ maps_app.command("show")(cmd_tools.maps_show)
 
 
 LIST_FLAGS = {"--robots", "--planners"}
-SWEEP_LIST_FLAGS = LIST_FLAGS | {"--bandwidth", "--loss", "--latency", "--gilbert", "--range"}
+SWEEP_LIST_FLAGS = LIST_FLAGS | cmd_bench.swept_link_flags()
 
 
 def _join_list_flags(argv: list[str]) -> list[str]:

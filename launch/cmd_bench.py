@@ -130,6 +130,15 @@ def _sweep_values(text: str, flag: str, parse) -> list:
 SWEPT_LINK_FIELDS = ("bandwidth_bps", "loss", "latency_s", "gilbert", "range_m")
 
 
+def swept_link_flags() -> set[str]:
+    """The flags of SWEPT_LINK_FIELDS (they take several values on sweep's command line)."""
+    import dataclasses
+
+    from comms.link import LinkConfig
+
+    return {f.metadata["flag"] for f in dataclasses.fields(LinkConfig) if f.name in SWEPT_LINK_FIELDS}
+
+
 @user_errors
 @takes(RunSettings, include=("world", "link", "team.checkpoint"), exclude=tuple(f"link.{f}" for f in SWEPT_LINK_FIELDS))
 @takes(MapSet, into="ms")

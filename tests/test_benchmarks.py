@@ -40,7 +40,7 @@ def test_in_offices_the_policy_with_map_changes_is_as_short_as_mtsp(tmp_path):
     shipped policy sending its belief's changes with its vector (learned-global-delta) explores
     every one and its mean D is within 5 % of map-sharing mtsp's, for about the upload of an
     episode of the vector-only learned planner and a fortieth of mtsp's (the 50-office bench: 293.0 m
-    against mtsp's 301.6; 20.8 kB against 21.2 and 964 kB: 384 B a step against 290, in fewer steps)."""
+    against mtsp's 301.6; 20.8 kB against 21.2 and 964 kB: 385 B a step against 292, in fewer steps)."""
     maps = tmp_path / "offices"
     r = subprocess.run([sys.executable, "-m", "launch.cli", "maps", "generate", "--style", "office", "--count", "10",
                         "--seed", "0", "--out", str(maps)], capture_output=True, text=True, timeout=600)

@@ -114,13 +114,14 @@ def test_every_float_flag_of_every_command_refuses_nan_and_inf(command, flag):
 
 
 def test_the_options_of_a_command_come_from_the_settings():
-    """A field added to LinkConfig appears on sim, run, world and bench without touching them."""
+    """A field added to LinkConfig appears on sim, run, world, bench and sweep without touching them
+    (sweep: as one value for every cell, or as a list for the fields it sweeps)."""
     import typer.main
 
     from launch.cli import app
 
     root = typer.main.get_command(app)
-    for name in ("sim", "run", "world", "bench"):
+    for name in ("sim", "run", "world", "bench", "sweep"):
         opts = {o for p in root.commands[name].params for o in getattr(p, "opts", [])}
         assert {lf.flag for lf in leaves(LinkConfig)} <= opts, name
     assert [f.name for f in dataclasses.fields(LinkConfig)] == [lf.field.name for lf in leaves(LinkConfig)]

@@ -78,8 +78,8 @@ def main() -> None:
               f"[{time.time() - t0:.0f} s]", flush=True)
     for k in rows[0]:
         d = np.array([r[k][0] for r in rows])
-        print(f"{k:14s} mean D {d.mean():7.1f} m  success {sum(r[k][1] for r in rows)}/{len(rows)}"
-              f"  vs mtsp {d.mean() / np.mean([r['mtsp'][0] for r in rows]):.2f}x")
+        ratio = f"  vs mtsp {d.mean() / np.mean([r['mtsp'][0] for r in rows]):.2f}x" if "mtsp" in rows[0] else ""
+        print(f"{k:14s} mean D {d.mean():7.1f} m  success {sum(r[k][1] for r in rows)}/{len(rows)}{ratio}")
 
 
 if __name__ == "__main__":

@@ -134,7 +134,7 @@ class PlannerSpec:
 PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
     PlannerSpec("learned", _learned, "the shipped checkpoint", version=8, learned=True,
                 message_formats=("f32", "f16", "q8", "q4"), process_mb=50, typical_message=_vector),
-    PlannerSpec("learned-global", _learned_global, "the policy on the shared union map (privileged)", version=5,
+    PlannerSpec("learned-global", _learned_global, "the policy on the union of the team's maps, sent whole (the paper's global_map)", version=5,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
     PlannerSpec("learned-global-delta", _learned_global_delta, "learned-global sending map changes and key frames",
                 version=5, learned=True, process_mb=55, typical_message=_key_frame_and_vector),

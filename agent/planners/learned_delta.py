@@ -1,4 +1,4 @@
-"""`learned-global-delta`: the privileged learned-global planner with the map sharing of mtsp-delta.
+"""`learned-global-delta`: the map-sharing learned-global planner with the map sharing of mtsp-delta.
 
 The policy and the observation are learned-global's (the union of shared maps); only the message
 differs: instead of its whole belief every step, a robot sends its 64-float vector with a key
