@@ -27,18 +27,24 @@ KIND_MAP_Z = "map_z"  # belief, int8 per cell, zlib-compressed
 KIND_MAP_LEARNED = "map_learned"  # 64 float32 then the belief, int8 per cell (the paper's global_map)
 KIND_MAP_DELTA = "map_delta"  # a key frame (whole belief) or the cells changed since the last broadcast, deflated
 KIND_MAP_DELTA_LEARNED = "map_delta_learned"  # 64 float32 then a map_delta key frame or delta (learned-global-delta)
+KIND_MAP_DELTA_LEARNED_Q4 = "map_delta_learned_q4"  # the same with the vector as q4 (34 B, learned_q4's payload)
 KIND_BEACON = "beacon"  # position only, 6 bytes: sender, step, node (receivers place the node on their lattice)
 # the learned vector quantised, sent in the compact wire format (below): 64 x float16 (128 B), int8
 # with a per-message float16 scale (66 B), 4-bit with a float16 scale (34 B)
 KIND_F16, KIND_Q8, KIND_Q4 = "learned_f16", "learned_q8", "learned_q4"
 QUANTISED = {KIND_F16: 2 * LEARNED_DIM, KIND_Q8: 2 + LEARNED_DIM, KIND_Q4: 2 + LEARNED_DIM // 2}  # payload bytes
 MESSAGE_FORMATS = {"f32": KIND_LEARNED, "f16": KIND_F16, "q8": KIND_Q8, "q4": KIND_Q4}
+DELTA_VECTOR_FORMATS = {"f32": KIND_MAP_DELTA_LEARNED, "q4": KIND_MAP_DELTA_LEARNED_Q4}  # learned-global-delta's kinds
 KINDS = (KIND_NONE, KIND_LEARNED, KIND_GOAL, KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4,
-         KIND_MAP_DELTA, KIND_BEACON, KIND_MAP_DELTA_LEARNED)
+         KIND_MAP_DELTA, KIND_BEACON, KIND_MAP_DELTA_LEARNED, KIND_MAP_DELTA_LEARNED_Q4)
 # kinds whose ``belief()`` a receiver merges (a map_delta's is the changed cells on an unknown map)
-MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED)
-VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4, KIND_MAP_DELTA_LEARNED)
-DELTA_KINDS = (KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED)  # map payloads that are key frames or deltas
+MAP_KINDS = (KIND_MAP, KIND_MAP_Z, KIND_MAP_LEARNED, KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED, KIND_MAP_DELTA_LEARNED_Q4)
+VECTOR_KINDS = (KIND_LEARNED, KIND_MAP_LEARNED, KIND_F16, KIND_Q8, KIND_Q4, KIND_MAP_DELTA_LEARNED,
+                KIND_MAP_DELTA_LEARNED_Q4)
+DELTA_KINDS = (KIND_MAP_DELTA, KIND_MAP_DELTA_LEARNED, KIND_MAP_DELTA_LEARNED_Q4)  # key frames or deltas
+# map kinds whose payload starts with the vector: its bytes there
+VECTOR_PREFIX_BYTES = {KIND_MAP_LEARNED: LEARNED_BYTES, KIND_MAP_DELTA_LEARNED: LEARNED_BYTES,
+                       KIND_MAP_DELTA_LEARNED_Q4: QUANTISED[KIND_Q4]}
 
 # Compact wire format of the quantised kinds, so a whole message fits one small radio frame (a q4
 # message is 45 B: one LoRa frame at its slowest data rates carries 51 B; q8, 77 B, fits its 222 B):
@@ -265,9 +271,12 @@ class Payload:
 
     @classmethod
     def map_delta_and_vector(cls, belief: np.ndarray, previous: np.ndarray | None, seq: int,
-                             vec: np.ndarray) -> "Payload":
-        """learned-global over deltas: the 64-float vector (float32) then ``map_delta``'s bytes."""
-        return cls(KIND_MAP_DELTA_LEARNED, cls.vector(vec).data + encode_map_delta(belief, previous, seq),
+                             vec: np.ndarray, fmt: str = "f32") -> "Payload":
+        """learned-global over deltas: the 64-float vector (float32, or q4 with ``fmt``) then
+        ``map_delta``'s bytes."""
+        if fmt not in DELTA_VECTOR_FORMATS:
+            raise MessageError(f"a map delta carries its vector as {' or '.join(DELTA_VECTOR_FORMATS)}, got {fmt!r}")
+        return cls(DELTA_VECTOR_FORMATS[fmt], cls.vector(vec, fmt).data + encode_map_delta(belief, previous, seq),
                    tuple(belief.shape))
 
     @classmethod
@@ -333,6 +342,8 @@ class RobotMessage:
             raise MessageError(f"message from robot {self.sender} carries {self.kind!r}, not a learned vector")
         if self.kind in QUANTISED:
             return dequantise(self.payload, self.kind)
+        if self.kind == KIND_MAP_DELTA_LEARNED_Q4:
+            return dequantise(self.payload[:VECTOR_PREFIX_BYTES[self.kind]], KIND_Q4)
         return np.frombuffer(self.payload[:LEARNED_BYTES], dtype="<f4").astype(np.float32)
 
     def belief(self) -> np.ndarray:
@@ -358,7 +369,7 @@ class RobotMessage:
         return decode_map_delta(self._delta_bytes(), self.shape)
 
     def _delta_bytes(self) -> bytes:
-        return self.payload[LEARNED_BYTES:] if self.kind == KIND_MAP_DELTA_LEARNED else self.payload
+        return self.payload[VECTOR_PREFIX_BYTES.get(self.kind, 0):]
 
     def goal(self) -> int:
         if self.kind != KIND_GOAL:
@@ -408,8 +419,8 @@ def decode_message(data: bytes, max_bytes: int | None = None) -> RobotMessage:
     if kind in QUANTISED:
         raise MessageError(f"{kind} travels in the compact format only")
     msg = RobotMessage(sender, step, float(x), float(y), node, kind, payload, (shape[0], shape[1]))
-    if kind in (KIND_MAP_LEARNED, KIND_MAP_DELTA_LEARNED) and len(payload) < LEARNED_BYTES:
-        raise MessageError(f"{kind} payload must start with {LEARNED_BYTES} vector bytes")
+    if kind in VECTOR_PREFIX_BYTES and len(payload) < VECTOR_PREFIX_BYTES[kind]:
+        raise MessageError(f"{kind} payload must start with {VECTOR_PREFIX_BYTES[kind]} vector bytes")
     if kind in VECTOR_KINDS and not np.isfinite(msg.vector()).all():
         raise MessageError("learned vector holds NaN or infinity")
     if kind in DELTA_KINDS:

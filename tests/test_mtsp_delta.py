@@ -7,8 +7,8 @@ import pytest
 from agent.episode import Episode, EpisodeConfig
 from agent.planners import check_options, make_planner, message_bytes
 from comms.link import LinkConfig
-from comms.schema import (KIND_MAP_DELTA, MAX_DELTA_CELLS, MessageError, Payload, RobotMessage, _deflate, _varints,
-                          decode_message)
+from comms.schema import (KIND_MAP_DELTA, MAX_DELTA_CELLS, SCHEMA_VERSION, MessageError, Payload, RobotMessage, _deflate,
+                          _varints, decode_message)
 from world.world import WorldConfig
 
 
@@ -139,7 +139,7 @@ def test_a_lost_delta_is_healed_in_the_team_belief(dungeon):
 
 
 def _packed(payload: bytes, shape=(4, 5), kind=KIND_MAP_DELTA) -> bytes:
-    return msgpack.packb([2, "m", 1, 0, 0.0, 0.0, 0, kind, payload, list(shape)])
+    return msgpack.packb([SCHEMA_VERSION, "m", 1, 0, 0.0, 0.0, 0, kind, payload, list(shape)])
 
 
 def test_roundtrip_and_hostile_bytes_raise_only_message_errors():
@@ -211,3 +211,30 @@ def test_learned_global_over_deltas_decides_as_learned_global_for_a_fraction_of_
     m = runs["learned-global-delta"][1].robots[0].sent
     back = decode_message(m.encode())
     assert np.array_equal(back.vector(), m.vector()) and back.map_delta().seq == m.map_delta().seq
+
+
+def test_learned_global_delta_sends_its_vector_as_q4_on_request(dungeon):
+    """--message-format q4: the vector travels as learned_q4's 34 bytes before the map delta (220
+    fewer a message than float32); it reads back as the quantised vector, the map delta is the same
+    bytes, and a payload shorter than the vector is a MessageError. Other formats are refused."""
+    from comms.schema import KIND_MAP_DELTA_LEARNED_Q4, KIND_Q4, dequantise, quantise
+
+    runs = {}
+    for fmt in ("f32", "q4"):
+        ep = _episode(dungeon, "learned-global-delta", n=3, max_steps=12, message_format=fmt)
+        sizes = []
+        ep.on_step.append(lambda e, rec, sizes=sizes: sizes.append([len(r.sent.encode()) for r in e.robots]))
+        runs[fmt] = (ep.run(), ep, sizes)
+    q4 = runs["q4"][1].robots[0].sent
+    assert q4.kind == KIND_MAP_DELTA_LEARNED_Q4
+    back = decode_message(q4.encode())
+    assert np.array_equal(back.vector(), dequantise(quantise(q4.vector(), KIND_Q4), KIND_Q4))
+    assert back._delta_bytes() == q4._delta_bytes() and len(back.payload) == 34 + len(back._delta_bytes())
+    assert back.map_delta().seq == q4.map_delta().seq
+    first_f32, first_q4 = runs["f32"][2][1], runs["q4"][2][1]  # step 2: both send vector + the same delta
+    # 222 payload bytes fewer, less 3 for the longer kind name, plus 1 for msgpack's shorter bin length
+    assert [a - b for a, b in zip(first_f32, first_q4)] == [222 - 3 + 1] * 3
+    with pytest.raises(MessageError):
+        decode_message(_packed(b"\x00" * 20, kind=KIND_MAP_DELTA_LEARNED_Q4))
+    with pytest.raises(ValueError):
+        check_options("learned-global-delta", message_format="q8")

@@ -101,7 +101,7 @@ def _key_frame_and_vector(shape, fmt, belief, known):
 
     from comms.schema import Payload
 
-    return Payload.map_delta_and_vector(known, None, 0, np.zeros(64))
+    return Payload.map_delta_and_vector(known, None, 0, np.zeros(64), fmt)
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,8 @@ PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
     PlannerSpec("learned-global", _learned_global, "the policy on the union of the team's maps, sent whole (the paper's global_map)", version=5,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
     PlannerSpec("learned-global-delta", _learned_global_delta, "learned-global sending map changes and key frames",
-                version=5, learned=True, process_mb=55, typical_message=_key_frame_and_vector),
+                version=5, learned=True, message_formats=("f32", "q4"), process_mb=55,
+                typical_message=_key_frame_and_vector),
     PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", version=3, process_mb=80, typical_message=_map),
     PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", version=3, process_mb=80,
                 typical_message=_key_frame),

@@ -5,7 +5,7 @@ differs: instead of its whole belief every step, a robot sends its 64-float vect
 frame or a delta of its belief (``agent.planners.mtsp_delta.DeltaStream``, payload kind
 ``map_delta_learned``). Merging is monotone and order-free, so on an ideal link every robot's merged
 belief is at every step the one learned-global builds, and the two decide identically (tested),
-for the bytes of mtsp-delta plus the vector.
+for the bytes of mtsp-delta plus the vector (256 B as float32; 34 B with ``--message-format q4``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ class LearnedGlobalDeltaPlanner(LearnedPlanner):
         part = self.stream.next(view.belief)
         if self._last_mu is None:
             return Payload.map_delta(*part)
-        return Payload.map_delta_and_vector(*part, self._last_mu)
+        return Payload.map_delta_and_vector(*part, self._last_mu, self.message_format)
 
     def decide(self, obs, inbox, view) -> int:
         self.stream.decided(view.belief)
