@@ -107,7 +107,8 @@ class TeamSettings:
     message_format: str = opt("f32", flag="--message-format", choices=MESSAGE_FORMATS,
                               help="Learned planner: how its 64-float vector travels: f32 (297 B message), f16 (139 B), "
                                    "q8 (77 B: int8 + scale) or q4 (45 B: 4-bit + scale, one 51-byte LoRa frame); "
-                                   "quantised formats use a compact header.")
+                                   "quantised formats use a compact header. learned-global-delta: f32 or q4 "
+                                   "(the vector before its map changes: 34 B instead of 256).")
 
     send_policy: str = opt("always", flag="--send-policy",
                            help="When a learned robot sends its vector: always (every step), or "
@@ -123,7 +124,8 @@ class TeamSettings:
         if self.message_ablation is not None and self.planner not in LEARNED:
             raise UsageError(f"--message-ablation applies to the learned planners, not {self.planner!r}")
         if self.message_format not in PLANNERS[self.planner].message_formats:
-            raise UsageError(f"--message-format {self.message_format} applies to the learned planner, not {self.planner!r}")
+            takers = ", ".join(n for n, p in PLANNERS.items() if self.message_format in p.message_formats)
+            raise UsageError(f"--message-format {self.message_format} applies to {takers}, not {self.planner!r}")
 
 
 @dataclass(frozen=True)
