@@ -78,6 +78,39 @@ def bw(*args: str, env: dict) -> subprocess.Popen:
                             text=True, cwd=ROOT, env=env)
 
 
+def test_a_node_against_the_simulator_plans_on_its_graph():
+    """`ros2 sim` announces the world's waypoint graph (world.placement: nodes behind doors and in
+    corridors the 4 m lattice misses); it reads back as the same cells, and an explorer given it
+    plans on that lattice. The node's planning grid of a published map is the map's own grid (its
+    resolution travels as float32: 87 cells of 0.4 m once came out as 88)."""
+    import types
+
+    import msgpack
+
+    from launch.ros2 import msgs as M
+    from launch.ros2.explore import Explorer, TeamMember
+    from launch.ros2.radio import Graph
+    from launch.ros2.settings import ExploreSettings
+    from launch.ros2.sim import RosSim
+    from world.buildings import generate_office
+    from world.lattice import Lattice
+    from world.world import World, WorldConfig
+
+    gmap = generate_office(3).grid()
+    world = World(gmap, 3, WorldConfig(), 0)
+    assert world.lattice.slots == 2  # an office: placed nodes beside the lattice points
+    g = Graph.parse(msgpack.unpackb(RosSim.graph_message(types.SimpleNamespace(world=world))))
+    assert g.shape == gmap.shape and g.cell_size == gmap.cell_size
+    assert np.array_equal(g.cells, world.lattice.node_cells())
+    msg = M.occupancy_grid(gmap.grid.astype(np.int8), M.PlanningFrame(gmap.origin_xy, gmap.shape, gmap.cell_size), "map", 0.0)
+    msg.info.resolution = float(np.float32(msg.info.resolution))  # as it arrives over DDS: a float32
+    frame = M.PlanningFrame.of_grid(msg, 0.4)
+    assert frame.shape == gmap.shape
+    ex = Explorer(TeamMember(0, 3, planner="greedy"), ExploreSettings(), frame, g.cells)
+    assert ex.agent.lattice == world.lattice and ex.agent.lattice != Lattice(gmap.shape, gmap.cell_size, 4.0)
+    assert Graph.parse(["graph", [2, 2], 0.4, 4.0, b"x"]) is None and Graph.parse(["tick", 1]) is None
+
+
 def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):
     """0.05 m resolution, origin (-12.3, 4.7), values 0 / 100 / -1 (no negate): a walled room whose
     south-west quarter is known free, the rest unknown (checked to fail with the rows resampled

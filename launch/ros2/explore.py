@@ -53,6 +53,7 @@ class Explorer:
     team: TeamMember
     settings: ExploreSettings
     frame: object  # launch.ros2.msgs.PlanningFrame
+    placement: object = None  # (n, 2) int32 node cells on ``frame`` (a simulator's graph); None: the plain lattice
     agent: RobotAgent = field(init=False)
     belief_in: np.ndarray | None = field(default=None, init=False)  # the latest resampled SLAM map
     pose: tuple[float, float] | None = field(default=None, init=False)  # map frame
@@ -70,7 +71,8 @@ class Explorer:
 
     def __post_init__(self) -> None:
         spec = WorldConfig().lattice_spec
-        lattice = Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m)
+        lattice = (Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m) if self.placement is None else
+                   Lattice.placed(self.frame.shape, self.frame.cell_size, spec.spacing_m, self.placement))
         planner = make_planner(self.team.planner, self.team.checkpoint, None, self.team.message_format)
         self.agent = RobotAgent(self.team.robot, self.team.robots, lattice, planner, spec,
                                 seed=seeds_for(self.team.seed, self.team.robots).robot(self.team.robot))
@@ -197,18 +199,44 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
     marker_pub = node.create_publisher(MarkerArray, topics.topic("exploration/markers"), 1)
     status_pub = node.create_publisher(String, topics.topic("exploration/status"), latched)
     state: dict = {"explorer": None, "frame": None, "last_send": -math.inf, "last_info": 0.0, "goals": 0, "acted": 0,
-                   "pose": None}
+                   "pose": None, "map_msg": None}
     inbox: list = []  # team messages not yet handed to the explorer
 
+    def placement_for(frame) -> np.ndarray | None:
+        """Against a simulator: its graph's node cells when the planning grid is its grid (the nodes
+        `run`'s robots plan on: behind doors, along corridors); else the plain 4 m lattice."""
+        g = radio.graph
+        if g is None:
+            return None
+        if g.shape != tuple(frame.shape) or abs(g.cell_size - frame.cell_size) > 1e-9:
+            log(f"robot {team.robot}: warning: the simulator's graph is on a {g.shape[1]} x {g.shape[0]} grid of "
+                f"{g.cell_size:g} m cells, this node plans on {frame.shape[1]} x {frame.shape[0]} of {frame.cell_size:g} m: "
+                f"the plain 4 m lattice is used (it can miss narrow corridors)")
+            return None
+        return g.cells
+
     def on_map(msg: OccupancyGrid) -> None:
-        if state["frame"] is None:
-            e = settings.extent
-            state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
-                              else M.PlanningFrame.of_grid(msg, settings.cell_size))
-            state["explorer"] = Explorer(team, settings, state["frame"])
-            log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
-                f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g})")
+        if state["explorer"] is None:
+            state["map_msg"] = msg  # the latest, until the explorer starts
+            start_explorer()
+        else:
+            state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
+
+    def start_explorer() -> None:
+        """At the first map; against a simulator (world mode), once its graph has come too."""
+        msg = state["map_msg"]
+        if state["explorer"] is not None or msg is None or (radio_cfg.mode == "world" and radio.graph is None):
+            return
+        e = settings.extent
+        state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
+                          else M.PlanningFrame.of_grid(msg, settings.cell_size))
+        placement = placement_for(state["frame"])
+        state["explorer"] = Explorer(team, settings, state["frame"], placement)
+        log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
+            f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g}); "
+            + ("the simulator's graph" if placement is not None else "the 4 m lattice"))
         state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
+        state["map_msg"] = None
 
     pose_type = {"pose": PoseStamped, "pose_cov": PoseWithCovarianceStamped, "odom": Odometry}[topics.pose_type]
     node.create_subscription(OccupancyGrid, topics.topic(topics.map_topic), on_map, latched)
@@ -276,6 +304,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             clock runs free); under a lockstep simulator, only the radio's upkeep and the markers."""
             inbox.extend(radio.poll())
             radio.tick()
+            start_explorer()  # a map that came before the simulator's graph
             ex: Explorer | None = state["explorer"]
             if ex is None:
                 return
@@ -291,6 +320,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             while rclpy.ok() and not radio.done:
                 rclpy.spin_once(node, timeout_sec=0.005 if radio.sync is not None else 0.2)
                 inbox.extend(radio.poll())
+                start_explorer()
                 sy = radio.sync
                 if sy is not None and sy.k > state["acted"] and sync_inputs_came(state["explorer"], sy):
                     act(state["explorer"], sy.t_s, sy.k)

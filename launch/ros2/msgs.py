@@ -35,7 +35,9 @@ class PlanningFrame:
 
     @classmethod
     def covering(cls, x0: float, y0: float, x1: float, y1: float, cell_size: float) -> "PlanningFrame":
-        return cls((x0, y0), (int(math.ceil((y1 - y0) / cell_size - 1e-6)), int(math.ceil((x1 - x0) / cell_size - 1e-6))),
+        # 1e-4 of a cell: an OccupancyGrid's resolution is float32 (0.4 reads 0.4000000059604645), so
+        # 87 of its cells measure 87.0000013 planning cells, which must stay 87
+        return cls((x0, y0), (int(math.ceil((y1 - y0) / cell_size - 1e-4)), int(math.ceil((x1 - x0) / cell_size - 1e-4))),
                    cell_size)
 
     @classmethod

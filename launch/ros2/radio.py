@@ -46,6 +46,30 @@ class Sync:
     inboxes: int
 
 
+@dataclass(frozen=True)
+class Graph:
+    """The simulator's waypoint graph: where the world's nodes stand on its planning grid."""
+
+    shape: tuple[int, int]
+    cell_size: float
+    spacing_m: float
+    cells: "object"  # (n, 2) int32 numpy array
+
+    @classmethod
+    def parse(cls, v) -> "Graph | None":
+        """``["graph", [H, W], cell_size, spacing_m, cells bytes]``; None when it is not one."""
+        import numpy as np
+
+        try:
+            tag, shape, cs, spacing, raw = v
+            if tag != "graph" or len(raw) % 8:
+                return None
+            return cls((int(shape[0]), int(shape[1])), float(cs), float(spacing),
+                       np.frombuffer(raw, "<i4").reshape(-1, 2).copy())
+        except (TypeError, ValueError):
+            return None
+
+
 class Radio:
     def __init__(self, robot: int, n: int, cfg: RadioConfig):
         self.robot, self.n, self.cfg = robot, n, cfg
@@ -54,6 +78,7 @@ class Radio:
         self.sent = self.heard = self.malformed = 0
         self.inboxes = 0  # inbox samples taken off the queue (malformed ones too)
         self.sync: Sync | None = None  # world mode, a lockstep simulator: its latest sync
+        self.graph: Graph | None = None  # world mode: the simulator's waypoint graph
         self.shaper = Channel(n, cfg.link, seed=cfg.seed * 1000 + robot) if cfg.mode == "peer" else None
         self.t0 = time.monotonic()
         self.router_seen = time.monotonic()  # world mode: when the simulator's router was last connected
@@ -116,6 +141,9 @@ class Radio:
                 except Exception:  # noqa: BLE001 -- not ours
                     continue
                 self.done = self.done or (isinstance(v, list) and v[:1] == ["done"])
+                if isinstance(v, list) and v[:1] == ["graph"]:
+                    self.graph = Graph.parse(v) or self.graph
+                    continue
                 self._note_sync(v)
                 continue
             self.inboxes += 1

@@ -13,6 +13,7 @@ every node is lost, or every live node has nothing left; the summary names why.
 from __future__ import annotations
 
 import json
+import math
 import queue
 import time
 from collections import deque
@@ -199,6 +200,15 @@ class RosSim:
             return max(self.path_times_s(), default=self.sim.publish_period_s)
         return min(self.sim.publish_period_s, self.until_next_arrival_s())
 
+    def graph_message(self) -> bytes:
+        """The world's waypoint graph, as `run`'s world gives it in a robot's first scan: where the
+        nodes stand on this map (``world.placement``: behind doors, along corridors), on the planning
+        grid the maps are published on. ``["graph", [H, W], cell_size, spacing_m, cells int32 (n, 2)]``;
+        a node plans on it when its planning grid is that grid."""
+        lat = self.world.lattice
+        return msgpack.packb(["graph", list(lat.shape), float(lat.cell_size), float(lat.spacing_m),
+                              np.ascontiguousarray(lat.node_cells(), "<i4").tobytes()])
+
     def tick_message(self, k: int) -> bytes:
         """Sync ``k`` for every node: the simulated time, and per robot what it must have before it
         acts: the stamps of its latest map and pose, and how many inboxes the channel put to it."""
@@ -365,7 +375,8 @@ class RosSim:
             self.log(f"ros2 sim: {self.gmap.name}, {self.n} robots; waiting for their explore nodes "
                      f"(Zenoh {', '.join(self.listen)})")
             try:
-                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched)
+                graph = self.graph_message()
+                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched, every_second=lambda: s.put(Z.KEY_CONTROL, graph))
                 self.log(f"ros2 sim: {self.n} robots up; exploring ({self.sim.clock} clock)")
                 if self.sim.clock != "realtime":
                     reason = self._lockstep(node, rclpy, s, publish, publish_again)
@@ -417,6 +428,7 @@ class RosSim:
                     break
                 if now - last_put >= 1.0:  # a node that came back since: it has not heard this sync
                     publish_again()
+                    s.put(Z.KEY_CONTROL, self.graph_message())
                     s.put(Z.KEY_CONTROL, self.tick_message(k))  # anew: its inbox count starts from 0
                     last_put = now
             self.syncs = k
@@ -432,10 +444,13 @@ class RosSim:
     def _realtime(self, node, rclpy, s, publish) -> str:
         """``--clock realtime``: simulated time is the wall clock times --time-scale, whatever the
         nodes do, as a real robot's would be; messages enter the link when they come."""
-        last_pub = last = time.perf_counter()
+        last_pub = last = last_graph = time.perf_counter()
         while True:
             rclpy.spin_once(node, timeout_sec=0.02)
             now = time.perf_counter()
+            if now - last_graph >= 1.0:  # for a node that comes back
+                s.put(Z.KEY_CONTROL, self.graph_message())
+                last_graph = now
             self._drain_events()
             self._send_pending()
             dt = (now - last) * self.sim.time_scale
@@ -452,11 +467,16 @@ class RosSim:
             if reason is not None:
                 return reason
 
-    def _wait_for_nodes(self, node, rclpy, timeout_s: float, matched=lambda i: True) -> None:
+    def _wait_for_nodes(self, node, rclpy, timeout_s: float, matched=lambda i: True, every_second=lambda: None) -> None:
         """Until every robot's node is up: on Zenoh (its liveliness) and on ROS (``matched``: a pose
-        published before its subscription matched would be lost, and the clock wait for it)."""
+        published before its subscription matched would be lost, and the clock wait for it).
+        ``every_second`` meanwhile (the graph's announcement, for nodes as they come up)."""
         t_end = time.monotonic() + timeout_s
+        last = -math.inf
         while not all(r.joined and matched(i) for i, r in enumerate(self.robots)):
+            if time.monotonic() - last >= 1.0:
+                every_second()
+                last = time.monotonic()
             if time.monotonic() > t_end:
                 up = [i for i, r in enumerate(self.robots) if r.joined and matched(i)]
                 raise TimeoutError(f"only robots {up} of {self.n} came up within {timeout_s:g} s")
