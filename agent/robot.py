@@ -60,12 +60,17 @@ class RobotAgent:
         planner.reset(robot, n_robots, seed)
 
     # ------------------------------------------------------------ world -> robot
-    def sense(self, scan: Scan, node: int, step: int) -> None:
+    def sense(self, scan: Scan, node: int, step: int, stood: bool = True) -> None:
+        """Take in a scan at ``node``. ``stood``: the robot sensed from the node itself, so it counts
+        as visited (its leftover frontiers read 0). A robot between nodes (`ros2 explore` taking in
+        its SLAM map on the way) is placed at ``node`` without that claim: claimed, the nearest node
+        of every point on the way read as seen from, and a team stopped with rooms left unseen."""
         self.node = int(node)
         self.step = int(step)
-        self.visited[self.node] = True
-        self.stood_on[self.node] = True
-        self.presumed_from[self.node] = True  # what it saw from here it knows: nothing to presume
+        if stood:
+            self.visited[self.node] = True
+            self.stood_on[self.node] = True
+            self.presumed_from[self.node] = True  # what it saw from here it knows: nothing to presume
         t0 = time.perf_counter()
         bbox = self.belief.apply(scan)
         self.belief_changed = bbox is not None

@@ -90,7 +90,9 @@ class Explorer:
         goal's utility is today's (``due``: a goal whose utility is gone is replaced at once, not
         when the robot arrives). Decisions still take the map in themselves."""
         if self.ready and not self.map_applied:
-            self.agent.sense(Scan(self.belief_in, (0, 0), self.frame.xy_to_cell(*self.pose)), self.current_node(), self.step)
+            node = self.agent.node if self.agent.node >= 0 else self.current_node()  # where it last decided
+            self.agent.sense(Scan(self.belief_in, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step,
+                             stood=self.at_node(node))
             self.map_applied = True
 
     def on_pose(self, x: float, y: float, stamp: float = math.inf) -> None:
@@ -114,6 +116,11 @@ class Explorer:
         rr, cc = self.node_cells[:, 0].clip(0, h - 1), self.node_cells[:, 1].clip(0, w - 1)
         free = grid[rr, cc] == FREE
         return int(np.argmin(np.where(free, d, d + 1e6)))
+
+    def at_node(self, node: int) -> bool:
+        """Whether the robot stands at ``node`` (within --arrive), so its map shows the view from it."""
+        gx, gy = self.frame.to_map(self.agent.node_xy[node])
+        return math.hypot(self.pose[0] - gx, self.pose[1] - gy) <= self.settings.arrive_m
 
     def due(self, now: float) -> str | None:
         """Why the node should decide now, or None."""
@@ -149,7 +156,8 @@ class Explorer:
         self.near = None
         node = self.current_node()
         window = self.belief_in
-        self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step)
+        self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step,
+                         stood=self.at_node(node))
         self.map_fresh = False
         self.map_applied = True
         latest = self.agent.receive(self.pending)
