@@ -260,8 +260,8 @@ def test_ros2_sim_team_explores_to_theta_near_run(tmp_path, ros_env):
     when it arrives, without `run`'s step-end wait for the slowest, scan along the way, not only at
     nodes, replace a goal whose utility is gone before reaching it, and which team message reaches
     whom by a decision depends on the order of arrivals. Over seeds 0-5 on this map
-    (tools/ros2_vs_run.py --send-period 1000) the ratio was 0.94, 0.84, 1.21, 0.70, 0.57, 0.97
-    (run's D spreads over 176-320 m, the simulator's over 182-220 m)."""
+    (tools/ros2_vs_run.py --send-period 1000) the ratio was 0.90, 1.27, 1.32, 0.73, 0.59, 0.97
+    (run's D spreads over 176-320 m, the simulator's over 188-274 m; seed 0: 210.1 m against 233.9)."""
     s = _team(tmp_path, ros_env, seed=0)
     assert s["success"] and s["done_reason"] == "theta" and s["lost_robots"] == []
     assert s["clock"] == "lockstep" and s["clock_hold_timeouts"] == 0 and s["syncs"] > 10
