@@ -183,10 +183,11 @@ def small_map(tmp_path: Path) -> list[str]:
     return ["--map", str(path)]
 
 
-def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: list[str] = ("--generate", "7")):
+def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: list[str] = ("--generate", "7"),
+          planner: list[str] = ()):
     """`ros2 sim` with 3 robots (secure, 9.6 kbps / 10 % loss) and 3 explore nodes (learned planner);
     a listener checks every robot's goals and maps. With ``kill``: SIGKILL that node once it has
-    sent a few goals. ``world``: the sim's map flags."""
+    sent a few goals. ``world``: the sim's map flags; ``planner``: the nodes' planner flags."""
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import OccupancyGrid
     from std_msgs.msg import String
@@ -207,7 +208,7 @@ def _team(tmp_path: Path, env: dict, seed: int, kill: int | None = None, world: 
              "--summary-json", str(out), env=env)
     # messages on new decisions only (as run sends one a step): no wall-clock re-sends to reorder the loss draws
     nodes = [bw("ros2", "explore", "--robot", str(i), "--robots", "3", "--seed", str(seed), "--connect",
-                f"tcp/127.0.0.1:{port}", "--send-period", "1000",
+                f"tcp/127.0.0.1:{port}", "--send-period", "1000", *planner,
                 env=env | {ENV_USER: f"robot{i}", ENV_PASSWORD: creds[f"robot{i}"]})
              for i in range(3)]
     try:
@@ -284,8 +285,20 @@ def test_ros2_sim_gives_the_same_episode_twice(tmp_path, ros_env):
     assert {k: again[k] for k in same} == {k: s[k] for k in same}
 
 
+def small_office(tmp_path: Path) -> list[str]:
+    """A 30 x 24 m generated office (rooms off 1-2.5 m corridors, 0.8-1 m doors) as map_server YAML."""
+    from world.buildings import generate_office
+
+    path = tmp_path / "office-5.yaml"
+    generate_office(5, (30.0, 24.0)).write(path)
+    return ["--map", str(path)]
+
+
 def test_killing_one_explore_node_the_others_finish(tmp_path, ros_env):
-    s = _team(tmp_path, ros_env, seed=1, kill=2, world=small_map(tmp_path))
+    """In an office, as a building team runs (learned-global-delta, q4 vectors, on the simulator's
+    graph): robot 2's node is killed; the others explore to theta and the summary names it lost."""
+    s = _team(tmp_path, ros_env, seed=1, kill=2, world=small_office(tmp_path),
+              planner=["--planner", "learned-global-delta", "--message-format", "q4"])
     assert s["lost_robots"] == [2]
     assert s["success"] and s["done_reason"] == "theta"
 
@@ -374,6 +387,39 @@ def test_the_goal_is_replaced_once_the_map_shows_its_utility_gone():
     ex.on_map(truth)  # SLAM has since seen the whole room
     ex.apply_map()
     assert ex.due(0.6) == "utility_gone"
+
+
+def test_a_node_counts_only_the_nodes_it_stood_at_as_visited():
+    """A SLAM map taken in on the way leaves the nearest node unvisited (a visited node's leftover
+    frontiers read 0: claimed, every node the robot passed near read as seen from, and a team in an
+    office stopped at 87 % with nothing left); a decision within --arrive of a node visits it."""
+    from launch.ros2.explore import Explorer, TeamMember
+    from launch.ros2.msgs import PlanningFrame
+    from launch.ros2.settings import ExploreSettings
+    from world.geometry import FREE, OCCUPIED
+
+    frame = PlanningFrame((0.0, 0.0), (50, 50), 0.4)
+    grid = np.full((50, 50), FREE, np.int8)
+    grid[[0, -1], :] = OCCUPIED
+    grid[:, [0, -1]] = OCCUPIED
+    ex = Explorer(TeamMember(0, 1, planner="greedy"), ExploreSettings(), frame)
+    ex.on_map(grid)
+    at = ex.agent.node_xy[ex.agent.lattice.node_cells()[:, 0] >= 0]
+    a, b = (frame.to_map(p) for p in (at[6], at[7]))  # two neighbouring nodes, 4 m apart
+    ex.on_pose(*a)
+    ex.decide(0.0)
+    node_a = ex.agent.node
+    assert ex.agent.visited[node_a]
+    ex.on_pose(a[0] + 0.7 * (b[0] - a[0]), a[1] + 0.7 * (b[1] - a[1]))  # on the way: nearer b, 1.2 m off
+    ex.on_map(grid.copy())
+    ex.apply_map()
+    node_b = ex.current_node()
+    assert node_b != node_a and not ex.agent.visited[node_b] and ex.agent.node == node_a
+    ex.decide(0.5)  # a decision on the way (its goal's utility gone, a timeout): placed at b, not there
+    assert ex.agent.node == node_b and not ex.agent.visited[node_b]
+    ex.on_pose(*b)
+    ex.decide(1.0)
+    assert ex.agent.visited[node_b]
 
 
 def _bare_sim(**sim):
