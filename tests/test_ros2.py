@@ -99,8 +99,8 @@ def test_a_node_against_the_simulator_plans_on_its_graph():
     gmap = generate_office(3).grid()
     world = World(gmap, 3, WorldConfig(), 0)
     assert world.lattice.slots == 2  # an office: placed nodes beside the lattice points
-    g = Graph.parse(msgpack.unpackb(RosSim.graph_message(types.SimpleNamespace(world=world))))
-    assert g.shape == gmap.shape and g.cell_size == gmap.cell_size
+    g = Graph.parse(msgpack.unpackb(RosSim.graph_message(types.SimpleNamespace(world=world, gmap=gmap))))
+    assert g.shape == gmap.shape and g.cell_size == gmap.cell_size and g.origin_xy == tuple(gmap.origin_xy)
     assert np.array_equal(g.cells, world.lattice.node_cells())
     msg = M.occupancy_grid(gmap.grid.astype(np.int8), M.PlanningFrame(gmap.origin_xy, gmap.shape, gmap.cell_size), "map", 0.0)
     msg.info.resolution = float(np.float32(msg.info.resolution))  # as it arrives over DDS: a float32
@@ -108,7 +108,10 @@ def test_a_node_against_the_simulator_plans_on_its_graph():
     assert frame.shape == gmap.shape
     ex = Explorer(TeamMember(0, 3, planner="greedy"), ExploreSettings(), frame, g.cells)
     assert ex.agent.lattice == world.lattice and ex.agent.lattice != Lattice(gmap.shape, gmap.cell_size, 4.0)
-    assert Graph.parse(["graph", [2, 2], 0.4, 4.0, b"x"]) is None and Graph.parse(["tick", 1]) is None
+    for bad in (["graph", [2, 2], 0.4, 4.0, b"x", [0, 0]], ["tick", 1], ["graph", [], 0.4, 4.0, b"", [0, 0]],
+                ["graph", {}, 0.4, 4.0, b"", [0, 0]], ["graph", [2, 2], float("nan"), 4.0, b"", [0, 0]],
+                ["graph", [2, 2], 0.4, 4.0, "text", [0, 0]], ["graph", [0, 2], 0.4, 4.0, b"", [0, 0]], None, 7):
+        assert Graph.parse(bad) is None, bad  # whatever is put on the control key, a node never fails on it
 
 
 def test_a_node_fed_a_hand_made_map_sends_a_goal_into_known_free_space(ros_env):

@@ -28,6 +28,9 @@ from world.sensing import Scan
 from world.world import WorldConfig
 
 
+GRAPH_WAIT_S = 10.0  # world mode: how long a node waits for the simulator's graph after its first map
+
+
 @dataclass(frozen=True)
 class TeamMember:
     robot: int
@@ -216,12 +219,20 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         g = radio.graph
         if g is None:
             return None
-        if g.shape != tuple(frame.shape) or abs(g.cell_size - frame.cell_size) > 1e-9:
-            log(f"robot {team.robot}: warning: the simulator's graph is on a {g.shape[1]} x {g.shape[0]} grid of "
-                f"{g.cell_size:g} m cells, this node plans on {frame.shape[1]} x {frame.shape[0]} of {frame.cell_size:g} m: "
-                f"the plain 4 m lattice is used (it can miss narrow corridors)")
-            return None
-        return g.cells
+        spacing = WorldConfig().lattice_spec.spacing_m
+        same = (g.shape == tuple(frame.shape) and abs(g.cell_size - frame.cell_size) < 1e-6 and abs(g.spacing_m - spacing) < 1e-6
+                and all(abs(a - b) < 1e-3 for a, b in zip(g.origin_xy, frame.origin_xy)))
+        if same:
+            try:
+                Lattice.placed(frame.shape, frame.cell_size, spacing, g.cells)
+                return g.cells
+            except ValueError:
+                pass
+        log(f"robot {team.robot}: warning: the simulator's graph ({g.shape[1]} x {g.shape[0]} cells of {g.cell_size:g} m "
+            f"from ({g.origin_xy[0]:g}, {g.origin_xy[1]:g}), {g.spacing_m:g} m spacing) does not fit this node's planning grid "
+            f"({frame.shape[1]} x {frame.shape[0]} of {frame.cell_size:g} m from ({frame.origin_xy[0]:g}, "
+            f"{frame.origin_xy[1]:g})): the plain 4 m lattice is used (it can miss narrow corridors)")
+        return None
 
     def on_map(msg: OccupancyGrid) -> None:
         if state["explorer"] is None:
@@ -231,10 +242,17 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
             state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
 
     def start_explorer() -> None:
-        """At the first map; against a simulator (world mode), once its graph has come too."""
+        """At the first map; against a simulator (world mode), once its graph has come too (it is
+        announced every second; after GRAPH_WAIT_S without it, the plain lattice, with a warning)."""
         msg = state["map_msg"]
-        if state["explorer"] is not None or msg is None or (radio_cfg.mode == "world" and radio.graph is None):
+        if state["explorer"] is not None or msg is None:
             return
+        if radio_cfg.mode == "world" and radio.graph is None:
+            waited = time.monotonic() - state.setdefault("map_since", time.monotonic())
+            if waited < GRAPH_WAIT_S:
+                return
+            log(f"robot {team.robot}: warning: no waypoint graph from the simulator in {GRAPH_WAIT_S:g} s: "
+                f"the plain 4 m lattice is used")
         e = settings.extent
         state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
                           else M.PlanningFrame.of_grid(msg, settings.cell_size))

@@ -54,19 +54,24 @@ class Graph:
     cell_size: float
     spacing_m: float
     cells: "object"  # (n, 2) int32 numpy array
+    origin_xy: tuple[float, float]
 
     @classmethod
     def parse(cls, v) -> "Graph | None":
-        """``["graph", [H, W], cell_size, spacing_m, cells bytes]``; None when it is not one."""
+        """``["graph", [H, W], cell_size, spacing_m, cells bytes, [x0, y0]]``; None when it is not a
+        well-formed one (whoever may put on the control key: a node never fails on it)."""
+        import math
+
         import numpy as np
 
         try:
-            tag, shape, cs, spacing, raw = v
-            if tag != "graph" or len(raw) % 8:
+            tag, shape, cs, spacing, raw, origin = v
+            h, w, cs, spacing, x0, y0 = int(shape[0]), int(shape[1]), float(cs), float(spacing), float(origin[0]), float(origin[1])
+            if (tag != "graph" or len(shape) != 2 or h < 1 or w < 1 or not all(map(math.isfinite, (cs, spacing, x0, y0)))
+                    or cs <= 0 or spacing <= 0 or not isinstance(raw, bytes) or len(raw) % 8):
                 return None
-            return cls((int(shape[0]), int(shape[1])), float(cs), float(spacing),
-                       np.frombuffer(raw, "<i4").reshape(-1, 2).copy())
-        except (TypeError, ValueError):
+            return cls((h, w), cs, spacing, np.frombuffer(raw, "<i4").reshape(-1, 2).copy(), (x0, y0))
+        except Exception:  # noqa: BLE001 -- anything malformed is not a graph
             return None
 
 

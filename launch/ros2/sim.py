@@ -203,11 +203,13 @@ class RosSim:
     def graph_message(self) -> bytes:
         """The world's waypoint graph, as `run`'s world gives it in a robot's first scan: where the
         nodes stand on this map (``world.placement``: behind doors, along corridors), on the planning
-        grid the maps are published on. ``["graph", [H, W], cell_size, spacing_m, cells int32 (n, 2)]``;
-        a node plans on it when its planning grid is that grid."""
+        grid the maps are published on. ``["graph", [H, W], cell_size, spacing_m, cells int32 (n, 2),
+        [x0, y0]]`` (the grid's lower-left corner in the map frame); a node plans on it when its
+        planning grid is that grid."""
         lat = self.world.lattice
         return msgpack.packb(["graph", list(lat.shape), float(lat.cell_size), float(lat.spacing_m),
-                              np.ascontiguousarray(lat.node_cells(), "<i4").tobytes()])
+                              np.ascontiguousarray(lat.node_cells(), "<i4").tobytes(),
+                              [float(v) for v in self.gmap.origin_xy]])
 
     def tick_message(self, k: int) -> bytes:
         """Sync ``k`` for every node: the simulated time, and per robot what it must have before it
