@@ -106,7 +106,8 @@ def test_a_node_against_the_simulator_plans_on_its_graph():
     msg.info.resolution = float(np.float32(msg.info.resolution))  # as it arrives over DDS: a float32
     frame = M.PlanningFrame.of_grid(msg, 0.4)
     assert frame.shape == gmap.shape
-    ex = Explorer(TeamMember(0, 3, planner="greedy"), ExploreSettings(), frame, g.cells)
+    ex = Explorer(TeamMember(0, 3, planner="greedy"), ExploreSettings(), frame,
+                  Lattice.placed(frame.shape, frame.cell_size, g.spacing_m, g.cells))
     assert ex.agent.lattice == world.lattice and ex.agent.lattice != Lattice(gmap.shape, gmap.cell_size, 4.0)
     for bad in (["graph", [2, 2], 0.4, 4.0, b"x", [0, 0]], ["tick", 1], ["graph", [], 0.4, 4.0, b"", [0, 0]],
                 ["graph", {}, 0.4, 4.0, b"", [0, 0]], ["graph", [2, 2], float("nan"), 4.0, b"", [0, 0]],

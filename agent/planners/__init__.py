@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Callable
 
 from agent.planners.base import Planner
+from comms.schema import DELTA_VECTOR_FORMATS
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "learned.pt"  # the shipped policy
 
@@ -137,7 +138,7 @@ PLANNERS: dict[str, PlannerSpec] = {spec.name: spec for spec in (
     PlannerSpec("learned-global", _learned_global, "the policy on the union of the team's maps, sent whole (the paper's global_map)", version=5,
                 learned=True, process_mb=55, typical_message=_map_and_vector),
     PlannerSpec("learned-global-delta", _learned_global_delta, "learned-global sending map changes and key frames",
-                version=5, learned=True, message_formats=("f32", "q4"), process_mb=55,
+                version=5, learned=True, message_formats=tuple(DELTA_VECTOR_FORMATS), process_mb=55,
                 typical_message=_key_frame_and_vector),
     PlannerSpec("mtsp", _mtsp, "map-sharing min-max mTSP (OR-tools)", version=3, process_mb=80, typical_message=_map),
     PlannerSpec("mtsp-delta", _mtsp_delta, "mtsp sending map changes and key frames", version=3, process_mb=80,

@@ -10,6 +10,7 @@ robot reaches the current one, when the goal's utility is gone, or after a timeo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -56,7 +57,7 @@ class Explorer:
     team: TeamMember
     settings: ExploreSettings
     frame: object  # launch.ros2.msgs.PlanningFrame
-    placement: object = None  # (n, 2) int32 node cells on ``frame`` (a simulator's graph); None: the plain lattice
+    lattice: Lattice | None = None  # its nodes on ``frame`` (a simulator's graph); None: the plain 4 m lattice
     agent: RobotAgent = field(init=False)
     belief_in: np.ndarray | None = field(default=None, init=False)  # the latest resampled SLAM map
     pose: tuple[float, float] | None = field(default=None, init=False)  # map frame
@@ -74,8 +75,7 @@ class Explorer:
 
     def __post_init__(self) -> None:
         spec = WorldConfig().lattice_spec
-        lattice = (Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m) if self.placement is None else
-                   Lattice.placed(self.frame.shape, self.frame.cell_size, spec.spacing_m, self.placement))
+        lattice = self.lattice or Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m)
         planner = make_planner(self.team.planner, self.team.checkpoint, None, self.team.message_format)
         self.agent = RobotAgent(self.team.robot, self.team.robots, lattice, planner, spec,
                                 seed=seeds_for(self.team.seed, self.team.robots).robot(self.team.robot))
@@ -213,21 +213,21 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
                    "pose": None, "map_msg": None}
     inbox: list = []  # team messages not yet handed to the explorer
 
-    def placement_for(frame) -> np.ndarray | None:
-        """Against a simulator: its graph's node cells when the planning grid is its grid (the nodes
-        `run`'s robots plan on: behind doors, along corridors); else the plain 4 m lattice."""
+    def lattice_for(frame) -> Lattice | None:
+        """Against a simulator: the lattice of its graph when the planning grid is its grid (the
+        nodes `run`'s robots plan on: behind doors, along corridors); else None (the plain lattice)."""
         g = radio.graph
         if g is None:
             return None
         spacing = WorldConfig().lattice_spec.spacing_m
         same = (g.shape == tuple(frame.shape) and abs(g.cell_size - frame.cell_size) < 1e-6 and abs(g.spacing_m - spacing) < 1e-6
                 and all(abs(a - b) < 1e-3 for a, b in zip(g.origin_xy, frame.origin_xy)))
+        lattice = None
         if same:
-            try:
-                Lattice.placed(frame.shape, frame.cell_size, spacing, g.cells)
-                return g.cells
-            except ValueError:
-                pass
+            with contextlib.suppress(ValueError):  # cells that do not fit its squares or the grid: warned below
+                lattice = Lattice.placed(frame.shape, frame.cell_size, spacing, g.cells)
+        if lattice is not None:
+            return lattice
         log(f"robot {team.robot}: warning: the simulator's graph ({g.shape[1]} x {g.shape[0]} cells of {g.cell_size:g} m "
             f"from ({g.origin_xy[0]:g}, {g.origin_xy[1]:g}), {g.spacing_m:g} m spacing) does not fit this node's planning grid "
             f"({frame.shape[1]} x {frame.shape[0]} of {frame.cell_size:g} m from ({frame.origin_xy[0]:g}, "
@@ -256,11 +256,11 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         e = settings.extent
         state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
                           else M.PlanningFrame.of_grid(msg, settings.cell_size))
-        placement = placement_for(state["frame"])
-        state["explorer"] = Explorer(team, settings, state["frame"], placement)
+        lattice = lattice_for(state["frame"])
+        state["explorer"] = Explorer(team, settings, state["frame"], lattice)
         log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
             f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g}); "
-            + ("the simulator's graph" if placement is not None else "the 4 m lattice"))
+            + ("the simulator's graph" if lattice is not None else "the 4 m lattice"))
         state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
         state["map_msg"] = None
 

@@ -107,6 +107,7 @@ class RosSim:
         self.hold_timeouts = 0  # lockstep syncs let go after decision_wait_s with a node still alive and silent
         self.syncs = 0
         self.pending: list = []  # (robot, message bytes) come since the last sync, in the order they came
+        self.graph_bytes = self.graph_message()  # announced every second to nodes coming up or back
         self.settings_doc = {"map": gmap.name, "robots": n, "seed": seed, "threshold": world_cfg.threshold,
                              **link.describe(), "speed_mps": sim.speed_mps, "time_scale": sim.time_scale,
                              "clock": sim.clock}
@@ -377,8 +378,8 @@ class RosSim:
             self.log(f"ros2 sim: {self.gmap.name}, {self.n} robots; waiting for their explore nodes "
                      f"(Zenoh {', '.join(self.listen)})")
             try:
-                graph = self.graph_message()
-                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched, every_second=lambda: s.put(Z.KEY_CONTROL, graph))
+                self._wait_for_nodes(node, rclpy, STARTUP_TIMEOUT_S, matched,
+                                     every_second=lambda: s.put(Z.KEY_CONTROL, self.graph_bytes))
                 self.log(f"ros2 sim: {self.n} robots up; exploring ({self.sim.clock} clock)")
                 if self.sim.clock != "realtime":
                     reason = self._lockstep(node, rclpy, s, publish, publish_again)
@@ -430,7 +431,7 @@ class RosSim:
                     break
                 if now - last_put >= 1.0:  # a node that came back since: it has not heard this sync
                     publish_again()
-                    s.put(Z.KEY_CONTROL, self.graph_message())
+                    s.put(Z.KEY_CONTROL, self.graph_bytes)
                     s.put(Z.KEY_CONTROL, self.tick_message(k))  # anew: its inbox count starts from 0
                     last_put = now
             self.syncs = k
@@ -451,7 +452,7 @@ class RosSim:
             rclpy.spin_once(node, timeout_sec=0.02)
             now = time.perf_counter()
             if now - last_graph >= 1.0:  # for a node that comes back
-                s.put(Z.KEY_CONTROL, self.graph_message())
+                s.put(Z.KEY_CONTROL, self.graph_bytes)
                 last_graph = now
             self._drain_events()
             self._send_pending()
