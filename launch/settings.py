@@ -18,7 +18,8 @@ from pathlib import Path
 
 import typer
 
-from agent.planners import LEARNED, MESSAGE_ABLATIONS, MESSAGE_FORMATS, PLANNERS, planner_help, planner_names
+from agent.planners import (MESSAGE_ABLATIONS, MESSAGE_FORMATS, UnknownPlannerError, check_options,
+                            planner_help, planner_names)
 from comms.link import LinkConfig
 from comms.spec import SpecError, check_fields, opt
 from world.mapref import MapRef
@@ -121,11 +122,10 @@ class TeamSettings:
         from agent.send_policy import SendPolicy
 
         object.__setattr__(self, "send_policy", str(SendPolicy.parse(self.send_policy)))
-        if self.message_ablation is not None and self.planner not in LEARNED:
-            raise UsageError(f"--message-ablation applies to the learned planners, not {self.planner!r}")
-        if self.message_format not in PLANNERS[self.planner].message_formats:
-            takers = ", ".join(n for n, p in PLANNERS.items() if self.message_format in p.message_formats)
-            raise UsageError(f"--message-format {self.message_format} applies to {takers}, not {self.planner!r}")
+        try:  # the planners' one check of the options only some planners take
+            check_options(self.planner, self.message_ablation, self.message_format)
+        except UnknownPlannerError as exc:
+            raise UsageError(str(exc)) from None
 
 
 @dataclass(frozen=True)
