@@ -56,6 +56,8 @@ def explore(
         raise UsageError("--listen goes with --peer (against `ros2 sim` the node is a client of its router)")
     if not peer and s.link != type(s.link)():
         raise UsageError("link flags shape a --peer team's own radio; against `ros2 sim` the simulator's link applies")
+    if peer and ex.graph == "sim":
+        raise UsageError("--graph sim is the graph `ros2 sim` announces; a --peer team places its nodes on its maps (--graph map)")
     require_rclpy()
     check_planner(t.planner, t.checkpoint, load=True, message_format=t.message_format)
     endpoints = tuple(connect.split(",")) if connect else (() if peer else ("tcp/127.0.0.1:7447",))

@@ -42,6 +42,8 @@ from world.geometry import ray_table, segment_free, visible_cells_from
 from world.lattice import Lattice
 
 CLEARANCE_CAP_M = 0.8
+FRONTIER_NEAR_M = 0.8  # a frontier cell no joined node stands this near gets one (a map that grows)
+FRONTIER_TRIES = 32  # cells of a square tried for a frontier node, nearest the frontier first
 
 
 @nb.njit(cache=True, nogil=True)
@@ -177,9 +179,11 @@ def _place_square(grid, free, clear, v, points, n_rows, n_cols, s, cap, neighbou
 
 
 @nb.njit(cache=True, nogil=True)
-def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, start, cells, offsets, lengths):
-    """Breadth-first join from ``start``; new nodes where the search stalls (module docstring).
-    ``cells`` (2 n_squares, 2): first nodes on their lattice points, second nodes absent (-1)."""
+def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, joined, cells, offsets, lengths):
+    """Breadth-first join from the ``joined`` nodes (the start's; or those placed on a smaller map
+    before, ``GrowingPlacement``); new nodes where the search stalls (module docstring). ``cells``
+    (2 n_squares, 2): unjoined first nodes on their lattice points, unjoined second nodes absent (-1).
+    ``joined`` and ``cells`` are updated in place."""
     h, w = free.shape
     nsq = n_rows * n_cols
     n = cells.shape[0]
@@ -190,7 +194,6 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
             for c in range(c0, c1):
                 if free[r, c]:
                     has[b] = True
-    joined = np.zeros(n, np.bool_)
     dirty = np.ones(nsq, np.bool_)  # squares whose neighbourhood gained a joined node since last looked at
     stamp = np.full(h * w, -1, np.int64)
     buf = np.empty(h * w, np.int64)
@@ -200,9 +203,10 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
     queue = np.empty(n, np.int64)
     candidates = np.empty(neighbours.shape[1], np.int64)
     head, tail = 0, 0
-    joined[start] = True
-    queue[tail] = start
-    tail += 1
+    for j in range(n):
+        if joined[j]:
+            queue[tail] = j
+            tail += 1
     while True:
         while head < tail:
             u = queue[head]
@@ -256,7 +260,7 @@ def _connect(grid, free, clear, points, n_rows, n_cols, s, cap, neighbours, star
                 tail += 1
                 moved = True
         if not moved:
-            return joined
+            return
 
 
 def clearance(free: np.ndarray) -> np.ndarray:
@@ -268,26 +272,122 @@ def clearance(free: np.ndarray) -> np.ndarray:
 def place_nodes(occupied: np.ndarray, start_cell: tuple[int, int], lattice: Lattice, sensor_range_m: float = 20.0,
                 cap_m: float = CLEARANCE_CAP_M) -> np.ndarray:
     """(2 n_squares, 2) int32 cells of the lattice's nodes on a map (``occupied``: True = wall or
-    unknown), two slots a square (row -1: no such node), connected from ``start_cell`` (free)."""
-    free = np.ascontiguousarray(~occupied)
-    grid = occupied.astype(np.int8)
-    clear = clearance(free)
-    base = Lattice(lattice.shape, lattice.cell_size, lattice.spacing_m)  # the lattice points
-    points = np.ascontiguousarray(base.points())
-    nsq = base.n_squares
-    cells = np.concatenate([points, np.full((nsq, 2), -1, np.int32)], 0)
+    unknown), two slots a square (row -1: no such node), connected from ``start_cell`` (free); one
+    slot a square where no square needed a second."""
     sr, sc = (int(v) for v in start_cell)
-    if not free[sr, sc]:
+    if occupied[sr, sc]:
         raise ValueError(f"start cell {start_cell} is not free")
-    s = base.spacing_cells
-    start = base.square_at((sr, sc))
-    lr, lc = (int(v) for v in cells[start])
-    if not (free[lr, lc] and segment_free(grid, lr, lc, sr, sc)):
-        cells[start] = (sr, sc)  # the start square's node stands where the team starts
-    two = Lattice.placed(lattice.shape, lattice.cell_size, lattice.spacing_m, cells)
-    _connect(grid, free, clear, points, base.n_rows, base.n_cols, s, cap_m / lattice.cell_size,
-             np.ascontiguousarray(two.neighbour_table()), start, cells, *ray_table(sensor_range_m / lattice.cell_size))
+    placement = GrowingPlacement(lattice.shape, lattice.cell_size, lattice.spacing_m, sensor_range_m, cap_m)
+    placement.grow(occupied, (sr, sc))
+    cells = placement.cells
+    nsq = len(cells) // 2
     if (cells[nsq:, 0] < 0).all():
         cells = cells[:nsq]  # no square needed a second node: the paper's one node a square
+    cells = cells.copy()
     cells.flags.writeable = False
     return cells
+
+
+def _join(occupied: np.ndarray, free: np.ndarray, cells: np.ndarray, joined: np.ndarray, lattice: Lattice,
+          sensor_range_m: float, cap_m: float) -> None:
+    """``_connect`` on a map: ``cells`` and ``joined`` (two slots a square) are updated in place."""
+    base = Lattice(lattice.shape, lattice.cell_size, lattice.spacing_m)
+    two = Lattice.placed(lattice.shape, lattice.cell_size, lattice.spacing_m, cells)
+    _connect(occupied.astype(np.int8), free, clearance(free), np.ascontiguousarray(base.points()), base.n_rows,
+             base.n_cols, base.spacing_cells, cap_m / lattice.cell_size, np.ascontiguousarray(two.neighbour_table()),
+             joined, cells, *ray_table(sensor_range_m / lattice.cell_size))
+
+
+class GrowingPlacement:
+    """The same placement on a map that grows: a robot's own SLAM map, where no world knows the true
+    map (`ros2 explore` on a real team). Each ``grow`` joins what the map now shows from the nodes
+    joined before, which stay where they stand (a node a robot stood on or is heading for must not
+    move), so a corridor or a room behind a door gets its nodes once the robot's scans show it free
+    and seen from a node. Unknown cells count as walls: a node stands only on known free space, and
+    an edge only where the map shows the way. Always two slots a square, so node ids and the
+    neighbour table keep their shape from one map to the next."""
+
+    def __init__(self, shape: tuple[int, int], cell_size: float, spacing_m: float, sensor_range_m: float = 20.0,
+                 cap_m: float = CLEARANCE_CAP_M):
+        self.plain = Lattice(tuple(shape), cell_size, spacing_m)
+        nsq = self.plain.n_squares
+        self.cells = np.concatenate([self.plain.points(), np.full((nsq, 2), -1, np.int32)], 0)
+        self.joined = np.zeros(2 * nsq, np.bool_)
+        self.sensor_range_m, self.cap_m = sensor_range_m, cap_m
+
+    def lattice(self) -> Lattice:
+        return Lattice.placed(self.plain.shape, self.plain.cell_size, self.plain.spacing_m, self.cells)
+
+    def grow(self, occupied: np.ndarray, start_cell: tuple[int, int], unknown: np.ndarray | None = None) -> bool:
+        """Join and place on ``occupied`` (True: wall or unknown); ``start_cell``: where the robot stands
+        (the nearest free cell to it), the first node's place while none has joined; ``unknown``
+        (True: never seen), for frontier nodes (``_frontier_nodes``). Returns whether any node was
+        added or moved."""
+        free = np.ascontiguousarray(~occupied)
+        before = self.cells.copy()
+        nsq = self.plain.n_squares
+        gone = self.joined & ~free[self.cells[:, 0].clip(0), self.cells[:, 1].clip(0)]
+        if gone.any():  # a SLAM map can take back a free cell: that node is placed again
+            self.joined[gone] = False
+            idx = np.flatnonzero(gone)
+            self.cells[idx] = np.where((idx < nsq)[:, None], self.plain.points()[idx % nsq], -1)
+        if not self.joined.any():
+            open_cells = np.argwhere(free)
+            if len(open_cells) == 0:
+                return bool((self.cells != before).any())
+            # where the robot stands; a SLAM map may not show that cell free yet: the nearest that is
+            sr, sc = (int(v) for v in open_cells[np.argmin(((open_cells - np.asarray(start_cell)) ** 2).sum(1))])
+            start = self.plain.square_at((sr, sc))
+            lr, lc = (int(v) for v in self.cells[start])
+            if not (free[lr, lc] and segment_free(occupied.astype(np.int8), lr, lc, sr, sc)):
+                self.cells[start] = (sr, sc)
+            self.joined[start] = True
+        _join(occupied, free, self.cells, self.joined, self.plain, self.sensor_range_m, self.cap_m)
+        while unknown is not None and self._frontier_nodes(occupied, free, unknown):
+            _join(occupied, free, self.cells, self.joined, self.plain, self.sensor_range_m, self.cap_m)
+        return bool((self.cells != before).any())
+
+    def _frontier_nodes(self, occupied: np.ndarray, free: np.ndarray, unknown: np.ndarray) -> bool:
+        """Nodes at frontiers no joined node stands near. On a map that grows, every known cell was seen
+        from somewhere, so the placement's rule (free cells no node sees) finds nothing behind a door:
+        the doorway shows a streak of floor and the unknown beyond it. A square with frontier cells
+        (known free beside unknown) farther than FRONTIER_NEAR_M from every joined node, and a slot
+        left, gets a node on its free cell nearest them, among those a joined node of its stencil
+        sees and that see it back (the placement's edge rule); standing there, a robot looks through.
+        Returns whether any was placed."""
+        h, w = free.shape
+        near = FRONTIER_NEAR_M / self.plain.cell_size
+        frontier = free & (cv2.dilate(unknown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+        nodes = np.zeros((h, w), np.uint8)
+        j = self.cells[self.joined]
+        nodes[j[:, 0], j[:, 1]] = 1
+        far = frontier & (cv2.distanceTransform(1 - nodes, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) > near)
+        if not far.any():
+            return False
+        to_far = cv2.distanceTransform((~far).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        nsq = self.plain.n_squares
+        neigh = self.lattice().neighbour_table()
+        offsets, lengths = ray_table(self.sensor_range_m / self.plain.cell_size)
+        stamp, buf, seen = np.full(h * w, -1, np.int64), np.empty(h * w, np.int64), np.ones((h, w), np.int8)
+        occ = np.ascontiguousarray(occupied)
+        s, rows, cols = self.plain.spacing_cells, self.plain.n_rows, self.plain.n_cols
+        placed = False
+        for v in sorted({self.plain.square_at((int(r), int(c))) for r, c in np.argwhere(far)}):
+            slot = v if not self.joined[v] else v + nsq if not self.joined[v + nsq] else -1
+            if slot < 0:
+                continue
+            r0, r1, c0, c1 = _block_bounds(v, rows, cols, s, h, w)
+            cand = np.argwhere(free[r0:r1, c0:c1]) + (r0, c0)
+            dist = to_far[cand[:, 0], cand[:, 1]]
+            order = np.argsort(dist, kind="stable")
+            cand = cand[order[dist[order] <= near]][:FRONTIER_TRIES]
+            links = [k for k in (v, *neigh[v]) if k >= 0 and self.joined[k]]
+            for r, c in cand:
+                if any(_sees(occ, self.cells[k, 0], self.cells[k, 1], r, c, offsets, lengths, stamp, buf, seen) and
+                       _sees(occ, r, c, self.cells[k, 0], self.cells[k, 1], offsets, lengths, stamp, buf, seen)
+                       for k in links):
+                    self.cells[slot] = (r, c)
+                    self.joined[slot] = True
+                    placed = True
+                    break
+        return placed

@@ -11,6 +11,7 @@ robot reaches the current one, when the goal's utility is gone, or after a timeo
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import time
@@ -23,8 +24,9 @@ from agent.robot import RobotAgent
 from comms.schema import RobotMessage
 from launch.ros2.settings import ExploreSettings, TopicSettings
 from world.core import seeds_for
-from world.geometry import FREE
+from world.geometry import FREE, UNKNOWN
 from world.lattice import Lattice
+from world.placement import GrowingPlacement
 from world.sensing import Scan
 from world.world import WorldConfig
 
@@ -57,7 +59,7 @@ class Explorer:
     team: TeamMember
     settings: ExploreSettings
     frame: object  # launch.ros2.msgs.PlanningFrame
-    lattice: Lattice | None = None  # its nodes on ``frame`` (a simulator's graph); None: the plain 4 m lattice
+    lattice: Lattice | None = None  # its nodes on ``frame`` (a simulator's graph); None: ``settings.graph`` says
     agent: RobotAgent = field(init=False)
     belief_in: np.ndarray | None = field(default=None, init=False)  # the latest resampled SLAM map
     pose: tuple[float, float] | None = field(default=None, init=False)  # map frame
@@ -72,10 +74,17 @@ class Explorer:
     map_stamp: float = field(default=-math.inf, init=False)  # header stamp of the latest map (s)
     pose_stamp: float = field(default=math.inf, init=False)  # header stamp of the latest pose (s)
     near: tuple[float, float] | None = field(default=None, init=False)  # (now, pose stamp) on first reaching the goal
+    growing: GrowingPlacement | None = field(default=None, init=False)  # its graph placed on its own map (``--graph map``)
+    known_at_growth: int = field(default=-1, init=False)  # known cells when its own graph last grew (``grow_graph``)
 
     def __post_init__(self) -> None:
-        spec = WorldConfig().lattice_spec
-        lattice = self.lattice or Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m)
+        world = WorldConfig()
+        spec = world.lattice_spec
+        # no simulator's graph: placed on the robot's own map as it grows (``--graph map``), else the plain lattice
+        self.growing = (GrowingPlacement(self.frame.shape, self.frame.cell_size, spec.spacing_m, world.sensor_range_m)
+                        if self.lattice is None and self.settings.graph != "lattice" else None)
+        lattice = self.lattice or (self.growing.lattice() if self.growing is not None
+                                   else Lattice(self.frame.shape, self.frame.cell_size, spec.spacing_m))
         planner = make_planner(self.team.planner, self.team.checkpoint, None, self.team.message_format)
         self.agent = RobotAgent(self.team.robot, self.team.robots, lattice, planner, spec,
                                 seed=seeds_for(self.team.seed, self.team.robots).robot(self.team.robot))
@@ -96,7 +105,22 @@ class Explorer:
             node = self.agent.node if self.agent.node >= 0 else self.current_node()  # where it last decided
             self.agent.sense(Scan(self.belief_in, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step,
                              stood=self.at_node(node))
+            self.grow_graph()
             self.map_applied = True
+
+    def grow_graph(self) -> None:
+        """With a graph placed on the robot's own map: join and place what the map now shows (nodes
+        that joined stay put), and plan on it from now on."""
+        if self.growing is None:
+            return
+        grid = self.agent.belief.grid
+        known = int(np.count_nonzero(grid != UNKNOWN))
+        if known == self.known_at_growth:  # its scans and team mates' maps added nothing since
+            return
+        self.known_at_growth = known
+        if self.growing.grow(grid != FREE, self.frame.xy_to_cell(*self.pose), grid == UNKNOWN):
+            self.agent.relattice(self.growing.lattice())
+            self.node_cells = self.agent.lattice.node_cells()
 
     def on_pose(self, x: float, y: float, stamp: float = math.inf) -> None:
         self.pose = (x, y)
@@ -163,7 +187,8 @@ class Explorer:
                          stood=self.at_node(node))
         self.map_fresh = False
         self.map_applied = True
-        latest = self.agent.receive(self.pending)
+        latest = self.agent.receive([self.on_own_graph(m) for m in self.pending])
+        self.grow_graph()  # on its scans and the maps just merged
         self.pending = []
         stops = self.agent.stops
         target = self.agent.decide(latest)
@@ -172,6 +197,16 @@ class Explorer:
         self.goal_since = now
         self.goal_had_utility = bool(self.agent.graph.utility[target] > 0)
         return self.goal
+
+    def on_own_graph(self, m: RobotMessage) -> RobotMessage:
+        """A team mate's message with its node read as this robot's node nearest its position: graphs
+        placed on each robot's own map number the same squares but may stand their nodes elsewhere."""
+        if self.growing is None:
+            return m
+        r, c = self.frame.xy_to_cell(*self.frame.to_map((m.x, m.y)))
+        exists = self.agent.lattice.node_exists()
+        d = np.hypot(self.node_cells[:, 0] - r, self.node_cells[:, 1] - c)
+        return dataclasses.replace(m, node=int(np.argmin(np.where(exists, d, np.inf))))
 
     def message(self) -> bytes:
         """This robot's message now (the planner's last decision's; the header its current node)."""
@@ -212,10 +247,11 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
     state: dict = {"explorer": None, "frame": None, "last_send": -math.inf, "last_info": 0.0, "goals": 0, "acted": 0,
                    "pose": None, "map_msg": None}
     inbox: list = []  # team messages not yet handed to the explorer
+    wants_sim_graph = radio_cfg.mode == "world" and settings.graph in ("auto", "sim")
 
     def lattice_for(frame) -> Lattice | None:
         """Against a simulator: the lattice of its graph when the planning grid is its grid (the
-        nodes `run`'s robots plan on: behind doors, along corridors); else None (the plain lattice)."""
+        nodes `run`'s robots plan on: behind doors, along corridors); else None (placed on its own map)."""
         g = radio.graph
         if g is None:
             return None
@@ -231,7 +267,7 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
         log(f"robot {team.robot}: warning: the simulator's graph ({g.shape[1]} x {g.shape[0]} cells of {g.cell_size:g} m "
             f"from ({g.origin_xy[0]:g}, {g.origin_xy[1]:g}), {g.spacing_m:g} m spacing) does not fit this node's planning grid "
             f"({frame.shape[1]} x {frame.shape[0]} of {frame.cell_size:g} m from ({frame.origin_xy[0]:g}, "
-            f"{frame.origin_xy[1]:g})): the plain 4 m lattice is used (it can miss narrow corridors)")
+            f"{frame.origin_xy[1]:g})): nodes are placed on this robot's map as it grows")
         return None
 
     def on_map(msg: OccupancyGrid) -> None:
@@ -243,24 +279,25 @@ def run_explore(team: TeamMember, topics: TopicSettings, settings: ExploreSettin
 
     def start_explorer() -> None:
         """At the first map; against a simulator (world mode), once its graph has come too (it is
-        announced every second; after GRAPH_WAIT_S without it, the plain lattice, with a warning)."""
+        announced every second; after GRAPH_WAIT_S without it, nodes placed on its own map, with a warning)."""
         msg = state["map_msg"]
         if state["explorer"] is not None or msg is None:
             return
-        if radio_cfg.mode == "world" and radio.graph is None:
+        if wants_sim_graph and radio.graph is None:
             waited = time.monotonic() - state.setdefault("map_since", time.monotonic())
             if waited < GRAPH_WAIT_S:
                 return
             log(f"robot {team.robot}: warning: no waypoint graph from the simulator in {GRAPH_WAIT_S:g} s: "
-                f"the plain 4 m lattice is used")
+                f"nodes are placed on this robot's map as it grows")
         e = settings.extent
         state["frame"] = (M.PlanningFrame.covering(*e, settings.cell_size) if e is not None
                           else M.PlanningFrame.of_grid(msg, settings.cell_size))
-        lattice = lattice_for(state["frame"])
-        state["explorer"] = Explorer(team, settings, state["frame"], lattice)
+        lattice = lattice_for(state["frame"]) if wants_sim_graph else None
+        ex = state["explorer"] = Explorer(team, settings, state["frame"], lattice)
         log(f"robot {team.robot}: planning grid {state['frame'].shape[1]} x {state['frame'].shape[0]} cells of "
             f"{settings.cell_size} m from ({state['frame'].origin_xy[0]:g}, {state['frame'].origin_xy[1]:g}); "
-            + ("the simulator's graph" if lattice is not None else "the 4 m lattice"))
+            + ("the simulator's graph" if lattice is not None else
+               "nodes placed on its map as it grows" if ex.growing is not None else "the plain 4 m lattice"))
         state["explorer"].on_map(M.resample(msg, state["frame"]), M.stamp_seconds(msg))
         state["map_msg"] = None
 
