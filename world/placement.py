@@ -43,6 +43,7 @@ from world.lattice import Lattice
 
 CLEARANCE_CAP_M = 0.8
 FRONTIER_NEAR_M = 0.8  # a frontier cell no joined node stands this near gets one (a map that grows)
+FRONTIER_REACH_M = 2.0  # ... on a free cell at most this far from the frontier (nearest first)
 FRONTIER_TRIES = 32  # cells of a square tried for a frontier node, nearest the frontier first
 
 
@@ -352,11 +353,12 @@ class GrowingPlacement:
         from somewhere, so the placement's rule (free cells no node sees) finds nothing behind a door:
         the doorway shows a streak of floor and the unknown beyond it. A square with frontier cells
         (known free beside unknown) farther than FRONTIER_NEAR_M from every joined node, and a slot
-        left, gets a node on its free cell nearest them, among those a joined node of its stencil
-        sees and that see it back (the placement's edge rule); standing there, a robot looks through.
+        left, gets a node on its free cell nearest them (at most FRONTIER_REACH_M away) that a joined
+        node of its stencil reaches by a segment the map shows free (the robot's own edge rule: the
+        map is what its scans saw, so no second sight test); standing there, a robot looks through.
         Returns whether any was placed."""
         h, w = free.shape
-        near = FRONTIER_NEAR_M / self.plain.cell_size
+        near, reach = FRONTIER_NEAR_M / self.plain.cell_size, FRONTIER_REACH_M / self.plain.cell_size
         frontier = free & (cv2.dilate(unknown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
         nodes = np.zeros((h, w), np.uint8)
         j = self.cells[self.joined]
@@ -367,9 +369,7 @@ class GrowingPlacement:
         to_far = cv2.distanceTransform((~far).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         nsq = self.plain.n_squares
         neigh = self.lattice().neighbour_table()
-        offsets, lengths = ray_table(self.sensor_range_m / self.plain.cell_size)
-        stamp, buf, seen = np.full(h * w, -1, np.int64), np.empty(h * w, np.int64), np.ones((h, w), np.int8)
-        occ = np.ascontiguousarray(occupied)
+        grid = np.ascontiguousarray(occupied.astype(np.int8))
         s, rows, cols = self.plain.spacing_cells, self.plain.n_rows, self.plain.n_cols
         placed = False
         for v in sorted({self.plain.square_at((int(r), int(c))) for r, c in np.argwhere(far)}):
@@ -380,12 +380,10 @@ class GrowingPlacement:
             cand = np.argwhere(free[r0:r1, c0:c1]) + (r0, c0)
             dist = to_far[cand[:, 0], cand[:, 1]]
             order = np.argsort(dist, kind="stable")
-            cand = cand[order[dist[order] <= near]][:FRONTIER_TRIES]
+            cand = cand[order[dist[order] <= reach]][:FRONTIER_TRIES]
             links = [k for k in (v, *neigh[v]) if k >= 0 and self.joined[k]]
             for r, c in cand:
-                if any(_sees(occ, self.cells[k, 0], self.cells[k, 1], r, c, offsets, lengths, stamp, buf, seen) and
-                       _sees(occ, r, c, self.cells[k, 0], self.cells[k, 1], offsets, lengths, stamp, buf, seen)
-                       for k in links):
+                if any(segment_free(grid, self.cells[k, 0], self.cells[k, 1], r, c) for k in links):
                     self.cells[slot] = (r, c)
                     self.joined[slot] = True
                     placed = True
