@@ -87,14 +87,16 @@ class RobotAgent:
     def relattice(self, lattice: Lattice) -> None:
         """Plan on ``lattice`` from now on: the same node ids, with nodes added or moved (a graph placed
         on the robot's own map as it grows, ``world.placement.GrowingPlacement``). What the robot knew
-        of a node that moved (stood on, visited, presumed seen from) is forgotten; the graph is
-        recomputed on the belief."""
+        of a node that moved (stood on, visited, presumed seen from, a team mate last heard there) is
+        forgotten; the graph is recomputed on the belief."""
         if lattice.n_nodes != self.lattice.n_nodes or lattice.slots != self.lattice.slots or lattice.shape != self.lattice.shape:
             raise ValueError(f"a lattice of {lattice.n_nodes} nodes x {lattice.slots} slots on {lattice.shape} cannot "
                              f"replace one of {self.lattice.n_nodes} x {self.lattice.slots} on {self.lattice.shape}")
         moved = (lattice.node_cells() != self.lattice.node_cells()).any(axis=1)
         for known in (self.visited, self.stood_on, self.presumed_from):
             known[moved] = False
+        for mate in [r for r, n in self.others.items() if moved[n]]:
+            del self.others[mate]  # heard at a node that now stands elsewhere: where it is, is unknown
         self.lattice = lattice
         self.node_xy = lattice.node_xy()
         g = self.graph

@@ -47,12 +47,69 @@ def test_grown_nodes_stay_put_and_reach_the_rooms_the_scans_show(office):
 
 
 def test_a_team_with_only_its_own_maps_leaves_the_start_room(office):
-    """Office 3 from (2.5, 3): on the paper's lattice the team never leaves its room (3.7 %); with
-    nodes placed on each robot's map as it grows, it reaches theta (checked to fail with the growth
-    turned off: ``Explorer.grow_graph`` a no-op)."""
+    """Office 3 from (2.5, 3), the building planner (learned-global-delta: the shipped policy with map
+    changes, 189.6 m): on the paper's lattice the team never leaves its room (3.7 %); with nodes
+    placed on each robot's map as it grows, it reaches theta (checked to fail with the growth turned
+    off: ``Explorer.grow_graph`` a no-op)."""
     pytest.importorskip("nav_msgs", reason="the [ros2] extra is not installed (`.ci/run` installs it)")
     from launch.ros2.dry import dry_run
 
-    assert dry_run(office, 3, "greedy", "lattice")["explored"] < 0.1
-    grown = dry_run(office, 3, "greedy", "map")
+    assert dry_run(office, 3, "learned-global-delta", "lattice")["explored"] < 0.1
+    grown = dry_run(office, 3, "learned-global-delta", "map")
     assert grown["success"] and grown["reason"] == "theta", grown
+
+
+def _two_rooms():
+    """16 x 24 m: two rooms, a 1.2 m door between them (column 30, rows 18-20); the west room and the
+    doorway known, the east room unknown, as a robot in the west room has mapped it."""
+    from world.geometry import OCCUPIED
+
+    truth = np.full((40, 60), FREE, np.int8)
+    truth[[0, -1], :] = OCCUPIED
+    truth[:, [0, -1]] = OCCUPIED
+    truth[:, 30] = OCCUPIED
+    truth[18:21, 30] = FREE
+    belief = truth.copy()
+    belief[:, 31:] = UNKNOWN
+    return truth, belief
+
+
+def test_a_node_stands_at_a_door_the_map_shows_only_as_a_frontier():
+    """Every known cell of the west room is seen from its nodes, so the placement's own rule adds
+    nothing at the door; the frontier rule puts a node within 2 m of it (checked to fail with the
+    rule off: ``unknown`` not passed), and when the map takes that cell back (a SLAM correction) the
+    node is gone from the lattice the robot plans on."""
+    from world.geometry import OCCUPIED
+
+    _, belief = _two_rooms()
+    door = np.array([[18, 30], [19, 30], [20, 30]])
+
+    def nearest_to_door(g: GrowingPlacement) -> float:
+        cells = g.lattice().node_cells()
+        cells = cells[cells[:, 0] >= 0]
+        return float(np.min(np.hypot(*(cells[:, None, :] - door[None, :, :]).transpose(2, 0, 1))))
+
+    plain = GrowingPlacement(belief.shape, 0.4, 4.0)
+    plain.grow(belief != FREE, (20, 10))
+    assert nearest_to_door(plain) > 5  # 2 m: no node near the door
+    g = GrowingPlacement(belief.shape, 0.4, 4.0)
+    g.grow(belief != FREE, (20, 10), belief == UNKNOWN)
+    assert nearest_to_door(g) <= 5
+    cells = g.lattice().node_cells()
+    at_door = int(np.argmin(np.min(np.hypot(*(cells[:, None, :] - door[None, :, :]).transpose(2, 0, 1)), 1)
+                             + 1e9 * (cells[:, 0] < 0)))
+    r, c = cells[at_door]
+    belief[r, c] = OCCUPIED  # the map takes the node's cell back
+    g.grow(belief != FREE, (20, 10), belief == UNKNOWN)
+    after = g.lattice().node_cells()[at_door]
+    assert tuple(after) != (r, c) and (after[0] < 0 or belief[after[0], after[1]] == FREE)
+
+
+def test_the_world_placement_is_what_it_was():
+    """``place_nodes`` became one ``GrowingPlacement.grow`` from the start: the world's graphs are the
+    same, node for node (these hashes came from the code before it, and match)."""
+    from world.buildings import generate_warehouse
+    from world.world import placed_lattice
+
+    assert placed_lattice(generate_office(3).grid(), 4.0, 20.0).placement == "74a13a28458a"
+    assert placed_lattice(generate_warehouse(1).grid(), 4.0, 20.0).placement == "214e0c64eee1"

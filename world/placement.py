@@ -26,10 +26,11 @@ from the start:
 Nodes that joined never move. The placement is a property of the map, computed once by the world
 from the true map (like the lattice's size) and handed to every robot with its first scan. A robot
 uses a node only once its own scans show the node's cell free, and an edge only where it knows the
-segment free, so where a node stands tells it nothing it could plan with before seeing it; that
-the nodes exist where the true map needs them is the part a robot with a SLAM map alone would
-have to compute from its map as it grows. Node ids, the 24-slot stencil (slots nearest first) and
-the features are the paper's, so the learned policy reads the observation it was trained on.
+segment free, so where a node stands tells it nothing it could plan with before seeing it. A
+robot with its SLAM map alone (no world: a real team) computes the same placement on its map as
+it grows (``GrowingPlacement``, with nodes at frontiers besides; there a node moves only when the
+map takes its cell back). Node ids, the 24-slot stencil (slots nearest first) and the features
+are the paper's, so the learned policy reads the observation it was trained on.
 """
 
 from __future__ import annotations
@@ -317,7 +318,10 @@ class GrowingPlacement:
         self.sensor_range_m, self.cap_m = sensor_range_m, cap_m
 
     def lattice(self) -> Lattice:
-        return Lattice.placed(self.plain.shape, self.plain.cell_size, self.plain.spacing_m, self.cells)
+        """The joined nodes (the rest do not exist yet: a lattice point no joined node has seen may
+        still be placed elsewhere in its square, and a robot must not stand on or name it before)."""
+        return Lattice.placed(self.plain.shape, self.plain.cell_size, self.plain.spacing_m,
+                              np.where(self.joined[:, None], self.cells, -1))
 
     def grow(self, occupied: np.ndarray, start_cell: tuple[int, int], unknown: np.ndarray | None = None) -> bool:
         """Join and place on ``occupied`` (True: wall or unknown); ``start_cell``: where the robot stands

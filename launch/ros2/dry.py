@@ -28,6 +28,8 @@ def dry_run(gmap: GridMap, robots: int, planner: str, graph: str, seed: int = 0,
     """One episode; ``graph``: ``sim`` (the simulator's graph, placed on the true map), ``map`` (each
     robot's own, placed on its map as it grows) or ``lattice`` (the paper's plain lattice).
     Returns success, explored rate, D (the longest robot's path, m), the done reason and decisions."""
+    if graph not in ("sim", "map", "lattice"):
+        raise ValueError(f"graph must be one of sim, map, lattice; got {graph!r}")
     world = RosSim(gmap, robots, WorldConfig(), LinkConfig(), seed, replace(sim, max_time_s=max_time_s), [], None,
                    log=lambda m: None)
     frame = PlanningFrame(tuple(gmap.origin_xy), gmap.shape, gmap.cell_size)

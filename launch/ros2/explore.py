@@ -75,7 +75,7 @@ class Explorer:
     pose_stamp: float = field(default=math.inf, init=False)  # header stamp of the latest pose (s)
     near: tuple[float, float] | None = field(default=None, init=False)  # (now, pose stamp) on first reaching the goal
     growing: GrowingPlacement | None = field(default=None, init=False)  # its graph placed on its own map (``--graph map``)
-    known_at_growth: int = field(default=-1, init=False)  # known cells when its own graph last grew (``grow_graph``)
+    counts_at_growth: tuple[int, int] = field(default=(-1, -1), init=False)  # known, free cells when its graph last grew
 
     def __post_init__(self) -> None:
         world = WorldConfig()
@@ -108,19 +108,22 @@ class Explorer:
             self.grow_graph()
             self.map_applied = True
 
-    def grow_graph(self) -> None:
+    def grow_graph(self) -> bool:
         """With a graph placed on the robot's own map: join and place what the map now shows (nodes
-        that joined stay put), and plan on it from now on."""
+        that joined stay put), and plan on it from now on. Returns whether the graph changed."""
         if self.growing is None:
-            return
+            return False
         grid = self.agent.belief.grid
-        known = int(np.count_nonzero(grid != UNKNOWN))
-        if known == self.known_at_growth:  # its scans and team mates' maps added nothing since
-            return
-        self.known_at_growth = known
-        if self.growing.grow(grid != FREE, self.frame.xy_to_cell(*self.pose), grid == UNKNOWN):
-            self.agent.relattice(self.growing.lattice())
-            self.node_cells = self.agent.lattice.node_cells()
+        # known and free cells: a SLAM map can also turn a known cell from free to wall and back
+        counts = (int(np.count_nonzero(grid != UNKNOWN)), int(np.count_nonzero(grid == FREE)))
+        if counts == self.counts_at_growth:  # its scans and team mates' maps changed nothing since
+            return False
+        self.counts_at_growth = counts
+        if not self.growing.grow(grid != FREE, self.frame.xy_to_cell(*self.pose), grid == UNKNOWN):
+            return False
+        self.agent.relattice(self.growing.lattice())
+        self.node_cells = self.agent.lattice.node_cells()
+        return True
 
     def on_pose(self, x: float, y: float, stamp: float = math.inf) -> None:
         self.pose = (x, y)
@@ -188,7 +191,10 @@ class Explorer:
         self.map_fresh = False
         self.map_applied = True
         latest = self.agent.receive([self.on_own_graph(m) for m in self.pending])
-        self.grow_graph()  # on its scans and the maps just merged
+        if self.grow_graph():  # on its scans and the maps just merged: maybe a node where it stands
+            node = self.current_node()
+            self.agent.sense(Scan(window, (0, 0), self.frame.xy_to_cell(*self.pose)), node, self.step,
+                             stood=self.at_node(node))
         self.pending = []
         stops = self.agent.stops
         target = self.agent.decide(latest)
