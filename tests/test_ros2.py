@@ -406,7 +406,8 @@ def test_a_node_counts_only_the_nodes_it_stood_at_as_visited():
     grid = np.full((50, 50), FREE, np.int8)
     grid[[0, -1], :] = OCCUPIED
     grid[:, [0, -1]] = OCCUPIED
-    ex = Explorer(TeamMember(0, 1, planner="greedy"), ExploreSettings(), frame)
+    # the plain lattice: its nodes exist before the first decision (a grown graph's come with it)
+    ex = Explorer(TeamMember(0, 1, planner="greedy"), ExploreSettings(graph="lattice"), frame)
     ex.on_map(grid)
     at = ex.agent.node_xy[ex.agent.lattice.node_cells()[:, 0] >= 0]
     a, b = (frame.to_map(p) for p in (at[6], at[7]))  # two neighbouring nodes, 4 m apart

@@ -80,12 +80,10 @@ class ExploreSettings:
                                help="Team messages go out on this period, and whenever the planner's message changes.")
     decide_period_s: float = opt(0.1, flag="--tick", unit="s", lo=0.01, hi=5,
                                  help="How often the node checks its triggers (map, pose, messages).")
-    graph: str = opt("auto", flag="--graph", choices=GRAPH_SOURCES,
-                     help="Where the waypoint nodes stand. sim: the graph `ros2 sim` announces (placed on the true map; "
-                          "without it, as map, with a warning); "
-                          "map: placed on this robot's own map as it grows (behind doors, along corridors, once its "
-                          "scans show them); lattice: the paper's plain 4 m lattice (it misses corridors off it); "
-                          "auto: sim against `ros2 sim`, else map.")
+    graph: str = opt("auto", flag="--graph", choices=GRAPH_SOURCES, help=(
+        "Where the waypoint nodes stand: sim (the graph `ros2 sim` announces; without it, as map), map (placed on "
+        "this robot's own map as it grows: behind doors, along corridors), lattice (the paper's plain 4 m lattice, "
+        "which misses corridors off it), auto (sim against `ros2 sim`, else map)."))
 
     def __post_init__(self) -> None:
         check_fields(self)
