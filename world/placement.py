@@ -290,16 +290,6 @@ def place_nodes(occupied: np.ndarray, start_cell: tuple[int, int], lattice: Latt
     return cells
 
 
-def _join(occupied: np.ndarray, free: np.ndarray, cells: np.ndarray, joined: np.ndarray, lattice: Lattice,
-          sensor_range_m: float, cap_m: float) -> None:
-    """``_connect`` on a map: ``cells`` and ``joined`` (two slots a square) are updated in place."""
-    base = Lattice(lattice.shape, lattice.cell_size, lattice.spacing_m)
-    two = Lattice.placed(lattice.shape, lattice.cell_size, lattice.spacing_m, cells)
-    _connect(occupied.astype(np.int8), free, clearance(free), np.ascontiguousarray(base.points()), base.n_rows,
-             base.n_cols, base.spacing_cells, cap_m / lattice.cell_size, np.ascontiguousarray(two.neighbour_table()),
-             joined, cells, *ray_table(sensor_range_m / lattice.cell_size))
-
-
 class GrowingPlacement:
     """The same placement on a map that grows: a robot's own SLAM map, where no world knows the true
     map (`ros2 explore` on a real team). Each ``grow`` joins what the map now shows from the nodes
@@ -313,46 +303,60 @@ class GrowingPlacement:
                  cap_m: float = CLEARANCE_CAP_M):
         self.plain = Lattice(tuple(shape), cell_size, spacing_m)
         nsq = self.plain.n_squares
-        self.cells = np.concatenate([self.plain.points(), np.full((nsq, 2), -1, np.int32)], 0)
+        self.points = np.ascontiguousarray(self.plain.points())
+        self.cells = np.concatenate([self.points, np.full((nsq, 2), -1, np.int32)], 0)
         self.joined = np.zeros(2 * nsq, np.bool_)
-        self.sensor_range_m, self.cap_m = sensor_range_m, cap_m
+        self.cap_cells = cap_m / cell_size
+        # the same for every map: two slots a square's neighbour table, and the sensor's rays
+        self.neighbours = np.ascontiguousarray(Lattice.placed(shape, cell_size, spacing_m, self.cells).neighbour_table())
+        self.rays = ray_table(sensor_range_m / cell_size)
 
     def lattice(self) -> Lattice:
         """The joined nodes (the rest do not exist yet: a lattice point no joined node has seen may
         still be placed elsewhere in its square, and a robot must not stand on or name it before)."""
-        return Lattice.placed(self.plain.shape, self.plain.cell_size, self.plain.spacing_m,
-                              np.where(self.joined[:, None], self.cells, -1))
+        return Lattice.placed(self.plain.shape, self.plain.cell_size, self.plain.spacing_m, self._joined_cells())
+
+    def _joined_cells(self) -> np.ndarray:
+        return np.where(self.joined[:, None], self.cells, -1)
 
     def grow(self, occupied: np.ndarray, start_cell: tuple[int, int], unknown: np.ndarray | None = None) -> bool:
         """Join and place on ``occupied`` (True: wall or unknown); ``start_cell``: where the robot stands
         (the nearest free cell to it), the first node's place while none has joined; ``unknown``
-        (True: never seen), for frontier nodes (``_frontier_nodes``). Returns whether any node was
-        added or moved."""
+        (True: never seen), for frontier nodes (``_frontier_nodes``). Returns whether ``lattice()``
+        changed: a node joined (on its lattice point too), was placed, or went."""
         free = np.ascontiguousarray(~occupied)
-        before = self.cells.copy()
+        grid = np.ascontiguousarray(occupied.astype(np.int8))
+        before = self._joined_cells()
         nsq = self.plain.n_squares
         gone = self.joined & ~free[self.cells[:, 0].clip(0), self.cells[:, 1].clip(0)]
         if gone.any():  # a SLAM map can take back a free cell: that node is placed again
             self.joined[gone] = False
             idx = np.flatnonzero(gone)
-            self.cells[idx] = np.where((idx < nsq)[:, None], self.plain.points()[idx % nsq], -1)
+            self.cells[idx] = np.where((idx < nsq)[:, None], self.points[idx % nsq], -1)
         if not self.joined.any():
             open_cells = np.argwhere(free)
             if len(open_cells) == 0:
-                return bool((self.cells != before).any())
+                return not np.array_equal(self._joined_cells(), before)
             # where the robot stands; a SLAM map may not show that cell free yet: the nearest that is
             sr, sc = (int(v) for v in open_cells[np.argmin(((open_cells - np.asarray(start_cell)) ** 2).sum(1))])
             start = self.plain.square_at((sr, sc))
             lr, lc = (int(v) for v in self.cells[start])
-            if not (free[lr, lc] and segment_free(occupied.astype(np.int8), lr, lc, sr, sc)):
+            if not (free[lr, lc] and segment_free(grid, lr, lc, sr, sc)):
                 self.cells[start] = (sr, sc)
             self.joined[start] = True
-        _join(occupied, free, self.cells, self.joined, self.plain, self.sensor_range_m, self.cap_m)
-        while unknown is not None and self._frontier_nodes(occupied, free, unknown):
-            _join(occupied, free, self.cells, self.joined, self.plain, self.sensor_range_m, self.cap_m)
-        return bool((self.cells != before).any())
+        clear = clearance(free)
+        self._join(grid, free, clear)
+        while unknown is not None and self._frontier_nodes(grid, free, unknown):
+            self._join(grid, free, clear)
+        return not np.array_equal(self._joined_cells(), before)
 
-    def _frontier_nodes(self, occupied: np.ndarray, free: np.ndarray, unknown: np.ndarray) -> bool:
+    def _join(self, grid: np.ndarray, free: np.ndarray, clear: np.ndarray) -> None:
+        """``_connect`` from the joined nodes: ``cells`` and ``joined`` are updated in place."""
+        p = self.plain
+        _connect(grid, free, clear, self.points, p.n_rows, p.n_cols, p.spacing_cells, self.cap_cells,
+                 self.neighbours, self.joined, self.cells, *self.rays)
+
+    def _frontier_nodes(self, grid: np.ndarray, free: np.ndarray, unknown: np.ndarray) -> bool:
         """Nodes at frontiers no joined node stands near. On a map that grows, every known cell was seen
         from somewhere, so the placement's rule (free cells no node sees) finds nothing behind a door:
         the doorway shows a streak of floor and the unknown beyond it. A square with frontier cells
@@ -371,9 +375,7 @@ class GrowingPlacement:
         if not far.any():
             return False
         to_far = cv2.distanceTransform((~far).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        nsq = self.plain.n_squares
-        neigh = self.lattice().neighbour_table()
-        grid = np.ascontiguousarray(occupied.astype(np.int8))
+        nsq, neigh = self.plain.n_squares, self.neighbours
         s, rows, cols = self.plain.spacing_cells, self.plain.n_rows, self.plain.n_cols
         placed = False
         for v in sorted({self.plain.square_at((int(r), int(c))) for r, c in np.argwhere(far)}):

@@ -139,13 +139,15 @@ class Explorer:
     # ---------------------------------------------------------------- decisions
     def current_node(self) -> int:
         """The lattice node the robot stands at: the nearest one known free (else the nearest)."""
-        r, c = self.frame.xy_to_cell(*self.pose)
-        d = np.hypot(self.node_cells[:, 0] - r, self.node_cells[:, 1] - c)
         grid = self.agent.belief.grid
         h, w = grid.shape
         rr, cc = self.node_cells[:, 0].clip(0, h - 1), self.node_cells[:, 1].clip(0, w - 1)
-        free = grid[rr, cc] == FREE
-        return int(np.argmin(np.where(free, d, d + 1e6)))
+        return self.nearest_node(self.frame.xy_to_cell(*self.pose), grid[rr, cc] == FREE, 1e6)
+
+    def nearest_node(self, cell: tuple[int, int], preferred: np.ndarray, penalty: float) -> int:
+        """The node nearest ``cell``, ``preferred`` ones first (the others ``penalty`` cells farther)."""
+        d = np.hypot(self.node_cells[:, 0] - cell[0], self.node_cells[:, 1] - cell[1])
+        return int(np.argmin(np.where(preferred, d, d + penalty)))
 
     def at_node(self, node: int) -> bool:
         """Whether the robot stands at ``node`` (within --arrive), so its map shows the view from it."""
@@ -209,10 +211,8 @@ class Explorer:
         placed on each robot's own map number the same squares but may stand their nodes elsewhere."""
         if self.growing is None:
             return m
-        r, c = self.frame.xy_to_cell(*self.frame.to_map((m.x, m.y)))
-        exists = self.agent.lattice.node_exists()
-        d = np.hypot(self.node_cells[:, 0] - r, self.node_cells[:, 1] - c)
-        return dataclasses.replace(m, node=int(np.argmin(np.where(exists, d, np.inf))))
+        cell = self.frame.xy_to_cell(*self.frame.to_map((m.x, m.y)))
+        return dataclasses.replace(m, node=self.nearest_node(cell, self.agent.lattice.node_exists(), np.inf))
 
     def message(self) -> bytes:
         """This robot's message now (the planner's last decision's; the header its current node)."""
